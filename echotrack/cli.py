@@ -1,0 +1,82 @@
+"""The ``echotrack`` command. Thin: each subcommand parses its arguments and calls a library function.
+
+Heavy libraries (torch, transformers) are imported inside the subcommands that need them, so the
+serving subcommands work from the base install, where torch is absent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    from echotrack.config import load_config
+
+    cfg = load_config(args.config)
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        print("echotrack info needs the training extra: pip install 'echotrack[train]'", file=sys.stderr)
+        return 2
+    from model.echotrack import build_echotrack, parameter_counts
+
+    model = build_echotrack(cfg)
+    report = {"config": cfg.name, **parameter_counts(model)}
+    print(json.dumps(report, indent=2))
+    return 0
+
+
+def _add_info(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("info", help="parameter counts of a config, as JSON")
+    p.add_argument("--config", default="edge", help="preset name (paper, edge, tiny) or a config JSON file")
+    p.set_defaults(func=_cmd_info)
+
+
+def _add_synth(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("synth", help="generate an Echo-Synth dataset (synthetic scenes, spoken expressions)")
+
+    def run(args: argparse.Namespace) -> int:
+        from model.data.synth import run_from_args
+
+        run_from_args(args)
+        return 0
+
+    try:
+        from model.data.synth import add_cli_arguments
+    except ImportError:  # the training extra is not installed
+        p.set_defaults(func=lambda args: _missing_extra("synth"))
+        return
+    add_cli_arguments(p)
+    p.set_defaults(func=run)
+
+
+def _missing_extra(command: str) -> int:
+    print(f"echotrack {command} needs the training extra: pip install 'echotrack[train]'", file=sys.stderr)
+    return 2
+
+
+SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_info, _add_synth]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="echotrack", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add in SUBCOMMANDS:
+        add(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"echotrack {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

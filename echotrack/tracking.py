@@ -1,0 +1,202 @@
+"""Track lifecycle at inference: which queries become, stay and stop being tracks. Torch-free.
+
+The PyTorch evaluation (``model/inference.py``) and the ONNX engine (``service/``) both run this one
+class, so for the same decoder outputs they give the same tracks (ARCHITECTURE.md, invariant 2).
+
+Rules (paper Sec. 4.3; MOTR's runtime tracker, as in the reference code):
+
+- a detect query whose class score is ``>= det_threshold`` is born as a new track with a fresh ID;
+- a live track whose class score falls below ``keep_threshold`` counts a miss; after
+  ``miss_tolerance_frames`` consecutive misses it ends; a score at or above it resets the count;
+- a track is *reported* for a frame when its class score is ``> det_threshold`` and its refer score
+  ``> refer_threshold`` (the paper's 0.7 / 0.5): the referred objects of that frame.
+
+Track queries of every live track (referred or not) are carried to the next frame, so an object
+keeps its ID when the sentence starts or stops applying to it (a car that starts turning left).
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+
+class TrackState(Enum):
+    ACTIVE = "active"  # seen this frame
+    LOST = "lost"  # missed this frame, still carried
+    ENDED = "ended"
+
+
+@dataclass
+class Track:
+    track_id: int
+    state: TrackState
+    misses: int = 0
+    age_frames: int = 0
+
+
+@dataclass
+class ReferredTrack:
+    """One referred object in one frame."""
+
+    track_id: int
+    box_cxcywh: np.ndarray  # normalised to the frame, shape [4]
+    score: float  # class score
+    refer_score: float
+
+
+@dataclass
+class LifecycleStep:
+    """What the lifecycle decided for one frame.
+
+    ``keep_query_idx`` indexes the frame's queries (track queries first, then detect queries): those rows
+    of the decoder outputs become the next frame's track queries, in this order, one per live track.
+    """
+
+    keep_query_idx: np.ndarray  # [T_next] int64
+    referred: list[ReferredTrack] = field(default_factory=list)
+    born: list[int] = field(default_factory=list)
+    ended: list[int] = field(default_factory=list)
+
+
+class TrackLifecycle:
+    """MOTR's runtime track management for one (stream, query) pair.
+
+    Args:
+        det_threshold: class score for a detect query to start a track, and (strictly above) for a
+            track to be reported. Higher: fewer false tracks, later births. Paper: 0.7.
+        refer_threshold: refer score (strictly above) for a reported track to count as referred.
+            Paper: 0.5.
+        keep_threshold: a live track below this class score counts a miss. Lower keeps tracks through
+            occlusions longer, at the cost of ghost tracks. MOTR: 0.6.
+        miss_tolerance_frames: consecutive misses after which a track ends. MOTR: 5.
+        max_tracks: most live tracks carried; the weakest births are refused beyond it (bounds the
+            decoder's dynamic query count and so its memory).
+        id_counter: source of new IDs; inject one to share a counter, default counts from 1.
+    """
+
+    def __init__(
+        self,
+        det_threshold: float = 0.7,
+        refer_threshold: float = 0.5,
+        keep_threshold: float = 0.6,
+        miss_tolerance_frames: int = 5,
+        max_tracks: int = 100,
+        id_counter: Iterator[int] | None = None,
+    ) -> None:
+        if not 0.0 <= keep_threshold <= det_threshold <= 1.0:
+            raise ValueError(
+                f"need 0 <= keep_threshold ({keep_threshold}) <= det_threshold ({det_threshold}) <= 1"
+            )
+        if miss_tolerance_frames < 1:
+            raise ValueError(f"miss_tolerance_frames must be >= 1, got {miss_tolerance_frames}")
+        self.det_threshold = det_threshold
+        self.refer_threshold = refer_threshold
+        self.keep_threshold = keep_threshold
+        self.miss_tolerance_frames = miss_tolerance_frames
+        self.max_tracks = max_tracks
+        self._id_counter = id_counter if id_counter is not None else itertools.count(1)
+        self.tracks: list[Track] = []  # one per carried track query, in query order
+
+    @classmethod
+    def from_config(cls, tracker_cfg, id_counter: Iterator[int] | None = None) -> TrackLifecycle:
+        """From an ``echotrack.config.TrackerConfig`` (or anything with its fields)."""
+        return cls(
+            det_threshold=tracker_cfg.det_threshold,
+            refer_threshold=tracker_cfg.refer_threshold,
+            keep_threshold=tracker_cfg.keep_threshold,
+            miss_tolerance_frames=tracker_cfg.miss_tolerance_frames,
+            max_tracks=tracker_cfg.max_tracks,
+            id_counter=id_counter,
+        )
+
+    @property
+    def num_track_queries(self) -> int:
+        return len(self.tracks)
+
+    def reset(self) -> None:
+        self.tracks = []
+
+    def step(self, scores: np.ndarray, refer_scores: np.ndarray, boxes_cxcywh: np.ndarray) -> LifecycleStep:
+        """Advance one frame.
+
+        Args:
+            scores: ``[Q]`` class probability of every query (max over classes), track queries first.
+            refer_scores: ``[Q]`` refer probability.
+            boxes_cxcywh: ``[Q, 4]`` normalised boxes.
+        """
+        scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+        refer_scores = np.asarray(refer_scores, dtype=np.float64).reshape(-1)
+        boxes_cxcywh = np.asarray(boxes_cxcywh, dtype=np.float32).reshape(-1, 4)
+        num_queries = scores.shape[0]
+        num_tracks = len(self.tracks)
+        if refer_scores.shape[0] != num_queries or boxes_cxcywh.shape[0] != num_queries:
+            raise ValueError(
+                f"scores ({num_queries}), refer_scores ({refer_scores.shape[0]}) and boxes "
+                f"({boxes_cxcywh.shape[0]}) must have one row per query"
+            )
+        if num_queries < num_tracks:
+            raise ValueError(f"got {num_queries} queries but {num_tracks} live tracks to update")
+
+        keep: list[int] = []
+        kept_tracks: list[Track] = []
+        step = LifecycleStep(keep_query_idx=np.zeros(0, dtype=np.int64))
+        for i, track in enumerate(self.tracks):
+            track.age_frames += 1
+            if scores[i] >= self.keep_threshold:
+                track.misses = 0
+                track.state = TrackState.ACTIVE
+            else:
+                track.misses += 1
+                track.state = TrackState.LOST
+            if track.misses >= self.miss_tolerance_frames:
+                track.state = TrackState.ENDED
+                step.ended.append(track.track_id)
+                continue
+            keep.append(i)
+            kept_tracks.append(track)
+
+        detect_idx = np.arange(num_tracks, num_queries)
+        candidates = detect_idx[scores[num_tracks:] >= self.det_threshold]
+        candidates = candidates[np.argsort(-scores[candidates], kind="stable")]
+        room = max(self.max_tracks - len(kept_tracks), 0)
+        for i in candidates[:room]:
+            track = Track(track_id=next(self._id_counter), state=TrackState.ACTIVE)
+            keep.append(int(i))
+            kept_tracks.append(track)
+            step.born.append(track.track_id)
+
+        for i, track in zip(keep, kept_tracks):
+            if scores[i] > self.det_threshold and refer_scores[i] > self.refer_threshold:
+                step.referred.append(
+                    ReferredTrack(track.track_id, boxes_cxcywh[i].copy(), float(scores[i]), float(refer_scores[i]))
+                )
+        self.tracks = kept_tracks
+        step.keep_query_idx = np.asarray(keep, dtype=np.int64)
+        return step
+
+
+def sigmoid(x: np.ndarray) -> np.ndarray:
+    """Numerically stable logistic function (decoder logits to probabilities)."""
+    x = np.asarray(x, dtype=np.float64)
+    out = np.empty_like(x)
+    pos = x >= 0
+    out[pos] = 1.0 / (1.0 + np.exp(-x[pos]))
+    ex = np.exp(x[~pos])
+    out[~pos] = ex / (1.0 + ex)
+    return out
+
+
+def box_cxcywh_to_xyxy_px(boxes_cxcywh: np.ndarray, image_wh: tuple[int, int]) -> np.ndarray:
+    """Normalised ``cxcywh`` boxes to pixel ``xyxy`` in a ``(width, height)`` frame."""
+    w, h = image_wh
+    b = np.asarray(boxes_cxcywh, dtype=np.float64).reshape(-1, 4)
+    x0 = (b[:, 0] - 0.5 * b[:, 2]) * w
+    y0 = (b[:, 1] - 0.5 * b[:, 3]) * h
+    x1 = (b[:, 0] + 0.5 * b[:, 2]) * w
+    y1 = (b[:, 1] + 0.5 * b[:, 3]) * h
+    return np.stack([x0, y0, x1, y1], axis=1)

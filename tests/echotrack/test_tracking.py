@@ -1,0 +1,60 @@
+import itertools
+
+import numpy as np
+import pytest
+
+from echotrack.tracking import TrackLifecycle, box_cxcywh_to_xyxy_px, sigmoid
+
+
+def _boxes(n):
+    return np.tile(np.array([[0.5, 0.5, 0.1, 0.1]], dtype=np.float32), (n, 1))
+
+
+def test_birth_report_and_carry_order():
+    lc = TrackLifecycle()
+    # no tracks yet: 4 detect queries, two above the birth threshold
+    step = lc.step(np.array([0.9, 0.2, 0.75, 0.71]), np.array([0.8, 0.9, 0.1, 0.6]), _boxes(4))
+    assert step.born == [1, 2, 3]  # born by descending score: query 0, 2, 3
+    assert step.keep_query_idx.tolist() == [0, 2, 3]
+    assert [(r.track_id, round(r.refer_score, 2)) for r in step.referred] == [(1, 0.8), (3, 0.6)]
+    # next frame: 3 track queries then 2 detect queries; IDs stay with their queries
+    step = lc.step(np.array([0.95, 0.65, 0.8, 0.1, 0.9]), np.array([0.9, 0.9, 0.9, 0.9, 0.9]), _boxes(5))
+    assert [t.track_id for t in lc.tracks] == [1, 2, 3, 4]
+    assert step.keep_query_idx.tolist() == [0, 1, 2, 4]
+    # track 2 scored 0.65: kept (>= 0.6) but not reported (<= 0.7)
+    assert [r.track_id for r in step.referred] == [1, 3, 4]
+
+
+def test_track_ends_after_miss_tolerance_and_recovers_before():
+    lc = TrackLifecycle(miss_tolerance_frames=3)
+    lc.step(np.array([0.9]), np.array([0.9]), _boxes(1))
+    for _ in range(2):
+        step = lc.step(np.array([0.1, 0.0]), np.array([0.9, 0.9]), _boxes(2))
+        assert step.ended == [] and len(lc.tracks) == 1
+    step = lc.step(np.array([0.61, 0.0]), np.array([0.9, 0.9]), _boxes(2))  # recovers: misses reset
+    assert lc.tracks[0].misses == 0
+    ended = []
+    for _ in range(3):
+        ended += lc.step(np.array([0.1, 0.0]), np.array([0.9, 0.9]), _boxes(2)).ended
+    assert ended == [1] and lc.tracks == []
+
+
+def test_injected_counter_max_tracks_and_errors():
+    lc = TrackLifecycle(max_tracks=2, id_counter=itertools.count(100))
+    step = lc.step(np.array([0.8, 0.9, 0.95]), np.zeros(3), _boxes(3))
+    assert step.born == [100, 101] and step.keep_query_idx.tolist() == [2, 1]
+    with pytest.raises(ValueError, match="one row per query"):
+        lc.step(np.zeros(3), np.zeros(2), _boxes(3))
+    with pytest.raises(ValueError, match="live tracks"):
+        lc.step(np.zeros(1), np.zeros(1), _boxes(1))
+    with pytest.raises(ValueError, match="keep_threshold"):
+        TrackLifecycle(keep_threshold=0.8, det_threshold=0.7)
+    lc.reset()
+    assert lc.num_track_queries == 0
+
+
+def test_helpers_against_closed_forms():
+    x = np.array([-800.0, -1.0, 0.0, 2.0, 800.0])
+    np.testing.assert_allclose(sigmoid(x), [0.0, 1 / (1 + np.e), 0.5, 1 / (1 + np.exp(-2)), 1.0])
+    xyxy = box_cxcywh_to_xyxy_px(np.array([[0.5, 0.5, 0.2, 0.4]]), (100, 50))
+    np.testing.assert_allclose(xyxy, [[40, 15, 60, 35]])
