@@ -65,7 +65,8 @@ def load_audio(source: str | Path | bytes | bytearray | BinaryIO, target_rate: i
     try:
         wave, rate = sf.read(io.BytesIO(data), dtype="float32", always_2d=True)
     except (sf.SoundFileError, RuntimeError, TypeError, ValueError, EOFError) as exc:
-        raise AudioError(f"could not decode audio from {name}: {exc}") from None
+        reason = getattr(exc, "error_string", None) or str(exc)  # libsndfile's own words, if any
+        raise AudioError(f"could not decode audio from {name}: {reason}") from None
     # wave: [S, C]
     if wave.shape[0] == 0 or wave.shape[1] == 0:
         raise AudioError(f"audio from {name} has zero samples")
@@ -90,7 +91,9 @@ def _read_bytes(source: str | Path | bytes | bytearray | BinaryIO) -> tuple[str,
     elif hasattr(source, "read"):
         data = source.read()
         if not isinstance(data, (bytes, bytearray)):
-            raise AudioError(f"audio stream {source!r} must be opened in binary mode, it returned {type(data)}")
+            raise AudioError(
+                f"audio stream {source!r} must be opened in binary mode, it returned {type(data)}"
+            )
         data = bytes(data)
         name = f"stream {getattr(source, 'name', type(source).__name__)}"
     else:
@@ -157,7 +160,9 @@ def duration_s(wave: np.ndarray, rate: int) -> float:
     return float(np.asarray(wave).shape[-1]) / float(rate)
 
 
-def check_duration(wave: np.ndarray, rate: int, min_s: float | None = None, max_s: float | None = None) -> None:
+def check_duration(
+    wave: np.ndarray, rate: int, min_s: float | None = None, max_s: float | None = None
+) -> None:
     """Raise :class:`AudioError` unless ``min_s <= duration <= max_s`` (a ``None`` bound is not checked)."""
     seconds = duration_s(wave, rate)
     if min_s is not None and seconds < min_s:

@@ -53,12 +53,66 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train a model on a dataset (checkpoints every epoch; --resume)")
+    _train_arguments(p)
+
+    def run(args: argparse.Namespace) -> int:
+        if not _has_torch():
+            return _missing_extra("train")
+        from model.train import main_from_args
+
+        return main_from_args(args)
+
+    p.set_defaults(func=run)
+
+
+def _train_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default="edge", help="preset (paper, edge, tiny) or config JSON")
+    p.add_argument("--data", required=True, help="dataset root (Echo-KITTI layout, e.g. from echotrack synth)")
+    p.add_argument("--out", required=True, help="run directory (checkpoints, config, metrics)")
+    p.add_argument("--epochs", type=int, default=None, help="total epochs (default: the config's)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
+    p.add_argument("--clips-per-epoch", type=int, default=None, help="clips sampled per epoch (default: all)")
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _add_eval(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="HOTA / MOTA / IDF1 of a model (or of predictions) on a dataset split")
+    p.add_argument("--data", required=True, help="dataset root")
+    p.add_argument("--split", default="test")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--weights", default=None, help="run directory, model.pt, or 'default' (the bundled model)")
+    src.add_argument("--predictions", default=None, help="directory of <video>+<expression>.txt MOT files")
+    p.add_argument("--out", default=None, help="directory for predictions and metrics.json")
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    p.add_argument("--no-progress", action="store_true")
+
+    def run(args: argparse.Namespace) -> int:
+        if not _has_torch():
+            return _missing_extra("eval")
+        from model.evaluation import run_eval
+
+        run_eval(args.data, args.split, weights=args.weights, predictions=args.predictions, out=args.out,
+                 threads=args.threads, progress=not args.no_progress)
+        return 0
+
+    p.set_defaults(func=run)
+
+
+def _has_torch() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("torch") is not None
+
+
 def _missing_extra(command: str) -> int:
     print(f"echotrack {command} needs the training extra: pip install 'echotrack[train]'", file=sys.stderr)
     return 2
 
 
-SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_info, _add_synth]
+SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_info, _add_synth, _add_train, _add_eval]
 
 
 def build_parser() -> argparse.ArgumentParser:

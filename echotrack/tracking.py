@@ -121,6 +121,12 @@ class TrackLifecycle:
     def reset(self) -> None:
         self.tracks = []
 
+    def step_logits(self, class_logits: np.ndarray, refer_logits: np.ndarray,
+                    boxes_cxcywh: np.ndarray) -> LifecycleStep:
+        """``step`` from the last decoder layer's raw outputs (``[Q, C]``, ``[Q]``, ``[Q, 4]``): the
+        post-processing every backend shares (class score = max sigmoid over classes)."""
+        return self.step(sigmoid(class_logits).max(axis=-1), sigmoid(refer_logits), boxes_cxcywh)
+
     def step(self, scores: np.ndarray, refer_scores: np.ndarray, boxes_cxcywh: np.ndarray) -> LifecycleStep:
         """Advance one frame.
 

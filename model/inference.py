@@ -1,0 +1,122 @@
+"""Tracking with the PyTorch model: the reference against which the ONNX engine is checked.
+
+Per spoken query the audio is encoded once; per frame the backbone runs once, whatever the number of
+queries; fusion + decoder run once per query, and each query's ``TrackLifecycle`` (the torch-free class
+the ONNX engine also runs) decides which queries become the next frame's track queries.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from echotrack.config import EchoTrackConfig
+from echotrack.preprocess import preprocess_rgb
+from echotrack.tracking import ReferredTrack, TrackLifecycle
+from model.echotrack import EchoTrack, TrackQueries
+
+
+@dataclass
+class _QueryState:
+    audio: torch.Tensor  # [1, M, d]
+    audio_mask: torch.Tensor  # [1, M]
+    lifecycle: TrackLifecycle
+    tracks: TrackQueries
+
+
+class TorchTracker:
+    """Streams frames through the model for one or more spoken queries.
+
+    ``add_query(key, waveform_16k)`` (or ``add_text_query``), then ``step(rgb_frame)`` per frame returns
+    ``{key: [ReferredTrack, ...]}`` with boxes normalised ``cxcywh``.
+    """
+
+    def __init__(self, model: EchoTrack, cfg: EchoTrackConfig) -> None:
+        self.model = model.eval()
+        self.cfg = cfg
+        self.queries: dict[str, _QueryState] = {}
+
+    def _add(self, key: str, inputs: tuple[torch.Tensor, ...]) -> None:
+        with torch.inference_mode():
+            audio, mask = self.model.encode_query(*inputs)
+        self.queries[key] = _QueryState(audio, mask, TrackLifecycle.from_config(self.cfg.tracker),
+                                        TrackQueries.empty(1, self.model.d_model))
+
+    def add_query(self, key: str, waveform_16k: np.ndarray) -> None:
+        wave = torch.as_tensor(np.asarray(waveform_16k, dtype=np.float32)).reshape(1, -1)
+        self._add(key, (wave, torch.zeros_like(wave, dtype=torch.bool)))
+
+    def add_text_query(self, key: str, sentence: str) -> None:
+        self._add(key, tuple(self.model.query_encoder.tokenize([sentence])))
+
+    def remove_query(self, key: str) -> None:
+        self.queries.pop(key, None)
+
+    def preprocess(self, rgb: np.ndarray) -> torch.Tensor:
+        i = self.cfg.input
+        image = preprocess_rgb(rgb, (i.image_height, i.image_width), i.pixel_mean, i.pixel_std)
+        return torch.from_numpy(image).unsqueeze(0)  # [1, 3, H, W]
+
+    @torch.inference_mode()
+    def step(self, rgb: np.ndarray) -> dict[str, list[ReferredTrack]]:
+        features = self.model.encode_frame(self.preprocess(rgb))
+        results = {}
+        for key, state in self.queries.items():
+            out = self.model(features, state.audio, state.audio_mask, state.tracks)
+            decision = state.lifecycle.step_logits(out.pred_logits[-1, 0].numpy(),
+                                                   out.refer_logits[-1, 0].numpy(), out.pred_boxes[-1, 0].numpy())
+            state.tracks = out.carry(torch.from_numpy(decision.keep_query_idx))
+            results[key] = decision.referred
+        return results
+
+
+
+def predict_split(tracker: TorchTracker, root, split: str, pred_dir, progress: bool = True) -> list[str]:
+    """Track every (video, expression) of ``split`` and write ``<pred_dir>/<video>+<expression>.txt``
+    in MOT format (``frame,id,x,y,w,h,1,1,1``, pixels, 1-based frames). All expressions of a video run
+    together, so each frame goes through the backbone once. Returns the sequence names written."""
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from echotrack.audio import load_audio
+    from echotrack.preprocess import read_image
+    from model.data.datasets import detect_layout, list_sequences
+    from model.evaluation import write_mot
+
+    layout = detect_layout(root)
+    pred_dir = Path(pred_dir)
+    pred_dir.mkdir(parents=True, exist_ok=True)
+    by_video: dict[str, list] = {}
+    for seq in list_sequences(root, split):
+        by_video.setdefault(seq.video, []).append(seq)
+    text_mode = tracker.cfg.query_encoder.kind == "text"
+    written = []
+    bar = tqdm(total=sum(s[0].num_frames for s in by_video.values()), desc=f"tracking {split}",
+               disable=not progress, dynamic_ncols=True)
+    for video, sequences in by_video.items():
+        tracker.queries.clear()
+        for seq in sequences:
+            if text_mode:
+                tracker.add_text_query(seq.seq_name, seq.sentence)
+            else:
+                if seq.audio_path is None:
+                    raise FileNotFoundError(f"no audio file for expression {seq.seq_name} in {root}")
+                tracker.add_query(seq.seq_name, load_audio(seq.audio_path))
+        rows: dict[str, list] = {seq.seq_name: [] for seq in sequences}
+        for frame in range(sequences[0].num_frames):
+            rgb = read_image(layout.image_path(video, frame))
+            height, width = rgb.shape[:2]
+            for key, referred in tracker.step(rgb).items():
+                for r in referred:
+                    cx, cy, w, h = r.box_cxcywh.tolist()
+                    rows[key].append([frame + 1, r.track_id, (cx - w / 2) * width, (cy - h / 2) * height,
+                                      w * width, h * height, 1, 1, 1])
+            bar.update(1)
+        for key, seq_rows in rows.items():
+            write_mot(pred_dir / f"{key}.txt", seq_rows)
+            written.append(key)
+    bar.close()
+    return written

@@ -1,0 +1,286 @@
+"""Training: ``echotrack train --config NAME --data DIR --out RUN [--epochs N] [--resume]``.
+
+Paper Sec. 5.2: AdamW, learning rate 1e-4 (backbone 1e-5), dropped x0.1 at ``train.lr_drop_epoch``;
+clips of 2 frames and one spoken expression; loss weights 2 / 2 / 5 / 2 (``model.losses``).
+
+The run directory holds
+
+- ``config.json`` -- the resolved config (what ``--resume``, ``eval`` and ``export`` read back);
+- ``checkpoint.pt`` -- model, optimiser, scheduler, RNG states and position, written after every epoch
+  and on interrupt (Ctrl-C / SIGTERM), so ``--resume`` continues exactly where the run stopped;
+- ``model.pt`` -- the weights alone (for ``eval`` / ``export``), after every epoch;
+- ``metrics.csv`` -- one row per logged step and one per epoch.
+
+Data parallel: run under ``torchrun --nproc_per_node K`` (gloo on CPU). Every rank starts from rank 0's
+weights, takes its own shard of each epoch's clips, and gradients are averaged across ranks before every
+step, so all ranks stay identical; rank 0 writes the run directory.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+
+from echotrack.config import EchoTrackConfig, load_config
+from model.clip import clip_loss
+from model.echotrack import EchoTrack, build_echotrack
+from model.losses import ClipCriterion, FrameTargets, build_criterion
+
+CHECKPOINT = "checkpoint.pt"
+WEIGHTS = "model.pt"
+CONFIG = "config.json"
+METRICS = "metrics.csv"
+LOGGED = ("loss", "loss_cls", "loss_l1", "loss_giou", "loss_refer")  # last decoder layer; aux layers are summed
+
+
+@dataclass
+class TrainOptions:
+    data_dir: Path
+    out_dir: Path
+    epochs: int | None = None  # None: the config's train.epochs
+    resume: bool = False
+    clips_per_epoch: int | None = None  # None: every clip of the split once per epoch
+    log_every: int = 20
+    threads: int | None = None
+    progress: bool = True
+
+
+class _Interrupted(Exception):
+    pass
+
+
+def _distributed() -> tuple[int, int]:
+    if "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1:
+        if not dist.is_initialized():
+            dist.init_process_group("gloo")
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def build_optimizer(model: EchoTrack, cfg: EchoTrackConfig) -> torch.optim.AdamW:
+    """AdamW with the backbone at ``lr * backbone.lr_multiplier`` (1e-5 for 1e-4)."""
+    backbone, rest = [], []
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            (backbone if name.startswith("backbone.") else rest).append(p)
+    groups = [{"params": rest, "lr": cfg.train.lr}]
+    if backbone:
+        groups.append({"params": backbone, "lr": cfg.train.lr * cfg.backbone.lr_multiplier})
+    return torch.optim.AdamW(groups, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+
+
+def to_frame_targets(target: dict) -> FrameTargets:
+    return FrameTargets(
+        boxes_cxcywh=target["boxes_cxcywh"],
+        labels=target["labels"],
+        obj_ids=target["obj_ids"],
+        referred=target["referred"],
+    )
+
+
+def query_inputs(model: EchoTrack, item: dict) -> tuple[torch.Tensor, ...]:
+    """What ``model.encode_query`` takes, for one dataset item (batch 1)."""
+    if "waveform_16k" in item:
+        wave = item["waveform_16k"].unsqueeze(0)  # [1, S]
+        return wave, torch.zeros_like(wave, dtype=torch.bool)
+    return model.query_encoder.tokenize([item["sentence"]])
+
+
+def train_step(model: EchoTrack, criterion: ClipCriterion, item: dict, cfg: EchoTrackConfig,
+               generator: torch.Generator) -> dict[str, torch.Tensor]:
+    targets = [to_frame_targets(t) for t in item["targets"]]
+    return clip_loss(model, criterion, item["images"], query_inputs(model, item), targets,
+                     cfg.train.track_drop_prob, cfg.train.track_fp_prob, generator)
+
+
+def _epoch_order(num_items: int, epoch: int, seed: int, count: int | None) -> list[int]:
+    g = torch.Generator().manual_seed(seed * 1000003 + epoch)
+    order = torch.randperm(num_items, generator=g).tolist()
+    if count is not None:
+        reps = math.ceil(count / max(num_items, 1))
+        order = (order * reps)[:count]
+    return order
+
+
+def _average_gradients(model: EchoTrack, world_size: int) -> None:
+    for p in model.parameters():
+        if p.requires_grad:
+            if p.grad is None:
+                p.grad = torch.zeros_like(p)
+            dist.all_reduce(p.grad, op=dist.ReduceOp.SUM)
+            p.grad /= world_size
+
+
+def _save(path: Path, state: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)  # atomic: an interrupted save never corrupts the last good checkpoint
+
+
+def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
+    """Train ``cfg`` into ``options.out_dir``, or resume the run there (``cfg`` then comes from the run's
+    ``config.json`` and may be None). Returns the run directory."""
+    from tqdm import tqdm
+
+    from model.data.datasets import build_clip_dataset
+
+    rank, world_size = _distributed()
+    if options.threads:
+        torch.set_num_threads(options.threads)
+    out = Path(options.out_dir)
+    ckpt_path = out / CHECKPOINT
+    if options.resume:
+        if not ckpt_path.exists():
+            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
+        cfg = EchoTrackConfig.from_json(out / CONFIG)
+    elif cfg is None:
+        raise ValueError("a new run needs a config")
+    elif ckpt_path.exists():
+        raise ValueError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    epochs = options.epochs or cfg.train.epochs
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        cfg.to_json(out / CONFIG)
+
+    torch.manual_seed(cfg.train.seed)
+    model = build_echotrack(cfg).train()
+    criterion = build_criterion(cfg)
+    optimizer = build_optimizer(model, cfg)
+    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.train.lr_drop_epoch, gamma=0.1)
+    noise_rng = torch.Generator().manual_seed(cfg.train.seed + rank)
+    start_epoch, start_step, global_step = 0, 0, 0
+    if options.resume:
+        state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        noise_rng.set_state(state["noise_rng"][rank] if rank < len(state["noise_rng"]) else state["noise_rng"][0])
+        torch.set_rng_state(state["torch_rng"])
+        start_epoch, start_step, global_step = state["epoch"], state["step_in_epoch"], state["global_step"]
+    if world_size > 1:
+        for p in model.state_dict().values():
+            dist.broadcast(p, src=0)
+
+    dataset = build_clip_dataset(cfg, options.data_dir, "train")
+    if len(dataset) == 0:
+        raise ValueError(f"no training clips in {options.data_dir} (split 'train')")
+
+    def checkpoint(epoch: int, step_in_epoch: int) -> None:
+        if world_size > 1:
+            noise_states = [torch.zeros_like(noise_rng.get_state()) for _ in range(world_size)]
+            dist.all_gather(noise_states, noise_rng.get_state())
+        else:
+            noise_states = [noise_rng.get_state()]
+        if rank != 0:
+            return
+        _save(ckpt_path, {
+            "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(), "noise_rng": noise_states, "torch_rng": torch.get_rng_state(),
+            "epoch": epoch, "step_in_epoch": step_in_epoch, "global_step": global_step,
+            "config": cfg.to_dict(),
+        })
+
+    def on_signal(signum, frame):  # noqa: ARG001
+        raise _Interrupted()
+
+    previous = signal.signal(signal.SIGTERM, on_signal)
+    log = _MetricsLog(out / METRICS) if rank == 0 else None
+    epoch, step = start_epoch, start_step
+    try:
+        for epoch in range(start_epoch, epochs):
+            order = _epoch_order(len(dataset), epoch, cfg.train.seed, options.clips_per_epoch)
+            shard = order[rank::world_size]
+            first = start_step if epoch == start_epoch else 0
+            bar = tqdm(total=len(shard), initial=first, desc=f"epoch {epoch + 1}/{epochs}",
+                       disable=not options.progress or rank != 0, dynamic_ncols=True)
+            sums: dict[str, float] = {}
+            started = time.perf_counter()
+            for step in range(first, len(shard)):
+                losses = train_step(model, criterion, dataset[shard[step]], cfg, noise_rng)
+                optimizer.zero_grad(set_to_none=True)
+                losses["loss"].backward()
+                if world_size > 1:
+                    _average_gradients(model, world_size)
+                if cfg.train.clip_max_norm > 0:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.clip_max_norm)
+                optimizer.step()
+                global_step += 1
+                values = {k: float(losses[k].detach()) for k in LOGGED if k in losses}
+                for k, v in values.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                bar.update(1)
+                bar.set_postfix(loss=f"{values['loss']:.3f}")
+                if log is not None and global_step % options.log_every == 0:
+                    log.write({"kind": "step", "epoch": epoch + 1, "step": global_step,
+                               "lr": optimizer.param_groups[0]["lr"], **values})
+            bar.close()
+            scheduler.step()
+            n = max(len(shard) - first, 1)
+            if log is not None:
+                log.write({"kind": "epoch", "epoch": epoch + 1, "step": global_step,
+                           "lr": optimizer.param_groups[0]["lr"], "seconds": round(time.perf_counter() - started, 1),
+                           **{k: v / n for k, v in sums.items()}})
+            checkpoint(epoch + 1, 0)
+            if rank == 0:
+                _save(out / WEIGHTS, {"model": model.state_dict(), "config": cfg.to_dict(), "epoch": epoch + 1})
+    except (KeyboardInterrupt, _Interrupted):
+        # `step` is the clip that was interrupted: resume redoes it.
+        checkpoint(epoch, step)
+        if rank == 0:
+            print(f"\ninterrupted: checkpoint saved to {ckpt_path}; continue with --resume")
+        raise SystemExit(130) from None
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if world_size > 1 and dist.is_initialized():
+            dist.destroy_process_group()
+    return out
+
+
+class _MetricsLog:
+    """Append-only CSV; columns are fixed by the first row written in this run."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.fields: list[str] | None = None
+        if path.exists():
+            with path.open() as f:
+                header = f.readline().strip()
+            self.fields = header.split(",") if header else None
+
+    def write(self, row: dict) -> None:
+        if self.fields is None:
+            self.fields = ["kind", "epoch", "step", "lr", "seconds", *LOGGED]
+            with self.path.open("w", newline="") as f:
+                csv.DictWriter(f, self.fields).writeheader()
+        with self.path.open("a", newline="") as f:
+            csv.DictWriter(f, self.fields, extrasaction="ignore").writerow(row)
+
+
+def load_trained(run_or_weights: str | Path, map_location: str = "cpu") -> tuple[EchoTrack, EchoTrackConfig]:
+    """A trained model from a run directory or a ``model.pt`` file, in eval mode."""
+    path = Path(run_or_weights)
+    weights = path / WEIGHTS if path.is_dir() else path
+    if not weights.exists():
+        raise FileNotFoundError(f"no trained weights at {weights}")
+    state = torch.load(weights, map_location=map_location, weights_only=False)
+    cfg = EchoTrackConfig.from_dict(state["config"])
+    model = build_echotrack(cfg)
+    model.load_state_dict(state["model"])
+    return model.eval(), cfg
+
+
+def main_from_args(args) -> int:
+    options = TrainOptions(
+        data_dir=Path(args.data), out_dir=Path(args.out), epochs=args.epochs, resume=args.resume,
+        clips_per_epoch=args.clips_per_epoch, threads=args.threads, progress=not args.no_progress,
+    )
+    train(None if args.resume else load_config(args.config), options)
+    return 0

@@ -1,0 +1,219 @@
+"""Tests of the Echo-Synth generator (model/data/synth.py) and its speech synthesis (model/data/tts.py)."""
+
+import argparse
+import hashlib
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import soundfile as sf
+
+from model.data import synth
+from model.data.tts import SAMPLE_RATE_HZ, add_noise, synthesize, voice_gender
+
+SMALL = dict(voices=["en-US", "en+f4"], speeds=[0.8, 1.2], snr_db=[None, 10.0], size_hw=(96, 160))
+
+
+def _generate(out: Path, num_videos: int = 3, num_frames: int = 8, seed: int = 0) -> dict:
+    return synth.generate(out, num_videos, num_frames, seed, progress=False, **SMALL)
+
+
+def _digests(root: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("echo_synth")
+    _generate(out)
+    return out
+
+
+def _labels(root: Path, video: str, frame: int) -> list[list[float]]:
+    path = root / "KITTI" / "labels_with_ids" / "image_02" / video / f"{frame:06d}.txt"
+    return [[float(v) for v in line.split()] for line in path.read_text().splitlines()]
+
+
+def test_layout_labels_and_expressions(dataset: Path):
+    split = json.loads((dataset / "split.json").read_text())
+    assert split["size_hw"] == [96, 160] and split["classes"] == list(synth.CLASSES)
+    assert sorted(split["train"] + split["test"]) == ["0000", "0001", "0002"] and split["test"]
+    for video in split["train"] + split["test"]:
+        for t in range(8):
+            image = cv2.imread(str(dataset / "KITTI" / "training" / "image_02" / video / f"{t:06d}.png"))
+            assert image.shape == (96, 160, 3)
+            for class_id, obj_id, x, y, w, h in _labels(dataset, video, t):
+                assert 0 <= class_id < len(synth.CLASSES) and obj_id >= 1
+                assert 0 <= x and 0 <= y and w > 0 and h > 0 and x + w <= 1 + 1e-6 and y + h <= 1 + 1e-6
+                assert w * 160 >= 4 - 1e-3 and h * 96 >= 4 - 1e-3
+        expression_files = sorted((dataset / "expression" / video).glob("*.json"))
+        assert expression_files
+        for path in expression_files:
+            record = json.loads(path.read_text())
+            keys = {
+                "label",
+                "ignore",
+                "video_name",
+                "sentence",
+                "voice",
+                "gender",
+                "speed",
+                "snr_db",
+                "condition",
+                "length",
+                "attributes",
+            }
+            assert keys <= record.keys() and record["video_name"] == video
+            assert sorted(record["label"], key=int) == [str(t) for t in range(8)]
+            assert any(record["label"].values())
+            for frame, ids in record["label"].items():
+                present = {int(row[1]) for row in _labels(dataset, video, int(frame))}
+                assert set(ids) <= present
+            assert record["condition"] in synth.CONDITIONS and record["length"] in ("short", "long")
+            wave, rate = sf.read(dataset / "audio-expression" / video / f"{path.stem}.wav")
+            assert rate == SAMPLE_RATE_HZ and wave.ndim == 1 and 0.3 < len(wave) / rate < 8
+
+
+def test_seqmaps_list_each_split_exactly(dataset: Path):
+    split = json.loads((dataset / "split.json").read_text())
+    for name in ("train", "test"):
+        lines = (dataset / f"seqmap-{name}.txt").read_text().splitlines()
+        expected = {f"{v}+{p.stem}" for v in split[name] for p in (dataset / "expression" / v).glob("*.json")}
+        assert lines[0] == "name" and sorted(lines[1:]) == sorted(expected)
+
+
+def test_referred_sets_match_attributes(dataset: Path):
+    """Re-derive each label from the attributes: a red-car query refers exactly to the red cars in view."""
+    for path in (dataset / "expression").rglob("*.json"):
+        record = json.loads(path.read_text())
+        if record["attributes"]["class"] in synth.CLASSES and record["attributes"]["position"] is None:
+            class_id = synth.CLASSES.index(record["attributes"]["class"])
+            for frame, ids in record["label"].items():
+                rows = _labels(dataset, record["video_name"], int(frame))
+                assert all(int(r[0]) == class_id for r in rows if int(r[1]) in ids)
+
+
+@pytest.mark.parametrize("num_videos", [1, 2])
+def test_small_splits_have_a_test_video(tmp_path: Path, num_videos: int):
+    summary = synth.generate(tmp_path, num_videos, 2, 1, progress=False, **SMALL)
+    assert len(summary["test"]) == 1 and len(summary["train"]) == num_videos - 1
+
+
+def test_same_seed_same_bytes_other_seed_differs(tmp_path: Path, dataset: Path):
+    _generate(tmp_path / "again")
+    _generate(tmp_path / "other", seed=1)
+    reference = _digests(dataset)
+    assert _digests(tmp_path / "again") == reference
+    assert _digests(tmp_path / "other") != reference
+
+
+def test_time_varying_reference_for_a_turning_object():
+    """A car that turns only during frames 3..6 is referred by "cars turning left" only on those frames."""
+    frames = 10
+    x_m = np.concatenate([np.zeros(4), -np.cumsum(np.full(3, 0.3)), np.full(3, -0.9)])
+    motion = ["same-direction"] * 3 + ["turning-left"] * 3 + ["same-direction"] * 4
+    car = synth._Object(1, "car", "red", x_m, np.linspace(10.0, 12.0, frames), motion, "rear")
+    truck = synth._Object(
+        2, "truck", "red", np.full(frames, 3.5), np.full(frames, 15.0), ["stopped"] * 10, "rear"
+    )
+    visible = [[(car, None), (truck, None)] for _ in range(frames)]
+    label = synth._referred(synth._Query("car", None, None, "turning-left"), visible, frames)
+    assert [t for t in range(frames) if label[str(t)]] == [3, 4, 5]
+    label = synth._referred(synth._Query("vehicle", "red", "right", None), visible, frames)
+    assert all(label[str(t)] == [2] for t in range(frames))
+
+
+def test_generated_videos_refer_objects_only_on_some_of_their_frames(dataset: Path):
+    """Some expression refers to an object on one frame and not on another frame where it is visible."""
+    for path in (dataset / "expression").rglob("*.json"):
+        record = json.loads(path.read_text())
+        for obj_id in {i for ids in record["label"].values() for i in ids}:
+            visible = [
+                int(t)
+                for t in record["label"]
+                if obj_id in {int(r[1]) for r in _labels(dataset, record["video_name"], int(t))}
+            ]
+            if any(obj_id not in record["label"][str(t)] for t in visible):
+                return
+    pytest.fail("no expression with a time-varying referred set")
+
+
+def test_invalid_arguments_name_the_argument(tmp_path: Path):
+    for kwargs, name in [
+        (dict(num_videos=0), "num_videos"),
+        (dict(num_frames=1), "num_frames"),
+        (dict(voices=[]), "voices"),
+        (dict(speeds=[2.0]), "speeds"),
+        (dict(size_hw=(8, 8)), "size_hw"),
+    ]:
+        args = dict(out_dir=tmp_path, num_videos=1, num_frames=2, seed=0, progress=False, **SMALL) | kwargs
+        with pytest.raises(ValueError, match=name):
+            synth.generate(**args)
+
+
+def test_cli_arguments_run(tmp_path: Path, capsys):
+    parser = argparse.ArgumentParser()
+    synth.add_cli_arguments(parser)
+    args = parser.parse_args(
+        [
+            "--out",
+            str(tmp_path),
+            "--videos",
+            "1",
+            "--frames",
+            "2",
+            "--voices",
+            "en-US",
+            "--snr-db",
+            "none",
+            "--size",
+            "64x96",
+        ]
+    )
+    synth.run_from_args(args)
+    assert "1 videos" in capsys.readouterr().out
+    assert json.loads((tmp_path / "split.json").read_text())["size_hw"] == [64, 96]
+
+
+# ----------------------------------------------------------------------------- speech
+
+
+def test_synthesize_plausible_speech():
+    wave = synthesize("red cars on the left")
+    assert wave.dtype == np.float32 and wave.ndim == 1
+    assert 0.5 < len(wave) / SAMPLE_RATE_HZ < 4.0
+    assert np.sqrt(np.mean(wave**2)) > 0.01 and np.abs(wave).max() <= 1.0
+    assert np.array_equal(wave, synthesize("red cars on the left"))  # reproducible within a process
+
+
+def test_speed_and_gender_change_the_audio():
+    assert len(synthesize("red cars on the left", speed=1.5)) < len(
+        synthesize("red cars on the left", speed=0.6)
+    )
+    female, male = synthesize("red cars", "en-US+f3"), synthesize("red cars", "en-US+m3")
+    assert len(female) != len(male) or not np.allclose(female, male)
+    assert voice_gender("en-US+f3") == "female" and voice_gender("en-GB-x-rp+m3") == "male"
+    assert voice_gender("en-US") == "male"
+
+
+def test_unknown_voice_is_named():
+    with pytest.raises(ValueError, match="xx-nowhere"):
+        synthesize("hello", "xx-nowhere")
+
+
+@pytest.mark.parametrize("kind", ["pink", "white", "road"])
+@pytest.mark.parametrize("snr_db", [0.0, 10.0, 25.0])
+def test_add_noise_reaches_the_requested_snr(kind: str, snr_db: float):
+    rng = np.random.default_rng(0)
+    clean = np.sin(np.linspace(0, 400 * np.pi, 16000)).astype(np.float32) * 0.3
+    noisy = add_noise(clean, snr_db, rng, kind=kind)
+    noise = noisy.astype(np.float64) - clean
+    measured = 10 * np.log10(np.mean(clean.astype(np.float64) ** 2) / np.mean(noise**2))
+    assert abs(measured - snr_db) < 0.1
+    assert np.array_equal(add_noise(clean, None, rng), clean)
