@@ -333,3 +333,45 @@ def format_table(results: Mapping[str, Any], per_sequence: bool = False) -> str:
         for seq, metrics in results.get("per_sequence", {}).items():
             lines.append(row(seq, 1, metrics))
     return "\n".join(lines) + "\n"
+
+
+def run_eval(
+    data: str | Path,
+    split: str = "test",
+    weights: str | Path | None = None,
+    predictions: str | Path | None = None,
+    out: str | Path | None = None,
+    threads: int | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """``echotrack eval``: track the split with a model (``weights``: a run directory, a ``model.pt``, or
+    ``None`` / ``"default"`` for the bundled model) or score existing ``predictions``; print the table
+    and write ``<out>/metrics.json`` (headline ``HOTA`` on a 0-100 scale) and the predictions."""
+    import json
+    import tempfile
+
+    out_dir = Path(out) if out is not None else None
+    if predictions is None:
+        import torch
+
+        from echotrack.models import resolve_weights
+        from model.inference import TorchTracker, predict_split
+        from model.train import load_trained
+
+        if threads:
+            torch.set_num_threads(threads)
+        model, cfg = load_trained(resolve_weights(weights))
+        pred_dir = out_dir / "predictions" if out_dir is not None else Path(tempfile.mkdtemp(prefix="echotrack-"))
+        predict_split(TorchTracker(model, cfg), data, split, pred_dir, progress=progress)
+    else:
+        pred_dir = Path(predictions)
+    results = evaluate_predictions_dir(data, split, pred_dir)
+    report = {"HOTA": results["combined"]["HOTA"], "split": split, "data": str(data),
+              "weights": None if predictions is not None else str(weights or "default"),
+              "predictions": str(pred_dir), **results}
+    print(format_table(results))
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "metrics.json").write_text(json.dumps(report, indent=2) + "\n")
+        print(f"metrics written to {out_dir / 'metrics.json'}")
+    return report

@@ -119,6 +119,15 @@ def _average_gradients(model: EchoTrack, world_size: int) -> None:
             p.grad /= world_size
 
 
+def _check_ranks_agree(model: EchoTrack) -> None:
+    """Every rank must hold the same weights after averaged steps; fail loudly if not."""
+    checksum = torch.stack([p.detach().double().sum() for p in model.parameters()]).sum().view(1)
+    gathered = [torch.zeros_like(checksum) for _ in range(dist.get_world_size())]
+    dist.all_gather(gathered, checksum)
+    if not all(torch.allclose(g, gathered[0], rtol=1e-9, atol=1e-6) for g in gathered):
+        raise RuntimeError(f"data-parallel ranks diverged: weight checksums {[float(g) for g in gathered]}")
+
+
 def _save(path: Path, state: dict) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save(state, tmp)
@@ -185,7 +194,7 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
             "model": model.state_dict(), "optimizer": optimizer.state_dict(),
             "scheduler": scheduler.state_dict(), "noise_rng": noise_states, "torch_rng": torch.get_rng_state(),
             "epoch": epoch, "step_in_epoch": step_in_epoch, "global_step": global_step,
-            "config": cfg.to_dict(),
+            "world_size": world_size, "config": cfg.to_dict(),
         })
 
     def on_signal(signum, frame):  # noqa: ARG001
@@ -204,6 +213,7 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
             sums: dict[str, float] = {}
             started = time.perf_counter()
             for step in range(first, len(shard)):
+                rng_at_step = (noise_rng.get_state(), torch.get_rng_state())  # restored on interrupt
                 losses = train_step(model, criterion, dataset[shard[step]], cfg, noise_rng)
                 optimizer.zero_grad(set_to_none=True)
                 losses["loss"].backward()
@@ -222,17 +232,23 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
                     log.write({"kind": "step", "epoch": epoch + 1, "step": global_step,
                                "lr": optimizer.param_groups[0]["lr"], **values})
             bar.close()
+            epoch_lr = optimizer.param_groups[0]["lr"]
             scheduler.step()
             n = max(len(shard) - first, 1)
             if log is not None:
-                log.write({"kind": "epoch", "epoch": epoch + 1, "step": global_step,
-                           "lr": optimizer.param_groups[0]["lr"], "seconds": round(time.perf_counter() - started, 1),
+                log.write({"kind": "epoch", "epoch": epoch + 1, "step": global_step, "lr": epoch_lr,
+                           "seconds": round(time.perf_counter() - started, 1),
                            **{k: v / n for k, v in sums.items()}})
+            if world_size > 1:
+                _check_ranks_agree(model)
             checkpoint(epoch + 1, 0)
             if rank == 0:
                 _save(out / WEIGHTS, {"model": model.state_dict(), "config": cfg.to_dict(), "epoch": epoch + 1})
     except (KeyboardInterrupt, _Interrupted):
-        # `step` is the clip that was interrupted: resume redoes it.
+        # `step` is the clip that was interrupted: resume redoes it, from the RNG state it started with.
+        if "rng_at_step" in locals():
+            noise_rng.set_state(rng_at_step[0])
+            torch.set_rng_state(rng_at_step[1])
         checkpoint(epoch, step)
         if rank == 0:
             print(f"\ninterrupted: checkpoint saved to {ckpt_path}; continue with --resume")

@@ -49,7 +49,8 @@ def test_gradients_reach_every_trainable_parameter_and_no_frozen_one(tiny_cfg, m
     frozen = {n for n, p in model.named_parameters() if not p.requires_grad}
     assert frozen, "the ResNet stem (conv1, layer1) should be frozen"
     assert all(n.startswith("backbone.") for n in frozen)
-    missing = [n for n, p in model.named_parameters() if p.requires_grad and (p.grad is None or not p.grad.abs().sum() > 0)]
+    missing = [n for n, p in model.named_parameters()
+               if p.requires_grad and (p.grad is None or not p.grad.abs().sum() > 0)]
     assert missing == []
     assert all(p.grad is None for n, p in model.named_parameters() if n in frozen)
 

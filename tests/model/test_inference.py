@@ -1,0 +1,63 @@
+import numpy as np
+import torch
+
+from echotrack.audio import load_audio
+from echotrack.config import load_config
+from echotrack.preprocess import read_image
+from model.data.datasets import detect_layout, list_sequences
+from model.data.synth import generate
+from model.echotrack import build_echotrack
+from model.evaluation import read_mot, run_eval
+from model.inference import TorchTracker, predict_split
+
+
+def _tracker(threshold=0.0):
+    torch.manual_seed(0)
+    cfg = load_config("tiny").replace(**{"tracker.det_threshold": threshold, "tracker.keep_threshold": threshold,
+                                         "tracker.refer_threshold": threshold})
+    return TorchTracker(build_echotrack(cfg), cfg)
+
+
+def test_tracker_carries_ids_and_shares_the_backbone(tmp_path):
+    generate(tmp_path, num_videos=1, num_frames=3, seed=5, voices=["en-US"], speeds=[1.0], snr_db=[None],
+             size_hw=(64, 96), progress=False)
+    seq = list_sequences(tmp_path, "test")[0]
+    layout = detect_layout(tmp_path)
+    tracker = _tracker()  # thresholds 0: every query becomes a track on frame 0
+    wave = load_audio(seq.audio_path)
+    tracker.add_query("a", wave)
+    tracker.add_query("b", wave[: len(wave) // 2])
+    calls = {"n": 0}
+    original = tracker.model.encode_frame
+
+    def counting(images):
+        calls["n"] += 1
+        return original(images)
+
+    tracker.model.encode_frame = counting
+    frames = [read_image(layout.image_path(seq.video, f)) for f in range(3)]
+    first = tracker.step(frames[0])
+    q = tracker.cfg.transformer.num_queries
+    assert sorted(r.track_id for r in first["a"]) == list(range(1, q + 1))
+    second = tracker.step(frames[1])
+    # every track survives (score >= 0) and keeps its ID; the detect queries are born as new IDs
+    assert {r.track_id for r in first["a"]} < {r.track_id for r in second["a"]}
+    assert len(tracker.queries["a"].tracks) == 2 * q
+    assert calls["n"] == 2  # one backbone pass per frame for two queries
+    tracker.remove_query("b")
+    assert set(tracker.step(frames[2])) == {"a"}
+
+
+def test_predict_split_writes_mot_files_that_eval_scores(tmp_path):
+    data = tmp_path / "data"
+    generate(data, num_videos=1, num_frames=3, seed=6, voices=["en-US"], speeds=[1.0], snr_db=[None],
+             size_hw=(64, 96), progress=False)
+    tracker = _tracker(threshold=0.0)
+    names = predict_split(tracker, data, "test", tmp_path / "pred", progress=False)
+    sequences = list_sequences(data, "test")
+    assert sorted(names) == sorted(s.seq_name for s in sequences)
+    rows = read_mot(tmp_path / "pred" / f"{names[0]}.txt")
+    assert set(np.unique(rows[:, 0]).astype(int)) == {1, 2, 3}  # 1-based frames
+    report = run_eval(data, "test", predictions=tmp_path / "pred", out=tmp_path / "eval")
+    assert 0.0 <= report["HOTA"] <= 100.0
+    assert (tmp_path / "eval" / "metrics.json").exists()

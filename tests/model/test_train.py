@@ -1,0 +1,81 @@
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from echotrack.config import load_config
+from model import train as train_mod
+from model.data.synth import generate
+from model.train import TrainOptions, load_trained, train
+
+
+@pytest.fixture(scope="module")
+def synth_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth")
+    generate(root, num_videos=2, num_frames=4, seed=3, voices=["en-US"], speeds=[1.0], snr_db=[None],
+             size_hw=(64, 96), progress=False)
+    return root
+
+
+def _cfg():
+    return load_config("tiny").replace(**{"train.epochs": 2, "train.lr_drop_epoch": 1,
+                                          "train.track_fp_prob": 0.5, "train.track_drop_prob": 0.3})
+
+
+def _weights(run: Path) -> dict:
+    return torch.load(run / "model.pt", weights_only=False)["model"]
+
+
+def test_resume_after_interrupt_continues_exactly(synth_data, tmp_path, monkeypatch):
+    opts = dict(data_dir=synth_data, epochs=2, clips_per_epoch=4, progress=False, log_every=1)
+    straight = train(_cfg(), TrainOptions(out_dir=tmp_path / "straight", **opts))
+
+    real_step, calls = train_mod.train_step, {"n": 0}
+
+    def interrupting_step(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 6:  # second epoch, second clip
+            raise KeyboardInterrupt
+        return real_step(*args, **kwargs)
+
+    monkeypatch.setattr(train_mod, "train_step", interrupting_step)
+    with pytest.raises(SystemExit):
+        train(_cfg(), TrainOptions(out_dir=tmp_path / "resumed", **opts))
+    state = torch.load(tmp_path / "resumed" / "checkpoint.pt", weights_only=False)
+    assert (state["epoch"], state["step_in_epoch"]) == (1, 1)
+    monkeypatch.setattr(train_mod, "train_step", real_step)
+    with pytest.raises(ValueError, match="--resume"):
+        train(_cfg(), TrainOptions(out_dir=tmp_path / "resumed", **opts))
+    resumed = train(None, TrainOptions(out_dir=tmp_path / "resumed", resume=True, **opts))
+
+    a, b = _weights(straight), _weights(resumed)
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert (straight / "config.json").read_text() == (resumed / "config.json").read_text()
+    rows = (resumed / "metrics.csv").read_text().splitlines()
+    assert rows[0].startswith("kind,epoch,step,lr") and any(r.startswith("epoch,2,") for r in rows)
+    model, cfg = load_trained(resumed)
+    assert cfg == _cfg() and not model.training
+
+
+def test_resume_without_checkpoint_is_a_clear_error(tmp_path, synth_data):
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        train(None, TrainOptions(data_dir=synth_data, out_dir=tmp_path / "none", resume=True))
+
+
+def test_data_parallel_with_torchrun_two_processes(synth_data, tmp_path):
+    cfg_path = tmp_path / "tiny.json"
+    _cfg().to_json(cfg_path)
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29533",
+           "-m", "echotrack.cli", "train", "--config", str(cfg_path), "--data", str(synth_data),
+           "--out", str(out), "--epochs", "1", "--clips-per-epoch", "4", "--threads", "1", "--no-progress"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    state = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert state["world_size"] == 2 and state["global_step"] == 2  # 4 clips split over 2 ranks
+    assert (out / "model.pt").exists()
