@@ -37,19 +37,25 @@ def _add_info(sub: argparse._SubParsersAction) -> None:
 
 def _add_synth(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("synth", help="generate an Echo-Synth dataset (synthetic scenes, spoken expressions)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--videos", type=int, default=64, help="number of videos")
+    p.add_argument("--frames", type=int, default=40, help="frames per video (10 fps)")
+    p.add_argument("--seed", type=int, default=0, help="same arguments and seed give an identical dataset")
+    p.add_argument("--voices", default="en-US,en-US+f3,en-GB-x-rp+m3,en+f4",
+                   help="comma-separated espeak-ng voices with variants (+f* female, +m* male)")
+    p.add_argument("--speeds", default="0.8,1.0,1.2", help="comma-separated speaking-rate factors, 0.5-1.5")
+    p.add_argument("--snr-db", default="none,20,10", help="comma-separated SNRs in dB; 'none' = clean")
+    p.add_argument("--size", default="192x320", help="frame size HxW (the edge model's input size)")
+    p.add_argument("--test-fraction", type=float, default=0.25, help="share of videos in the test split")
 
     def run(args: argparse.Namespace) -> int:
+        if not _has_torch():
+            return _missing_extra("synth")
         from model.data.synth import run_from_args
 
         run_from_args(args)
         return 0
 
-    try:
-        from model.data.synth import add_cli_arguments
-    except ImportError:  # the training extra is not installed
-        p.set_defaults(func=lambda args: _missing_extra("synth"))
-        return
-    add_cli_arguments(p)
     p.set_defaults(func=run)
 
 

@@ -743,21 +743,6 @@ def _parse_snr(item: str) -> float | None:
     return None if item.strip().lower() in ("none", "clean", "inf") else float(item)
 
 
-def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``echotrack synth``."""
-    parser.add_argument("--out", required=True, help="output directory")
-    parser.add_argument("--videos", type=int, default=64, help="number of videos")
-    parser.add_argument("--frames", type=int, default=40, help="frames per video (10 fps)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument(
-        "--voices", default="en-US,en-US+f3,en-GB-x-rp+m3,en+f4", help="comma-separated espeak-ng voices"
-    )
-    parser.add_argument("--speeds", default="0.8,1.0,1.2", help="comma-separated speaking-rate factors")
-    parser.add_argument("--snr-db", default="none,20,10", help="comma-separated SNRs in dB; 'none' = clean")
-    parser.add_argument("--size", default="224x384", help="frame size HxW")
-    parser.add_argument("--test-fraction", type=float, default=0.25)
-
-
 def run_from_args(args: argparse.Namespace) -> None:
     """Parse the ``echotrack synth`` arguments, generate, and print a summary."""
     match = re.fullmatch(r"(\d+)x(\d+)", args.size.strip())

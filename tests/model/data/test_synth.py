@@ -1,6 +1,5 @@
 """Tests of the Echo-Synth generator (model/data/synth.py) and its speech synthesis (model/data/tts.py)."""
 
-import argparse
 import hashlib
 import json
 from pathlib import Path
@@ -158,25 +157,11 @@ def test_invalid_arguments_name_the_argument(tmp_path: Path):
 
 
 def test_cli_arguments_run(tmp_path: Path, capsys):
-    parser = argparse.ArgumentParser()
-    synth.add_cli_arguments(parser)
-    args = parser.parse_args(
-        [
-            "--out",
-            str(tmp_path),
-            "--videos",
-            "1",
-            "--frames",
-            "2",
-            "--voices",
-            "en-US",
-            "--snr-db",
-            "none",
-            "--size",
-            "64x96",
-        ]
-    )
-    synth.run_from_args(args)
+    from echotrack.cli import main
+
+    argv = ["synth", "--out", str(tmp_path), "--videos", "1", "--frames", "2", "--voices", "en-US",
+            "--snr-db", "none", "--size", "64x96"]
+    assert main(argv) == 0
     assert "1 videos" in capsys.readouterr().out
     assert json.loads((tmp_path / "split.json").read_text())["size_hw"] == [64, 96]
 
