@@ -1,0 +1,1 @@
+"""Python client library and command-line client for the EchoTrack service."""

@@ -1,6 +1,6 @@
 """Decoding and resampling of spoken queries to the 16 kHz mono waveform HuBERT expects.
 
-The paper encodes each spoken expression with HuBERT (Sec. 4.1, the audio feature A of Eq. 1), which
+The paper encodes each spoken expression with HuBERT (Sec. 3.1, the audio feature A of Eq. 1), which
 takes a 16 kHz mono waveform. This module turns whatever the user sends (wav / flac / ogg / mp3, any
 rate, any channel count) into ``waveform_16k``: float32, mono, in ``[-1, 1]``.
 

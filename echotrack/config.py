@@ -2,7 +2,7 @@
 
 Torch-free on purpose: the ONNX service reads the same config from an exported manifest.
 
-Every ablation of the paper (Tables on fusion and ACTL, Sec. 6.4) is a field here, not a code fork:
+Every ablation of the paper (Tables on fusion and ACTL, Sec. 5.5) is a field here, not a code fork:
 ``fusion.kind`` (``bifcfm`` / ``xattn`` / ``bixatt`` / ``none``), ``fusion.use_frequency``,
 ``fusion.use_g_a2v``, ``fusion.use_g_v2a``, ``heads.refer_head`` (``actl`` / ``linear``) and
 ``loss.act_weight``. Presets are data: ``echotrack/presets/<name>.json`` holds only the fields
@@ -97,7 +97,7 @@ class QueryEncoderConfig:
     `paper` preset). Without it the encoder is built from the size fields below and trained from scratch.
     """
 
-    kind: str = "hubert"  # "hubert" (spoken query) or "text" (written query, Sec. 6.2)
+    kind: str = "hubert"  # "hubert" (spoken query) or "text" (written query, Sec. 5.4)
     pretrained_path: str | None = None
     freeze: bool = True  # frozen HuBERT-Base, as in the paper; from-scratch encoders must set False
     hidden_size: int = 768
@@ -203,7 +203,7 @@ class HeadsConfig:
 
 @dataclass
 class LossConfig:
-    """Matching costs and loss weights (Sec. 4.3: 2 / 2 / 5 / 2)."""
+    """Matching costs and loss weights (Sec. 5.2: 2 / 2 / 5 / 2)."""
 
     cost_class: float = 2.0
     cost_bbox: float = 5.0
@@ -227,7 +227,7 @@ class LossConfig:
 
 @dataclass
 class TrackerConfig:
-    """Track lifecycle at inference (Sec. 4.3 thresholds; MOTR's runtime tracker)."""
+    """Track lifecycle at inference (Sec. 5.2 thresholds; MOTR's runtime tracker)."""
 
     det_threshold: float = 0.7  # class score for a referred detection and for a track to be born
     refer_threshold: float = 0.5  # refer score for a detection to count as referred
@@ -242,7 +242,7 @@ class TrackerConfig:
 
 @dataclass
 class TrainConfig:
-    """Optimisation (Sec. 4.3: AdamW 1e-4, x0.1 at half the epochs; clips of 2 frames)."""
+    """Optimisation (Sec. 5.2: AdamW 1e-4, x0.1 at half the epochs; clips of 2 frames)."""
 
     lr: float = 1e-4
     weight_decay: float = 1e-4

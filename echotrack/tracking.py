@@ -3,7 +3,7 @@
 The PyTorch evaluation (``model/inference.py``) and the ONNX engine (``service/``) both run this one
 class, so for the same decoder outputs they give the same tracks (ARCHITECTURE.md, invariant 2).
 
-Rules (paper Sec. 4.3; MOTR's runtime tracker, as in the reference code):
+Rules (paper Sec. 5.2; MOTR's runtime tracker, as in the reference code):
 
 - a detect query whose class score is ``>= det_threshold`` is born as a new track with a fresh ID;
 - a live track whose class score falls below ``keep_threshold`` counts a miss; after

@@ -7,8 +7,9 @@
     [QIM(track queries of t-1) ; detect queries] x memory --deformable decoder--> hs  (L layers)
     hs --heads--> class logits, boxes (iterative refinement), refer logits (ACTL, Eq. 12-13)
 
-The three stages are separate methods, the same split as the ONNX graphs: ``encode_query`` (audio
-encoder), ``encode_frame`` (backbone), ``forward`` (fusion, encoder, decoder, heads, query interaction).
+The stages are separate methods, the same split as the ONNX graphs: ``encode_query`` (audio encoder),
+``encode_frame`` + ``flatten_frame`` (backbone), ``fuse`` (Bi-FCFM) and ``decode`` (deformable encoder,
+query interaction, decoder, heads); ``forward`` chains the last three.
 Losses live in ``model.losses``, the MOTR clip loop in ``model.clip``, the track lifecycle in
 ``echotrack.tracking``; none of them is in ``forward``.
 
@@ -134,6 +135,11 @@ class EchoTrack(nn.Module):
         """``images [B, 3, H, W]`` (normalised) -> projected multi-scale maps, each ``[B, d, H_l, W_l]``."""
         return self.input_proj(self.backbone(images))
 
+    def flatten_frame(self, features: list[Tensor]) -> tuple[Tensor, list[tuple[int, int]]]:
+        """Projected maps -> visual tokens ``[B, N, d]`` (levels concatenated) and their ``(H_l, W_l)``."""
+        src, _, spatial_shapes = self.transformer.flatten(features, features)
+        return src, spatial_shapes
+
     # ---- stage 3: fusion, transformer, heads, once per (frame, query) ----------------------------
     def forward(
         self,
@@ -143,12 +149,34 @@ class EchoTrack(nn.Module):
         tracks: TrackQueries,
     ) -> FrameOutput:
         """One frame. ``features`` from ``encode_frame``; ``audio`` from ``encode_query``."""
-        pos = [self.position_encoding(f) for f in features]
-        src, pos_flat, spatial_shapes = self.transformer.flatten(features, pos)  # [B, N, d] each
-        fused_visual, fused_audio = self.fusion(src, audio, None, audio_padding_mask)  # Eq. 1-10
+        src, spatial_shapes = self.flatten_frame(features)  # [B, N, d]
+        fused_visual, fused_audio = self.fuse(src, audio, audio_padding_mask)
+        return self.decode(fused_visual, fused_audio, audio_padding_mask, tracks, spatial_shapes)
+
+    def fuse(self, visual: Tensor, audio: Tensor, audio_padding_mask: Tensor | None) -> tuple[Tensor, Tensor]:
+        """Audio-visual fusion, Eq. 1-10: ``[B, N, d]``, ``[B, M, d]`` -> ``F'_v [B, N, d]``, ``F'_a [B, M, d]``."""
+        return self.fusion(visual, audio, None, audio_padding_mask)
+
+    def positions(self, spatial_shapes: list[tuple[int, int]], batch_size: int, device) -> Tensor:
+        """Sine position embeddings of the flattened levels plus the level embedding: ``[B, N, d]``."""
+        dummies = [torch.zeros(batch_size, 1, h, w, device=device) for h, w in spatial_shapes]
+        pos = [self.position_encoding(x) for x in dummies]
+        _, pos_flat, _ = self.transformer.flatten(pos, pos)
+        return pos_flat
+
+    def decode(
+        self,
+        fused_visual: Tensor,
+        fused_audio: Tensor,
+        audio_padding_mask: Tensor | None,
+        tracks: TrackQueries,
+        spatial_shapes: list[tuple[int, int]],
+    ) -> FrameOutput:
+        """Deformable encoder, QIM on the carried tracks, decoder and heads."""
+        batch_size = fused_visual.shape[0]
+        pos_flat = self.positions(spatial_shapes, batch_size, fused_visual.device)
         memory = self.transformer.encode(fused_visual, pos_flat, spatial_shapes)  # [B, N, d]
 
-        batch_size = src.shape[0]
         query_pos, tgt, reference_boxes = self._detect_queries(batch_size)  # [B, D, d] x2, [B, D, 4]
         num_tracks = len(tracks)
         if num_tracks > 0:

@@ -1,6 +1,6 @@
 """Evaluation of referring tracks with TrackEval: HOTA, CLEAR (MOTA) and Identity (IDF1).
 
-The paper reports HOTA with DetA / AssA, DetRe / DetPr, AssRe / AssPr and LocA (Sec. 6.1, Tables 1-3);
+The paper reports HOTA with DetA / AssA, DetRe / DetPr, AssRe / AssPr and LocA (Sec. 5.1, Tables 1-3);
 we add MOTA and IDF1. As in Refer-KITTI's protocol each (video, expression) pair is one TrackEval
 sequence, and the headline numbers are TrackEval's COMBINED over all of them. The HOTA family is an
 array over the 19 localisation thresholds alpha = 0.05 ... 0.95; like TrackEval's summaries we report

@@ -1,5 +1,5 @@
 """The MOTR clip loss with the refer / ACTL term (Sec. 3.1 "Matching and Loss Optimization", Sec. 3.3
-Eq. 14, weights of Sec. 4.3).
+Eq. 14, weights of Sec. 5.2).
 
 Per frame (MOTR's "tracklet-aware label assignment"):
 

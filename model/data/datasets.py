@@ -1,6 +1,6 @@
 """Loaders for the referring-tracking datasets: Echo-KITTI, Refer-KITTI, Echo-BDD and Echo-Synth.
 
-The paper trains on clips of consecutive frames with a spoken expression (Sec. 4.3: clips of 2 frames)
+The paper trains on clips of consecutive frames with a spoken expression (Sec. 5.2: clips of 2 frames)
 and supervises the detections with the referred flag of each object (the targets of the refer loss,
 Eq. 13-14). Layouts (ARCHITECTURE.md, "Dataset layout"):
 
