@@ -79,7 +79,7 @@ def _valid_weights(tokens: Tensor, padding_mask: Tensor | None) -> Tensor:
     return (~padding_mask).to(tokens.dtype).unsqueeze(-1)  # [B, T, 1]
 
 
-def _masked_mean(tokens: Tensor, padding_mask: Tensor | None) -> Tensor:
+def masked_mean(tokens: Tensor, padding_mask: Tensor | None) -> Tensor:
     """Mean over the valid tokens: ``[B, T, d] -> [B, 1, d]`` (0 for a sample with no valid token)."""
     valid = _valid_weights(tokens, padding_mask)  # [B, T, 1]
     num_valid = valid.sum(dim=1, keepdim=True).clamp(min=1.0)  # [B, 1, 1]
@@ -129,7 +129,7 @@ class SpectralGaussianFilter(nn.Module):
 
     def epsilon(self, f: Tensor, padding_mask: Tensor | None) -> Tensor:
         """Eq. 5's ``eps = sigmoid(M(mean over valid tokens of f))``: ``[B, T, d] -> [B, 1, d]``."""
-        return torch.sigmoid(self.mlp(_masked_mean(f, padding_mask)))
+        return torch.sigmoid(self.mlp(masked_mean(f, padding_mask)))
 
     def forward(self, f: Tensor, padding_mask: Tensor | None) -> Tensor:
         """Exact ``mean over valid tokens of F'`` from the DFT bins ``0..r`` only (MatMul, no FFT).
@@ -190,7 +190,7 @@ class SpectralGaussianFilter(nn.Module):
     def frequency_mean_reference(self, f: Tensor, padding_mask: Tensor | None) -> Tensor:
         """Mean over valid tokens of ``F' = S + f`` (Eq. 8) via the full FFT: ``[B, T, d] -> [B, 1, d]``."""
         filtered = self.spectral_filter_reference(f, padding_mask)
-        return _masked_mean(filtered + f, padding_mask)
+        return masked_mean(filtered + f, padding_mask)
 
 
 class BidirectionalCrossAttention(nn.Module):
@@ -274,7 +274,7 @@ class BiFCFM(nn.Module):
         self, filt: SpectralGaussianFilter | None, f: Tensor, padding_mask: Tensor | None
     ) -> Tensor:
         if filt is None:
-            return _masked_mean(f, padding_mask)  # use_frequency off: F' = F
+            return masked_mean(f, padding_mask)  # use_frequency off: F' = F
         if self.use_fft_reference:
             return filt.frequency_mean_reference(f, padding_mask)
         return filt(f, padding_mask)

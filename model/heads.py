@@ -20,14 +20,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from model.deformable_transformer import MLP
-
-
-def masked_mean(tokens: Tensor, padding_mask: Tensor | None) -> Tensor:
-    """Mean over valid tokens: ``[B, M, d]`` with ``[B, M]`` (True = padded) -> ``[B, d]``."""
-    if padding_mask is None:
-        return tokens.mean(dim=1)
-    valid = (~padding_mask).to(tokens.dtype).unsqueeze(-1)  # [B, M, 1]
-    return (tokens * valid).sum(dim=1) / valid.sum(dim=1).clamp(min=1.0)
+from model.fusion import masked_mean
 
 
 class ACTLReferHead(nn.Module):
@@ -43,7 +36,7 @@ class ACTLReferHead(nn.Module):
 
     def audio_embedding(self, audio: Tensor, audio_padding_mask: Tensor | None) -> Tensor:
         """``Z_a`` of Eq. 12: ``[B, M, d] -> [B, d]``, unit norm."""
-        pooled = masked_mean(audio, audio_padding_mask)  # Q_a = Avg(F'_a), [B, d]
+        pooled = masked_mean(audio, audio_padding_mask).squeeze(1)  # Q_a = Avg(F'_a), [B, d]
         return F.normalize(self.audio_proj(pooled), dim=-1)
 
     def forward(self, queries: Tensor, audio: Tensor, audio_padding_mask: Tensor | None = None) -> Tensor:

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from model.heads import ACTLReferHead, LinearReferHead, build_heads, masked_mean
+from model.fusion import masked_mean
+from model.heads import ACTLReferHead, LinearReferHead, build_heads
 from model.query_interaction import QueryInteraction
 
 
@@ -40,7 +41,7 @@ def test_refer_heads_are_trainable_and_bounded():
 def test_masked_mean_and_build_heads(tiny_cfg):
     x = torch.arange(12.0).view(1, 4, 3)
     mask = torch.tensor([[False, False, True, True]])
-    assert torch.equal(masked_mean(x, mask), x[:, :2].mean(1))
+    assert torch.equal(masked_mean(x, mask), x[:, :2].mean(1, keepdim=True))
     cls, box, refer = build_heads(tiny_cfg, 3)
     assert len(cls) == len(box) == len(refer) == 3
     assert isinstance(refer[0], ACTLReferHead)
