@@ -1,0 +1,89 @@
+"""Bundles a trained run as the default model (echotrack/models/default/): the weights (stored as float16,
+loaded back into float32), the resolved config, and a model card written from the run's metrics.csv
+and an `echotrack eval` metrics.json. Every number in the card comes from those files."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+
+import torch
+
+from echotrack.models import DEFAULT_DIR
+
+METRICS = ("HOTA", "DetA", "AssA", "MOTA", "IDF1", "DetRe", "DetPr", "AssRe", "AssPr", "LocA")
+
+
+def _table(rows: list[tuple[str, int, dict]]) -> str:
+    out = ["| rows | sequences | " + " | ".join(METRICS) + " |", "|" + "---|" * (len(METRICS) + 2)]
+    for label, n, m in rows:
+        out.append(f"| {label} | {n} | " + " | ".join(f"{m[k]:.2f}" for k in METRICS) + " |")
+    return "\n".join(out)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--run", type=Path, required=True, help="training run directory")
+    p.add_argument("--eval", type=Path, required=True, help="metrics.json written by echotrack eval")
+    p.add_argument("--data-command", required=True, help="the echotrack synth command of the training set")
+    p.add_argument("--test-command", required=True, help="the echotrack synth command of the test set")
+    p.add_argument("--train-command", required=True)
+    p.add_argument("--eval-command", required=True)
+    p.add_argument("--out", type=Path, default=DEFAULT_DIR)
+    args = p.parse_args()
+
+    state = torch.load(args.run / "model.pt", map_location="cpu", weights_only=False)
+    half = {k: (v.half() if v.is_floating_point() else v) for k, v in state["model"].items()}
+    args.out.mkdir(parents=True, exist_ok=True)
+    torch.save({"model": half, "config": state["config"], "epoch": state["epoch"]}, args.out / "model.pt")
+    (args.out / "config.json").write_text(json.dumps(state["config"], indent=2) + "\n")
+
+    with (args.run / "metrics.csv").open() as f:
+        epochs = [r for r in csv.DictReader(f) if r["kind"] == "epoch"]
+    hours = sum(float(r["seconds"] or 0) for r in epochs) / 3600
+    report = json.loads(args.eval.read_text())
+    rows = [("COMBINED", report["num_sequences"], report["combined"])]
+    for key, groups in report.get("breakdown", {}).items():
+        for value, m in groups.items():
+            rows.append((f"{key}={value}", m.get("num_sequences", 0), m))
+    loss_rows = "\n".join(
+        f"| {r['epoch']} | {float(r['loss']):.3f} | {float(r['seconds'] or 0) / 60:.1f} |" for r in epochs
+    )
+    params = sum(v.numel() for v in state["model"].values())
+    card = f"""# Default model: EchoTrack `edge`, trained on Echo-Synth
+
+Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `echotrack eval`'s
+`metrics.json`; nothing here is typed by hand.
+
+- config: `edge` (`config.json` beside this card); {params / 1e6:.2f} M values in the state dict,
+  stored as float16 and loaded into float32
+- trained for {len(epochs)} epochs ({state['epoch']} in the checkpoint), {hours:.2f} h of wall time on a
+  2-core CPU (shared with other work while it ran)
+
+## Reproduce
+
+```bash
+{args.data_command}
+{args.test_command}
+{args.train_command}
+{args.eval_command}
+```
+
+## Training loss per epoch
+
+| epoch | mean loss | minutes |
+|---|---|---|
+{loss_rows}
+
+## Test metrics (Echo-Synth test set: unseen seed, voices, speeds and noise)
+
+{_table(rows)}
+"""
+    (args.out / "MODEL_CARD.md").write_text(card)
+    print(f"bundled {args.run} into {args.out} (HOTA {report['HOTA']:.2f})")
+
+
+if __name__ == "__main__":
+    main()
