@@ -91,8 +91,12 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
     src = p.add_mutually_exclusive_group()
     src.add_argument("--weights", default=None, help="run directory, model.pt, or 'default' (the bundled model)")
     src.add_argument("--predictions", default=None, help="directory of <video>+<expression>.txt MOT files")
+    src.add_argument("--model", default=None,
+                     help="exported model directory for --backend onnx (default: the bundled model)")
+    p.add_argument("--backend", choices=("torch", "onnx"), default="torch",
+                   help="torch: the PyTorch model (--weights); onnx: the exported graphs (--model)")
     p.add_argument("--out", default=None, help="directory for predictions and metrics.json")
-    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (onnx: ORT threads)")
     p.add_argument("--no-progress", action="store_true")
 
     def run(args: argparse.Namespace) -> int:
@@ -101,7 +105,7 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
         from model.evaluation import run_eval
 
         run_eval(args.data, args.split, weights=args.weights, predictions=args.predictions, out=args.out,
-                 threads=args.threads, progress=not args.no_progress)
+                 threads=args.threads, progress=not args.no_progress, backend=args.backend, model_dir=args.model)
         return 0
 
     p.set_defaults(func=run)
@@ -118,7 +122,71 @@ def _missing_extra(command: str) -> int:
     return 2
 
 
-SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_info, _add_synth, _add_train, _add_eval]
+def _add_serve(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("serve", help="the HTTP + WebSocket service (ONNX Runtime; no torch needed)")
+    p.add_argument("--model", default=None, help="exported model directory (default: the bundled model)")
+    p.add_argument("--host", default=None, help="bind address (default 127.0.0.1; 0.0.0.0 to expose)")
+    p.add_argument("--port", type=int, default=None, help="port (default 8000)")
+    p.add_argument("--workers", type=int, default=1, help="uvicorn worker processes (share a query store dir)")
+    p.add_argument("--threads", type=int, default=None, help="ONNX Runtime threads per session")
+    p.add_argument("--query-store", default=None, help="shared query store directory (for workers / replicas)")
+    p.add_argument("--max-streams", type=int, default=None, help="concurrent streams per worker")
+
+    def run(args: argparse.Namespace) -> int:
+        from service.app import serve
+        from service.settings import Settings
+
+        overrides = {"model_dir": args.model, "host": args.host, "port": args.port, "threads": args.threads,
+                     "query_store_dir": args.query_store, "max_streams": args.max_streams}
+        settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
+        serve(settings, workers=args.workers)
+        return 0
+
+    p.set_defaults(func=run)
+
+
+def _add_demo(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="track the bundled clip's spoken query; writes an annotated MP4 + JSON")
+    p.add_argument("--model", default=None, help="exported model directory (default: the bundled model)")
+    p.add_argument("--clip", default=None, help="clip directory (default: the bundled demo clip)")
+    p.add_argument("--out", default="echotrack-demo", help="output directory")
+
+    def run(args: argparse.Namespace) -> int:
+        from service.demo import run_demo
+
+        result = run_demo(args.model, args.clip, args.out)
+        if result.sentence:
+            print(f"query: \"{result.sentence}\"")
+        print(f"annotated video ({result.num_frames} frames): {result.video_path}")
+        print(f"tracks JSON: {result.tracks_path}")
+        return 0
+
+    p.set_defaults(func=run)
+
+
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("export", help="ONNX graphs + manifest.json of a model (what serve and demo run)")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--weights", default=None, help="run directory, model.pt, or 'default' (the bundled model)")
+    src.add_argument("--config", default=None,
+                     help="export an untrained model of this preset or config JSON (for latency benchmarks)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--int8", action="store_true",
+                   help="dynamic int8 quantization of MatMul/Gemm in the audio encoder, fusion and decoder")
+
+    def run(args: argparse.Namespace) -> int:
+        if not _has_torch():
+            return _missing_extra("export")
+        from export.onnx_export import export_from_args
+
+        export_from_args(args)
+        return 0
+
+    p.set_defaults(func=run)
+
+
+SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_info, _add_synth, _add_train, _add_eval,
+                                                                   _add_serve, _add_demo, _add_export]
 
 
 def build_parser() -> argparse.ArgumentParser:

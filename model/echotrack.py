@@ -178,8 +178,10 @@ class EchoTrack(nn.Module):
         memory = self.transformer.encode(fused_visual, pos_flat, spatial_shapes)  # [B, N, d]
 
         query_pos, tgt, reference_boxes = self._detect_queries(batch_size)  # [B, D, d] x2, [B, D, 4]
-        num_tracks = len(tracks)
-        if num_tracks > 0:
+        num_tracks = tracks.hs.shape[1]  # T; len() would turn a dynamic T into a constant while exporting
+        # QIM and the concatenation are exact no-ops for T = 0; eager mode skips them. While exporting
+        # they always run: a branch on the shape would fix T in the decoder graph (T is dynamic there).
+        if torch.compiler.is_exporting() or num_tracks > 0:
             track_tgt, track_pos = self.query_interaction(tracks.hs, tracks.query_pos, tracks.tgt)
             track_ref = tracks.boxes_cxcywh.clamp(1e-4, 1 - 1e-4)
             query_pos = torch.cat([track_pos, query_pos], dim=1)  # [B, T + D, d]

@@ -343,15 +343,31 @@ def run_eval(
     out: str | Path | None = None,
     threads: int | None = None,
     progress: bool = True,
+    backend: str = "torch",
+    model_dir: str | Path | None = None,
 ) -> dict[str, Any]:
     """``echotrack eval``: track the split with a model (``weights``: a run directory, a ``model.pt``, or
     ``None`` / ``"default"`` for the bundled model) or score existing ``predictions``; print the table
-    and write ``<out>/metrics.json`` (headline ``HOTA`` on a 0-100 scale) and the predictions."""
+    and write ``<out>/metrics.json`` (headline ``HOTA`` on a 0-100 scale) and the predictions.
+
+    ``backend="onnx"`` tracks with the exported graphs of ``model_dir`` (an ``echotrack export`` directory;
+    ``None``: the bundled model's) through ``service.engine``, with the same lifecycle and metrics."""
     import json
     import tempfile
 
+    if backend not in ("torch", "onnx"):
+        raise ValueError(f"backend must be 'torch' or 'onnx', got {backend!r}")
     out_dir = Path(out) if out is not None else None
-    if predictions is None:
+    if predictions is None and backend == "onnx":
+        from echotrack.models import DEFAULT_DIR
+        from model.inference import predict_split
+        from service.engine import Engine, EngineTracker
+
+        model_dir = Path(model_dir) if model_dir is not None else DEFAULT_DIR
+        pred_dir = out_dir / "predictions" if out_dir is not None else Path(tempfile.mkdtemp(prefix="echotrack-"))
+        tracker = EngineTracker(Engine(model_dir, threads=threads or 2))
+        predict_split(tracker, data, split, pred_dir, progress=progress)
+    elif predictions is None:
         import torch
 
         from echotrack.models import resolve_weights
@@ -367,7 +383,8 @@ def run_eval(
         pred_dir = Path(predictions)
     results = evaluate_predictions_dir(data, split, pred_dir)
     report = {"HOTA": results["combined"]["HOTA"], "split": split, "data": str(data),
-              "weights": None if predictions is not None else str(weights or "default"),
+              "weights": None if predictions is not None or backend == "onnx" else str(weights or "default"),
+              "backend": backend, "model": str(model_dir) if predictions is None and backend == "onnx" else None,
               "predictions": str(pred_dir), **results}
     print(format_table(results))
     if out_dir is not None:

@@ -1,4 +1,4 @@
-"""Builds the bundled demo clip (echotrack/models/default/demo/): one Echo-Synth video as MP4, one spoken
+"""Builds the bundled demo clip (echotrack/models/default/demo/): one Echo-Synth video as PNG frames, one spoken
 expression as wav, and its ground truth. Deterministic: `python scripts/make_demo_clip.py` rewrites the
 same clip. The video uses a seed and voice never used to train the default model."""
 
@@ -39,17 +39,18 @@ def main() -> None:
         layout = detect_layout(tmp)
         seq = max(list_sequences(tmp, "test"), key=lambda s: _score(s, layout))
         args.out.mkdir(parents=True, exist_ok=True)
-        first = cv2.imread(str(layout.image_path(seq.video, 0)))
-        h, w = first.shape[:2]
-        writer = cv2.VideoWriter(str(args.out / "clip.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (w, h))
+        frames_dir = args.out / "frames"
+        shutil.rmtree(frames_dir, ignore_errors=True)
+        frames_dir.mkdir()
         for frame in range(seq.num_frames):
-            writer.write(cv2.imread(str(layout.image_path(seq.video, frame))))
-        writer.release()
+            shutil.copyfile(layout.image_path(seq.video, frame), frames_dir / f"{frame:06d}.png")
+        h, w = cv2.imread(str(frames_dir / "000000.png")).shape[:2]
         shutil.copyfile(seq.audio_path, args.out / "query.wav")
+        (args.out / "query.txt").write_text(seq.sentence + "\n")
         (args.out / "expression.json").write_text(json.dumps(
             {"sentence": seq.sentence, "label": {str(k): v for k, v in sorted(seq.referred_ids.items())},
              "seed": args.seed, "frames": seq.num_frames, "size_hw": [h, w], **seq.metadata}, indent=1) + "\n")
-    print(f"demo clip: {args.out / 'clip.mp4'} ({seq.num_frames} frames), query: {seq.sentence!r}")
+    print(f"demo clip: {frames_dir} ({seq.num_frames} frames), query: {seq.sentence!r}")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,320 @@
+"""Python client of the EchoTrack service, sync (:class:`EchoTrackClient`) and async
+(:class:`AsyncEchoTrackClient`), for the HTTP API (httpx) and the WebSocket stream (websockets).
+
+    with EchoTrackClient("http://127.0.0.1:8000") as client:
+        query_id = client.create_query("query.wav").query_id
+        with client.stream([query_id]) as stream:
+            for jpeg in frames:
+                stream.send_frame(jpeg)
+                print(stream.receive())      # {"type": "tracks", "frame": ..., "results": {...}}
+            for message in stream.end():     # the remaining results, then the "end" totals
+                print(message)
+
+Frames are encoded bytes (JPEG / PNG) or RGB uint8 arrays (encoded here as JPEG). Server errors come
+back as :class:`ServiceError` (HTTP) or as ``{"type": "error"}`` messages (stream; it goes on).
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+from collections.abc import AsyncIterator, Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlencode
+
+import httpx
+import numpy as np
+
+
+class ServiceError(RuntimeError):
+    """A 4xx / 5xx from the service: ``status``, ``code`` and the server's message."""
+
+    def __init__(self, status: int, code: str, message: str, retry_after_s: float | None = None) -> None:
+        super().__init__(f"HTTP {status} {code}: {message}")
+        self.status, self.code, self.message, self.retry_after_s = status, code, message, retry_after_s
+
+
+@dataclass
+class QueryInfo:
+    query_id: str
+    duration_s: float
+
+
+def encode_frame(frame: bytes | np.ndarray, quality: int = 90) -> bytes:
+    """Encoded bytes as they are; an RGB uint8 array ``[h, w, 3]`` as JPEG."""
+    if isinstance(frame, (bytes, bytearray, memoryview)):
+        return bytes(frame)
+    import cv2
+
+    rgb = np.asarray(frame)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"frame must be encoded bytes or an RGB uint8 array [h, w, 3], got {rgb.dtype} {rgb.shape}")
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise ValueError("could not encode the frame as JPEG")
+    return buf.tobytes()
+
+
+def _audio_part(audio: str | Path | bytes) -> tuple[str, bytes, str]:
+    if isinstance(audio, (bytes, bytearray)):
+        return "query.audio", bytes(audio), "application/octet-stream"
+    path = Path(audio)
+    if not path.is_file():
+        raise FileNotFoundError(f"audio file not found: {path}")
+    return path.name, path.read_bytes(), "application/octet-stream"
+
+
+def _check(response: httpx.Response) -> httpx.Response:
+    if response.status_code < 400:
+        return response
+    try:
+        error = response.json()["error"]
+        code, message = error["code"], error["message"]
+    except (ValueError, KeyError, TypeError):
+        code, message = "http_error", response.text[:500]
+    retry = response.headers.get("retry-after")
+    raise ServiceError(response.status_code, code, message, float(retry) if retry else None)
+
+
+def _ws_url(base_url: str, query_ids: Iterable[str], api_key: str | None) -> str:
+    params = [("query_id", q) for q in query_ids] + ([("api_key", api_key)] if api_key else [])
+    url = base_url.rstrip("/").replace("https://", "wss://", 1).replace("http://", "ws://", 1) + "/v1/stream"
+    return url + ("?" + urlencode(params) if params else "")
+
+
+def _refused(exc) -> ServiceError:
+    """A refused WebSocket handshake (websockets' ``InvalidStatus``) as a :class:`ServiceError`."""
+    response = exc.response
+    try:
+        error = json.loads(bytes(response.body or b"").decode())["error"]
+        code, message = error["code"], error["message"]
+    except (ValueError, KeyError, TypeError):
+        code, message = "handshake_refused", str(exc)
+    retry = response.headers.get("Retry-After")
+    return ServiceError(response.status_code, code, message, float(retry) if retry else None)
+
+
+def _query_message(audio: str | Path | bytes) -> str:
+    return json.dumps({"type": "query", "audio_b64": base64.b64encode(_audio_part(audio)[1]).decode()})
+
+
+# ---- sync ----------------------------------------------------------------------------------------
+class EchoTrackClient:
+    """Blocking client. ``api_key`` goes in the ``X-API-Key`` header (and ``?api_key=`` on the stream)."""
+
+    def __init__(self, base_url: str = "http://127.0.0.1:8000", api_key: str | None = None,
+                 timeout_s: float = 60.0) -> None:
+        self.base_url, self.api_key = base_url.rstrip("/"), api_key
+        headers = {"X-API-Key": api_key} if api_key else {}
+        self._http = httpx.Client(base_url=self.base_url, headers=headers, timeout=timeout_s)
+
+    def __enter__(self) -> EchoTrackClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._http.close()
+
+    def health(self) -> dict:
+        return _check(self._http.get("/healthz")).json()
+
+    def ready(self) -> bool:
+        return self._http.get("/readyz").status_code == 200
+
+    def model(self) -> dict:
+        return _check(self._http.get("/v1/model")).json()
+
+    def metrics(self) -> str:
+        return _check(self._http.get("/metrics")).text
+
+    def create_query(self, audio: str | Path | bytes) -> QueryInfo:
+        """Upload a spoken query (a path or the file's bytes)."""
+        r = _check(self._http.post("/v1/queries", files={"audio": _audio_part(audio)}))
+        return QueryInfo(**r.json())
+
+    def delete_query(self, query_id: str) -> None:
+        _check(self._http.delete(f"/v1/queries/{query_id}"))
+
+    def track_video(self, video: str | Path, audio: str | Path | bytes | None = None, query_id: str | None = None,
+                    format: str = "json") -> dict | str:
+        """``POST /v1/track``: per-frame tracks of a whole video file (dict), or MOT text."""
+        path = Path(video)
+        if not path.is_file():
+            raise FileNotFoundError(f"video file not found: {path}")
+        with path.open("rb") as f:
+            files: dict[str, Any] = {"video": (path.name, f, "application/octet-stream")}
+            if audio is not None:
+                files["audio"] = _audio_part(audio)
+            r = _check(self._http.post("/v1/track", files=files, params={"format": format},
+                                       data={"query_id": query_id} if query_id else None))
+        return r.text if format == "mot" else r.json()
+
+    def stream(self, query_ids: Iterable[str] = (), audio: str | Path | bytes | None = None,
+               open_timeout_s: float = 10.0) -> Stream:
+        """Open ``WS /v1/stream`` with these queries (and the spoken query ``audio`` sent in-band);
+        returns once the server's ``ready`` (and ``query_added`` for ``audio``) arrived."""
+        from websockets.exceptions import InvalidStatus
+        from websockets.sync.client import connect
+
+        headers = {"X-API-Key": self.api_key} if self.api_key else None
+        try:
+            ws = connect(_ws_url(self.base_url, query_ids, None), additional_headers=headers,
+                         open_timeout=open_timeout_s, max_size=None).__enter__()  # Stream closes it
+        except InvalidStatus as exc:
+            raise _refused(exc) from None
+        return Stream(ws, audio)
+
+
+class Stream:
+    """A live stream (sync). ``receive`` returns the next server message as a dict."""
+
+    def __init__(self, ws, audio: str | Path | bytes | None = None) -> None:
+        self._ws = ws
+        self.setup: list[dict] = []  # messages up to and including "ready" (query_added, errors)
+        self.query_ids: list[str] = []
+        while True:
+            message = self.receive()
+            self.setup.append(message)
+            if message["type"] == "ready":
+                self.query_ids = list(message["query_ids"])
+                break
+        if audio is not None:
+            self._ws.send(_query_message(audio))
+            message = self.receive()
+            self.setup.append(message)
+            if message["type"] != "query_added":
+                raise ServiceError(400, message.get("code", "query_failed"), message.get("message", str(message)))
+            self.query_ids.append(message["query_id"])
+
+    def __enter__(self) -> Stream:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def send_frame(self, frame: bytes | np.ndarray) -> None:
+        self._ws.send(encode_frame(frame))
+
+    def send_control(self, message: dict) -> None:
+        self._ws.send(json.dumps(message))
+
+    def add_query(self, query_id: str) -> None:
+        self.send_control({"type": "add_query", "query_id": query_id})
+
+    def remove_query(self, query_id: str) -> None:
+        self.send_control({"type": "remove_query", "query_id": query_id})
+
+    def receive(self, timeout_s: float | None = None) -> dict:
+        return json.loads(self._ws.recv(timeout=timeout_s))
+
+    def end(self, timeout_s: float | None = 60.0) -> Iterator[dict]:
+        """Send ``end``; yields the remaining messages, the last being ``{"type": "end", ...}``."""
+        self.send_control({"type": "end"})
+        while True:
+            message = self.receive(timeout_s)
+            yield message
+            if message["type"] == "end":
+                return
+
+    def close(self) -> None:
+        self._ws.close()
+
+
+# ---- async ---------------------------------------------------------------------------------------
+class AsyncEchoTrackClient:
+    """The same API as :class:`EchoTrackClient`, with ``await``."""
+
+    def __init__(self, base_url: str = "http://127.0.0.1:8000", api_key: str | None = None,
+                 timeout_s: float = 60.0) -> None:
+        self.base_url, self.api_key = base_url.rstrip("/"), api_key
+        headers = {"X-API-Key": api_key} if api_key else {}
+        self._http = httpx.AsyncClient(base_url=self.base_url, headers=headers, timeout=timeout_s)
+
+    async def __aenter__(self) -> AsyncEchoTrackClient:
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+    async def close(self) -> None:
+        await self._http.aclose()
+
+    async def health(self) -> dict:
+        return _check(await self._http.get("/healthz")).json()
+
+    async def model(self) -> dict:
+        return _check(await self._http.get("/v1/model")).json()
+
+    async def create_query(self, audio: str | Path | bytes) -> QueryInfo:
+        r = _check(await self._http.post("/v1/queries", files={"audio": _audio_part(audio)}))
+        return QueryInfo(**r.json())
+
+    async def delete_query(self, query_id: str) -> None:
+        _check(await self._http.delete(f"/v1/queries/{query_id}"))
+
+    async def stream(self, query_ids: Iterable[str] = (), audio: str | Path | bytes | None = None,
+                     open_timeout_s: float = 10.0) -> AsyncStream:
+        from websockets.asyncio.client import connect
+        from websockets.exceptions import InvalidStatus
+
+        headers = {"X-API-Key": self.api_key} if self.api_key else None
+        try:
+            ws = await connect(_ws_url(self.base_url, query_ids, None), additional_headers=headers,
+                               open_timeout=open_timeout_s, max_size=None)
+        except InvalidStatus as exc:
+            raise _refused(exc) from None
+        stream = AsyncStream(ws)
+        await stream._setup(audio)
+        return stream
+
+
+class AsyncStream:
+    def __init__(self, ws) -> None:
+        self._ws = ws
+        self.setup: list[dict] = []
+        self.query_ids: list[str] = []
+
+    async def _setup(self, audio) -> None:
+        while True:
+            message = await self.receive()
+            self.setup.append(message)
+            if message["type"] == "ready":
+                self.query_ids = list(message["query_ids"])
+                break
+        if audio is not None:
+            await self._ws.send(_query_message(audio))
+            message = await self.receive()
+            self.setup.append(message)
+            if message["type"] != "query_added":
+                raise ServiceError(400, message.get("code", "query_failed"), message.get("message", str(message)))
+            self.query_ids.append(message["query_id"])
+
+    async def __aenter__(self) -> AsyncStream:
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+    async def send_frame(self, frame: bytes | np.ndarray) -> None:
+        await self._ws.send(encode_frame(frame))
+
+    async def send_control(self, message: dict) -> None:
+        await self._ws.send(json.dumps(message))
+
+    async def receive(self) -> dict:
+        return json.loads(await self._ws.recv())
+
+    async def end(self) -> AsyncIterator[dict]:
+        await self.send_control({"type": "end"})
+        while True:
+            message = await self.receive()
+            yield message
+            if message["type"] == "end":
+                return
+
+    async def close(self) -> None:
+        await self._ws.close()

@@ -1,0 +1,280 @@
+"""PyTorch -> ONNX: the four graphs the torch-free engine runs (``service/engine.py``).
+
+The split is the one of ``model.echotrack.EchoTrack`` (paper Sec. 3, Fig. 2); each graph has batch 1:
+
+- ``audio_encoder``: HuBERT + projection (Sec. 3.1), ``waveform_16k [1, S]`` -> ``audio_features [1, M, d]``,
+  ``audio_padding_mask [1, M]``; ``S`` dynamic. Run once per spoken query.
+- ``backbone``: ResNet + input projection, flattened: ``image [1, 3, H, W]`` -> ``visual_tokens [1, N, d]``;
+  ``H, W`` fixed by ``input.image_height/width``. Run once per frame, whatever the number of queries.
+- ``fusion``: Bi-FCFM (Eq. 1-10): ``visual_tokens``, ``audio_features``, ``audio_padding_mask`` ->
+  ``fused_visual [1, N, d]``, ``fused_audio [1, M, d]``. Once per (frame, query).
+- ``decoder``: deformable encoder, QIM on the carried track queries, deformable decoder and heads
+  (class, box, ACTL refer, Eq. 12-13): the fused tokens and the ``T`` track queries (``T`` dynamic,
+  0 included) -> the last decoder layer's ``pred_logits [1, Q, C]``, ``pred_boxes_cxcywh [1, Q, 4]``,
+  ``refer_logits [1, Q]`` and the decoder state ``hs``, ``query_pos``, ``tgt`` ``[1, Q, d]``, ``Q = T + D``.
+
+Exported with the dynamo exporter (``torch.onnx.export(..., dynamo=True)``), opset 18 (17 produced an
+invalid ``Split`` in the decoder). One post-processing step: every ``Reshape`` gets ``allowzero=1``.
+The exporter computes target shapes such as ``[1, T, nH, dh]`` from PyTorch sizes at run time; with
+ONNX's default ``allowzero=0`` a 0 in one (no live tracks) means "copy the input's dimension", not 0,
+and the decoder fails for ``T = 0``. ``allowzero=1`` on those is PyTorch's ``view`` semantics; constant
+targets (e.g. ``[0, groups, -1]`` of a GroupNorm, where 0 does mean "copy") are left as they are.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import onnx
+import torch
+from torch import Tensor, nn
+
+from echotrack.config import EchoTrackConfig
+from export.manifest import build_manifest, file_sha256, write_manifest
+from model.echotrack import EchoTrack, TrackQueries
+
+OPSET = 18
+GRAPH_NAMES = ("audio_encoder", "backbone", "fusion", "decoder")
+INT8_GRAPHS = ("audio_encoder", "fusion", "decoder")  # MatMul/Gemm-heavy; the Conv backbone stays fp32
+
+
+class AudioEncoderGraph(nn.Module):
+    """``waveform_16k [1, S]`` -> ``(audio_features [1, M, d], audio_padding_mask [1, M])``."""
+
+    def __init__(self, model: EchoTrack) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, waveform_16k: Tensor) -> tuple[Tensor, Tensor]:
+        return self.model.encode_query(waveform_16k, None)
+
+
+class BackboneGraph(nn.Module):
+    """``image [1, 3, H, W]`` (normalised) -> ``visual_tokens [1, N, d]`` (levels flattened, concatenated)."""
+
+    def __init__(self, model: EchoTrack) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, image: Tensor) -> Tensor:
+        visual_tokens, _ = self.model.flatten_frame(self.model.encode_frame(image))
+        return visual_tokens
+
+
+class FusionGraph(nn.Module):
+    """Bi-FCFM, Eq. 1-10: ``[1, N, d]``, ``[1, M, d]``, ``[1, M]`` -> ``[1, N, d]``, ``[1, M, d]``."""
+
+    def __init__(self, model: EchoTrack) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, visual_tokens: Tensor, audio_features: Tensor,
+                audio_padding_mask: Tensor) -> tuple[Tensor, Tensor]:
+        return self.model.fuse(visual_tokens, audio_features, audio_padding_mask)
+
+
+class DecoderGraph(nn.Module):
+    """``EchoTrack.decode`` with plain tensors in and out; the level sizes are fixed at export.
+
+    Inputs: ``fused_visual [1, N, d]``, ``fused_audio [1, M, d]``, ``audio_padding_mask [1, M]`` and the
+    track queries ``track_hs``, ``track_query_pos``, ``track_tgt`` ``[1, T, d]``,
+    ``track_boxes_cxcywh [1, T, 4]``. Outputs: the last layer's ``pred_logits [1, Q, C]``,
+    ``pred_boxes_cxcywh [1, Q, 4]``, ``refer_logits [1, Q]``, then ``hs``, ``query_pos``, ``tgt`` ``[1, Q, d]``.
+    """
+
+    def __init__(self, model: EchoTrack, spatial_shapes: list[tuple[int, int]]) -> None:
+        super().__init__()
+        self.model = model
+        self.spatial_shapes = spatial_shapes
+
+    def forward(self, fused_visual: Tensor, fused_audio: Tensor, audio_padding_mask: Tensor,
+                track_hs: Tensor, track_query_pos: Tensor, track_tgt: Tensor,
+                track_boxes_cxcywh: Tensor) -> tuple[Tensor, ...]:
+        tracks = TrackQueries(track_hs, track_query_pos, track_tgt, track_boxes_cxcywh)
+        out = self.model.decode(fused_visual, fused_audio, audio_padding_mask, tracks, self.spatial_shapes)
+        return out.pred_logits[-1], out.pred_boxes[-1], out.refer_logits[-1], out.hs, out.query_pos, out.tgt
+
+
+@dataclass
+class GraphSpec:
+    """One graph to export: the module, example inputs, I/O names and the dynamic axes per input."""
+
+    name: str
+    module: nn.Module
+    example_inputs: tuple[Tensor, ...]
+    input_names: list[str]
+    output_names: list[str]
+    dynamic_axes: list[dict[int, str]]  # per input: axis -> symbolic name
+
+    @property
+    def file(self) -> str:
+        return f"{self.name}.onnx"
+
+
+def graph_specs(model: EchoTrack, cfg: EchoTrackConfig, example_tracks: int = 3) -> list[GraphSpec]:
+    """The four graphs of ``model`` with example inputs at the config's sizes (``example_tracks`` rows of
+    track queries for the decoder; any ``T >= 0`` runs)."""
+    if cfg.query_encoder.kind != "hubert":
+        raise ValueError(f"export needs a spoken-query model (query_encoder.kind 'hubert'), "
+                         f"got {cfg.query_encoder.kind!r}")
+    model = model.eval()
+    d = cfg.transformer.d_model
+    height, width = cfg.input.image_height, cfg.input.image_width
+    generator = torch.Generator().manual_seed(0)
+    waveform = 0.1 * torch.randn(1, cfg.input.sample_rate_hz, generator=generator)  # 1 s: [1, S]
+    image = torch.randn(1, 3, height, width, generator=generator)
+    with torch.no_grad():
+        visual, spatial_shapes = model.flatten_frame(model.encode_frame(image))  # [1, N, d]
+        audio, audio_mask = model.encode_query(waveform, None)  # [1, M, d], [1, M]
+    tracks = [torch.randn(1, example_tracks, d, generator=generator) for _ in range(3)]
+    boxes = torch.rand(1, example_tracks, 4, generator=generator)
+    audio_axes = {1: "M"}
+    track_axes = {1: "T"}
+    return [
+        GraphSpec("audio_encoder", AudioEncoderGraph(model), (waveform,), ["waveform_16k"],
+                  ["audio_features", "audio_padding_mask"], [{1: "S"}]),
+        GraphSpec("backbone", BackboneGraph(model), (image,), ["image"], ["visual_tokens"], [{}]),
+        GraphSpec("fusion", FusionGraph(model), (visual, audio, audio_mask),
+                  ["visual_tokens", "audio_features", "audio_padding_mask"], ["fused_visual", "fused_audio"],
+                  [{}, audio_axes, audio_axes]),
+        GraphSpec("decoder", DecoderGraph(model, spatial_shapes), (visual, audio, audio_mask, *tracks, boxes),
+                  ["fused_visual", "fused_audio", "audio_padding_mask", "track_hs", "track_query_pos",
+                   "track_tgt", "track_boxes_cxcywh"],
+                  ["pred_logits", "pred_boxes_cxcywh", "refer_logits", "hs", "query_pos", "tgt"],
+                  [{}, audio_axes, audio_axes, track_axes, track_axes, track_axes, track_axes]),
+    ]
+
+
+def export_graph(spec: GraphSpec, path: str | Path) -> Path:
+    """Export one graph to ``path`` (weights inside the file), fix ``Reshape`` for empty dimensions and
+    check it with ``onnx.checker.check_model(full_check=True)``."""
+    path = Path(path)
+    dynamic_shapes = tuple({axis: torch.export.Dim.DYNAMIC for axis in axes} or None
+                           for axes in spec.dynamic_axes)
+    with torch.no_grad():
+        program = torch.onnx.export(
+            spec.module.eval(), spec.example_inputs, dynamo=True, opset_version=OPSET,
+            input_names=spec.input_names, output_names=spec.output_names,
+            dynamic_shapes=dynamic_shapes, external_data=False, verbose=False, report=False,
+        )
+    graph = program.model_proto
+    _allow_zero_reshapes(graph)
+    _name_dynamic_axes(graph, spec)
+    onnx.save(graph, str(path))
+    onnx.checker.check_model(str(path), full_check=True)
+    return path
+
+
+def _allow_zero_reshapes(graph: onnx.ModelProto) -> None:
+    """``allowzero=1`` on every ``Reshape`` whose target shape is computed at run time (from PyTorch
+    sizes, where 0 means 0; see the module doc). Constant targets keep ONNX's meaning."""
+    constants = {init.name: onnx.numpy_helper.to_array(init) for init in graph.graph.initializer}
+    for node in graph.graph.node:
+        if node.op_type == "Constant":
+            for attr in node.attribute:
+                if attr.name == "value":
+                    constants[node.output[0]] = onnx.numpy_helper.to_array(attr.t)
+    for node in graph.graph.node:
+        if node.op_type != "Reshape":
+            continue
+        if node.input[1] in constants:
+            continue  # a constant target was written in ONNX's convention (0 = copy), keep it
+        attrs = [a for a in node.attribute if a.name == "allowzero"]
+        if attrs:
+            attrs[0].i = 1
+        else:
+            node.attribute.append(onnx.helper.make_attribute("allowzero", 1))
+
+
+def _name_dynamic_axes(graph: onnx.ModelProto, spec: GraphSpec) -> None:
+    """Rename the exporter's symbols (``s24``, ``s2 + 8``) to the spec's names (``M``, ``T + 8``)."""
+    renames: dict[str, str] = {}
+    for value, axes in zip(graph.graph.input, spec.dynamic_axes):
+        dims = value.type.tensor_type.shape.dim
+        for axis, name in axes.items():
+            if dims[axis].dim_param:
+                renames[dims[axis].dim_param] = name
+    if not renames:
+        return
+    import re
+
+    pattern = re.compile(r"\b(" + "|".join(re.escape(s) for s in sorted(renames, key=len, reverse=True)) + r")\b")
+    for value in [*graph.graph.input, *graph.graph.output, *graph.graph.value_info]:
+        for dim in value.type.tensor_type.shape.dim:
+            if dim.dim_param:
+                dim.dim_param = pattern.sub(lambda m: renames[m.group(1)], dim.dim_param)
+
+
+def export_model(model: EchoTrack, cfg: EchoTrackConfig, out_dir: str | Path,
+                 source_checkpoint: str | Path | None = None, int8: bool = False) -> Path:
+    """Export the four graphs and ``manifest.json`` into ``out_dir``; returns the manifest's path.
+
+    ``source_checkpoint``: the ``model.pt`` the weights came from (its sha256 goes into the manifest).
+    ``int8``: dynamic int8 quantization (MatMul / Gemm weights) of the audio encoder, fusion and decoder
+    graphs (``export.quantize``); the backbone stays fp32.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files: dict[str, Path] = {}
+    with tempfile.TemporaryDirectory(prefix="echotrack-export-") as tmp:
+        for spec in graph_specs(model, cfg):
+            target = out_dir / spec.file
+            if int8 and spec.name in INT8_GRAPHS:
+                from export.quantize import quantize_graph
+
+                fp32 = export_graph(spec, Path(tmp) / spec.file)
+                quantize_graph(fp32, target)
+            else:
+                export_graph(spec, target)
+            files[spec.name] = target
+    checkpoint = None
+    if source_checkpoint is not None:
+        source_checkpoint = Path(source_checkpoint)
+        checkpoint = {"path": _portable_path(source_checkpoint, out_dir), "sha256": file_sha256(source_checkpoint)}
+    manifest = build_manifest(cfg, files, opset=OPSET, source_checkpoint=checkpoint, int8=int8,
+                              exported_at=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                              exporter={"torch": torch.__version__, "onnx": onnx.__version__})
+    return write_manifest(manifest, out_dir)
+
+
+def _portable_path(path: Path, out_dir: Path) -> str:
+    """``path`` relative to ``out_dir`` when that is short (the bundled model: ``model.pt``), else absolute."""
+    try:
+        relative = os.path.relpath(path.resolve(), out_dir.resolve())
+    except ValueError:  # another drive
+        return str(path.resolve())
+    return relative if not relative.startswith(os.pardir * 3) else str(path.resolve())
+
+
+def export_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    """``echotrack export``: load the weights (or build an untrained ``--config``), export, print sizes."""
+    import json
+
+    if args.config is not None:
+        from echotrack.config import load_config
+        from model.echotrack import build_echotrack
+
+        cfg = load_config(args.config)
+        torch.manual_seed(cfg.train.seed)
+        model, checkpoint = build_echotrack(cfg).eval(), None
+    else:
+        from echotrack.models import resolve_weights
+        from model.train import WEIGHTS, load_trained
+
+        weights = resolve_weights(args.weights)
+        model, cfg = load_trained(weights)
+        checkpoint = weights / WEIGHTS if weights.is_dir() else weights
+    manifest_path = export_model(model, cfg, args.out, source_checkpoint=checkpoint, int8=args.int8)
+    manifest = json.loads(manifest_path.read_text())
+    sizes = {name: (manifest_path.parent / g["file"]).stat().st_size for name, g in manifest["graphs"].items()}
+    for name, size in sizes.items():
+        print(f"{manifest['graphs'][name]['file']:<20} {size / 2**20:8.2f} MiB")
+    print(f"{'total':<20} {sum(sizes.values()) / 2**20:8.2f} MiB{'  (int8)' if args.int8 else ''}")
+    print(f"manifest written to {manifest_path}")
+    return manifest

@@ -1,0 +1,24 @@
+"""``echotrack export --int8``: dynamic int8 quantization with ``onnxruntime.quantization``.
+
+Only ``MatMul`` / ``Gemm`` weights are quantized (per tensor, signed int8; activations are quantized
+per run from their observed range), which is where the transformer-shaped graphs -- audio encoder,
+fusion, decoder -- spend their time. The backbone's convolutions stay fp32: dynamic ``ConvInteger``
+is not known to beat ORT's fp32 convolutions on CPU; quantize them only once measured faster.
+The accuracy cost (HOTA) is measured by ``echotrack eval --backend onnx`` on the int8 export.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def quantize_graph(fp32_path: str | Path, int8_path: str | Path) -> Path:
+    """Write the int8 version of the ONNX file ``fp32_path`` to ``int8_path``."""
+    import onnx
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    int8_path = Path(int8_path)
+    quantize_dynamic(str(fp32_path), str(int8_path), op_types_to_quantize=["MatMul", "Gemm"],
+                     weight_type=QuantType.QInt8, per_channel=False)
+    onnx.checker.check_model(str(int8_path), full_check=True)
+    return int8_path

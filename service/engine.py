@@ -1,0 +1,296 @@
+"""The torch-free streaming engine: an exported model directory run with ONNX Runtime (issue 4, "Engine").
+
+Per spoken query the ``audio_encoder`` graph runs once (:meth:`Engine.encode_query`, cached by the
+caller as an :class:`EncodedQuery`). Per frame a :class:`StreamSession` preprocesses the frame
+(``echotrack.preprocess.preprocess_rgb``), runs the ``backbone`` once, then ``fusion`` (Bi-FCFM,
+Eq. 1-10) and ``decoder`` (deformable encoder, QIM, decoder, heads, Eq. 12-13) once per active query,
+and each query's ``echotrack.tracking.TrackLifecycle`` -- the class the PyTorch evaluation runs --
+decides the tracks. The state between frames is four small arrays per query (``hs``, ``query_pos``,
+``tgt`` ``[1, T, d]`` and ``boxes_cxcywh [1, T, 4]``), the rows ``keep_query_idx`` of the last outputs.
+
+Threads and memory. Each ONNX Runtime session gets ``intra_op_num_threads=threads``, one inter-op
+thread and sequential execution, so a stream never uses more than ``threads`` cores. ``Engine`` is
+shared by streams on several threads (``InferenceSession.run`` is thread-safe; all per-stream state is
+in the ``StreamSession``, used by one thread at a time). The CPU memory arena is disabled for the
+graphs with dynamic shapes (audio encoder: ``S``; fusion, decoder: ``M``, ``T``): an arena keeps the
+largest buffers it ever served, so one long query would pin that memory for the process's lifetime.
+The backbone's shapes are fixed by the config, so its arena is bounded and kept (it saves
+allocations on the heaviest graph).
+
+This module imports no torch (ARCHITECTURE.md, invariant 1): numpy, onnxruntime and ``echotrack`` only.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+
+from echotrack.audio import AudioError, check_duration
+from echotrack.config import EchoTrackConfig
+from echotrack.preprocess import preprocess_rgb
+from echotrack.tracking import ReferredTrack, TrackLifecycle
+
+MANIFEST = "manifest.json"
+FORMAT_VERSION = 1
+GRAPHS = {  # name -> (inputs, outputs): the contract of export/onnx_export.py
+    "audio_encoder": (["waveform_16k"], ["audio_features", "audio_padding_mask"]),
+    "backbone": (["image"], ["visual_tokens"]),
+    "fusion": (["visual_tokens", "audio_features", "audio_padding_mask"], ["fused_visual", "fused_audio"]),
+    "decoder": (["fused_visual", "fused_audio", "audio_padding_mask", "track_hs", "track_query_pos",
+                 "track_tgt", "track_boxes_cxcywh"],
+                ["pred_logits", "pred_boxes_cxcywh", "refer_logits", "hs", "query_pos", "tgt"]),
+}
+STATIC_SHAPE_GRAPHS = ("backbone",)  # keep the memory arena (see the module docstring)
+STAGES = ("preprocess", "backbone", "fusion", "decoder", "lifecycle")
+
+
+class EngineError(ValueError):
+    """A model directory or an input the engine cannot use; the message names it."""
+
+
+@dataclass
+class EncodedQuery:
+    """A spoken query after the audio encoder: encode once, reuse on every frame and stream."""
+
+    features: np.ndarray  # [1, M, d] float32
+    padding_mask: np.ndarray  # [1, M] bool, True at padded frames
+    duration_s: float
+
+
+@dataclass
+class FrameResult:
+    """One frame of one stream: the referred tracks per query key and the time per stage."""
+
+    frame_index: int
+    results: dict[str, list[ReferredTrack]]
+    timings_ms: dict[str, float]  # preprocess, backbone, fusion, decoder, lifecycle (summed over queries)
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def read_manifest(model_dir: str | Path, verify: bool = True) -> dict[str, Any]:
+    """``<model_dir>/manifest.json``, checked: format version, the four graphs, and (``verify``) each
+    file's sha256. Raises ``FileNotFoundError`` for a missing directory / file, ``EngineError`` otherwise."""
+    model_dir = Path(model_dir)
+    path = model_dir / MANIFEST
+    if not path.is_file():
+        raise FileNotFoundError(f"no exported model in {model_dir}: {MANIFEST} not found "
+                                "(create one with `echotrack export --out DIR`)")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise EngineError(f"{path} is not valid JSON: {exc}") from None
+    if manifest.get("format_version") != FORMAT_VERSION:
+        raise EngineError(f"{path}: format_version {manifest.get('format_version')!r} is not supported "
+                          f"(expected {FORMAT_VERSION})")
+    graphs = manifest.get("graphs", {})
+    missing = [name for name in GRAPHS if name not in graphs]
+    if missing:
+        raise EngineError(f"{path}: graphs {missing} missing (expected {list(GRAPHS)})")
+    for name in GRAPHS:
+        file = model_dir / graphs[name]["file"]
+        if not file.is_file():
+            raise FileNotFoundError(f"graph file {file} listed in {path} not found")
+        if verify and _sha256(file) != graphs[name]["sha256"]:
+            raise EngineError(f"graph file {file} does not match the sha256 in {path} "
+                              "(modified or corrupted; re-export the model)")
+    return manifest
+
+
+class Engine:
+    """The ONNX Runtime sessions of one exported model, shared by all streams.
+
+    Args:
+        model_dir: a directory written by ``echotrack export``.
+        threads: intra-op threads of each session (the cores one stream uses).
+        verify: check the sha256 of every graph file against the manifest before loading.
+    """
+
+    def __init__(self, model_dir: str | Path, threads: int = 2, verify: bool = True) -> None:
+        if not isinstance(threads, int) or threads < 1:
+            raise EngineError(f"threads must be a positive integer, got {threads!r}")
+        self.model_dir = Path(model_dir)
+        self.manifest = read_manifest(self.model_dir, verify=verify)
+        try:
+            self.config = EchoTrackConfig.from_dict(self.manifest["config"])
+        except (KeyError, ValueError, TypeError) as exc:
+            raise EngineError(f"{self.model_dir / MANIFEST}: bad config: {exc}") from None
+        self.threads = threads
+        self.sessions = {name: self._session(name) for name in GRAPHS}
+
+    def _session(self, name: str) -> ort.InferenceSession:
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = self.threads
+        options.inter_op_num_threads = 1
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.enable_cpu_mem_arena = name in STATIC_SHAPE_GRAPHS
+        file = self.model_dir / self.manifest["graphs"][name]["file"]
+        try:
+            session = ort.InferenceSession(str(file), options, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # ORT raises its own exception types for unreadable graphs
+            raise EngineError(f"graph file {file} could not be loaded by ONNX Runtime: {exc}") from None
+        inputs, outputs = GRAPHS[name]
+        got_in = [i.name for i in session.get_inputs()]
+        got_out = [o.name for o in session.get_outputs()]
+        if got_in != inputs or got_out != outputs:
+            raise EngineError(f"graph file {file} has inputs {got_in} and outputs {got_out}, "
+                              f"expected {inputs} and {outputs}")
+        return session
+
+    def run(self, name: str, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        """Run graph ``name`` (``audio_encoder``, ``backbone``, ``fusion``, ``decoder``); outputs in order."""
+        return self.sessions[name].run(None, feeds)
+
+    def encode_query(self, waveform_16k: np.ndarray) -> EncodedQuery:
+        """A 16 kHz mono waveform ``[S]`` (or ``[1, S]``) in ``[-1, 1]`` -> its :class:`EncodedQuery`.
+
+        Raises ``EngineError`` for a wrong shape, non-finite samples, or a duration outside
+        ``input.min_audio_s .. input.max_audio_s``.
+        """
+        wave = np.asarray(waveform_16k, dtype=np.float32)
+        if wave.ndim == 2 and wave.shape[0] == 1:
+            wave = wave[0]
+        if wave.ndim != 1:
+            raise EngineError(f"waveform_16k must be a mono waveform [S], got shape {wave.shape}")
+        if not np.isfinite(wave).all():
+            raise EngineError("waveform_16k contains non-finite samples (NaN or inf)")
+        i = self.config.input
+        try:
+            check_duration(wave, i.sample_rate_hz, i.min_audio_s, i.max_audio_s)
+        except AudioError as exc:
+            raise EngineError(f"waveform_16k: {exc}") from None
+        features, padding_mask = self.run("audio_encoder", {"waveform_16k": wave[None]})
+        return EncodedQuery(features, padding_mask.astype(bool), wave.shape[0] / i.sample_rate_hz)
+
+    def preprocess(self, rgb: np.ndarray) -> np.ndarray:
+        """RGB uint8 ``[h, w, 3]`` -> the backbone's ``image [1, 3, H, W]`` (the shared pre-processing)."""
+        i = self.config.input
+        return preprocess_rgb(rgb, (i.image_height, i.image_width), i.pixel_mean, i.pixel_std)[None]
+
+    def new_stream(self) -> StreamSession:
+        return StreamSession(self)
+
+
+@dataclass
+class _QueryState:
+    query: EncodedQuery
+    lifecycle: TrackLifecycle
+    tracks: dict[str, np.ndarray] = field(default_factory=dict)  # decoder track inputs, [1, T, d|4]
+
+
+class StreamSession:
+    """One video stream: per query its lifecycle (own ID counter, from 1) and carried track queries.
+
+    Use from one thread at a time; the :class:`Engine` behind it may serve other streams concurrently.
+    """
+
+    def __init__(self, engine: Engine) -> None:
+        self.engine = engine
+        self.frame_index = 0
+        self.backbone_runs = 0  # one per frame, whatever the number of queries
+        self._queries: dict[str, _QueryState] = {}
+
+    @property
+    def query_keys(self) -> list[str]:
+        return list(self._queries)
+
+    def add_query(self, key: str, query: EncodedQuery) -> None:
+        """Track ``query`` from the next frame on under ``key`` (replacing a query of the same key)."""
+        if not isinstance(query, EncodedQuery):
+            raise EngineError(f"query {key!r} must be an EncodedQuery (from Engine.encode_query)")
+        lifecycle = TrackLifecycle.from_config(self.engine.config.tracker)
+        self._queries[key] = _QueryState(query, lifecycle, self._empty_tracks())
+
+    def remove_query(self, key: str) -> None:
+        """Stop tracking ``key`` (its tracks end; an unknown key is ignored)."""
+        self._queries.pop(key, None)
+
+    def reset(self) -> None:
+        """Start the stream over: frame 0, no tracks, IDs from 1 again; the queries stay."""
+        self.frame_index = 0
+        for key, state in list(self._queries.items()):
+            self.add_query(key, state.query)
+
+    def _empty_tracks(self) -> dict[str, np.ndarray]:
+        d = self.engine.config.transformer.d_model
+        z = np.zeros((1, 0, d), dtype=np.float32)
+        return {"track_hs": z, "track_query_pos": z, "track_tgt": z,
+                "track_boxes_cxcywh": np.zeros((1, 0, 4), dtype=np.float32)}
+
+    def step(self, rgb: np.ndarray) -> FrameResult:
+        """One RGB uint8 frame ``[h, w, 3]`` -> the referred tracks of every query (boxes normalised
+        ``cxcywh``). The backbone runs once; fusion and decoder once per query."""
+        timings = dict.fromkeys(STAGES, 0.0)
+        t0 = time.perf_counter()
+        image = self.engine.preprocess(rgb)
+        t1 = time.perf_counter()
+        (visual_tokens,) = self.engine.run("backbone", {"image": image})
+        self.backbone_runs += 1
+        t2 = time.perf_counter()
+        timings["preprocess"], timings["backbone"] = 1e3 * (t1 - t0), 1e3 * (t2 - t1)
+        results = {}
+        for key, state in self._queries.items():
+            results[key] = self._step_query(state, visual_tokens, timings)
+        result = FrameResult(self.frame_index, results, timings)
+        self.frame_index += 1
+        return result
+
+    def _step_query(self, state: _QueryState, visual_tokens: np.ndarray,
+                    timings: dict[str, float]) -> list[ReferredTrack]:
+        audio = {"audio_features": state.query.features, "audio_padding_mask": state.query.padding_mask}
+        t0 = time.perf_counter()
+        fused_visual, fused_audio = self.engine.run("fusion", {"visual_tokens": visual_tokens, **audio})
+        t1 = time.perf_counter()
+        logits, boxes, refer, hs, query_pos, tgt = self.engine.run("decoder", {
+            "fused_visual": fused_visual, "fused_audio": fused_audio,
+            "audio_padding_mask": state.query.padding_mask, **state.tracks})
+        t2 = time.perf_counter()
+        decision = state.lifecycle.step_logits(logits[0], refer[0], boxes[0])  # [Q, C], [Q], [Q, 4]
+        keep = decision.keep_query_idx  # [T_next]
+        state.tracks = {"track_hs": hs[:, keep], "track_query_pos": query_pos[:, keep],
+                        "track_tgt": tgt[:, keep], "track_boxes_cxcywh": boxes[:, keep]}
+        t3 = time.perf_counter()
+        timings["fusion"] += 1e3 * (t1 - t0)
+        timings["decoder"] += 1e3 * (t2 - t1)
+        timings["lifecycle"] += 1e3 * (t3 - t2)
+        return decision.referred
+
+
+class EngineTracker:
+    """``model.inference.TorchTracker``'s interface on an :class:`Engine`, so that
+    ``model.inference.predict_split`` (``echotrack eval --backend onnx``) runs the exported model."""
+
+    def __init__(self, engine: Engine) -> None:
+        self.engine = engine
+        self.cfg = engine.config
+        self.stream = engine.new_stream()
+
+    @property
+    def queries(self) -> dict[str, _QueryState]:
+        return self.stream._queries  # predict_split clears it between videos
+
+    def add_query(self, key: str, waveform_16k: np.ndarray) -> None:
+        self.stream.add_query(key, self.engine.encode_query(waveform_16k))
+
+    def add_text_query(self, key: str, sentence: str) -> None:
+        raise EngineError("the exported model takes spoken queries only (text mode is not exported)")
+
+    def remove_query(self, key: str) -> None:
+        self.stream.remove_query(key)
+
+    def step(self, rgb: np.ndarray) -> dict[str, list[ReferredTrack]]:
+        return self.stream.step(rgb).results

@@ -1,0 +1,119 @@
+"""``POST /v1/track``: a whole video and a spoken query in, per-frame referred tracks out (JSON, or
+MOT text ``frame,id,x,y,w,h,1,1,1`` with 1-based frames). The upload is spooled to a temporary file
+and decoded frame by frame with OpenCV: the video is never held in memory whole."""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import anyio
+import cv2
+from fastapi import APIRouter, Depends, File, Form, Query, Request, UploadFile
+from fastapi.responses import PlainTextResponse
+
+from service.deps import get_engine, get_metrics, get_settings, get_store, require_api_key, tracks_json
+from service.limits import ServiceError
+from service.routers.queries import ERRORS, create_query, read_upload
+from service.schemas import VideoTracks
+from service.store import UnknownQueryError
+
+router = APIRouter(tags=["track"], dependencies=[Depends(require_api_key)])
+
+
+def track_video_file(path: Path, engine: Any, query_id: str, query: Any, max_frames: int,
+                     metrics=None) -> dict[str, Any]:
+    """Run one stream session over every frame of the video at ``path`` (blocking; call in a thread)."""
+    capture = cv2.VideoCapture(str(path))
+    try:
+        if not capture.isOpened():
+            raise ServiceError(415, "video_decode", "video: could not open the upload as a video (try MP4 / AVI)")
+        fps = float(capture.get(cv2.CAP_PROP_FPS) or 0.0)
+        session = engine.new_stream()
+        session.add_query(query_id, query)
+        frames: list[dict[str, Any]] = []
+        width = height = 0
+        while True:
+            ok, bgr = capture.read()
+            if not ok:
+                break
+            if len(frames) >= max_frames:
+                raise ServiceError(413, "video_too_long", f"video: more than the limit of {max_frames} frames")
+            height, width = bgr.shape[:2]
+            result = session.step(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+            if metrics is not None:
+                metrics.frames.inc(outcome="processed")
+                for stage, ms in result.timings_ms.items():
+                    metrics.stage_latency.observe(ms / 1000, stage=stage)
+            frames.append({"frame": len(frames), "tracks": tracks_json(result.results.get(query_id, []),
+                                                                         (width, height))})
+    finally:
+        capture.release()
+    if not frames:
+        raise ServiceError(415, "video_decode", "video: no frame could be decoded from the upload")
+    return {"width": width, "height": height, "fps": fps, "num_frames": len(frames), "frames": frames}
+
+
+def to_mot(frames: list[dict[str, Any]]) -> str:
+    """MOT challenge text: ``frame,id,x,y,w,h,1,1,1`` (1-based frames, pixels, top-left corner)."""
+    lines = []
+    for frame in frames:
+        for t in frame["tracks"]:
+            x0, y0, x1, y1 = t["box_xyxy"]
+            lines.append(f"{frame['frame'] + 1},{t['track_id']},{x0:.2f},{y0:.2f},{x1 - x0:.2f},{y1 - y0:.2f},1,1,1")
+    return "\n".join(lines) + ("\n" if lines else "")
+
+
+@router.post("/v1/track", response_model=VideoTracks,
+             responses={**ERRORS, 404: {"model": ERRORS[401]["model"]},
+                        200: {"content": {"text/plain": {}}, "description": "JSON, or MOT text with ?format=mot"}},
+             summary="track the referred objects through a whole video")
+async def post_track(
+    request: Request,
+    engine: Annotated[Any, Depends(get_engine)],
+    video: Annotated[UploadFile | None, File(description="the video (any container OpenCV reads: MP4, AVI)")] = None,
+    audio: Annotated[UploadFile | None, File(description="the spoken query; or give query_id")] = None,
+    query_id: Annotated[str | None, Form(description="an id from POST /v1/queries, instead of audio")] = None,
+    format: Annotated[Literal["json", "mot"], Query(description="json (default) or mot")] = "json",
+):
+    settings, metrics, store = get_settings(request), get_metrics(request), get_store(request)
+    if audio is not None and not isinstance(audio, str):
+        created = await create_query(store, await read_upload(audio, "audio"), metrics)
+        query_id, duration_s = created.query_id, created.duration_s
+        query = await anyio.to_thread.run_sync(store.get, query_id)
+    elif query_id:
+        try:
+            query = await anyio.to_thread.run_sync(store.get, query_id)
+        except UnknownQueryError as exc:
+            raise ServiceError(404, "unknown_query", str(exc)) from None
+        duration_s = float(query.duration_s)
+    else:
+        raise ServiceError(422, "audio_missing", "give the spoken query as multipart file 'audio' or field 'query_id'")
+    if video is None or isinstance(video, str):
+        raise ServiceError(422, "video_missing", "multipart field 'video' (a file) is required")
+    if not request.app.state.slots.try_acquire():
+        metrics.streams.inc(outcome="refused")
+        raise ServiceError(503, "too_many_streams", f"all {settings.max_streams} stream slots are busy",
+                           headers={"Retry-After": str(settings.retry_after_s)})
+    metrics.active_streams.inc()
+    try:
+        with tempfile.TemporaryDirectory(prefix="echotrack-video-") as tmp:
+            path = Path(tmp) / ("upload" + Path(video.filename or "video.mp4").suffix[:8])
+            with path.open("wb") as out:
+                await anyio.to_thread.run_sync(shutil.copyfileobj, video.file, out, 1 << 20)
+            start = time.perf_counter()
+            try:
+                out_json = await anyio.to_thread.run_sync(
+                    track_video_file, path, engine, query_id, query, settings.max_video_frames, metrics)
+            except ValueError as exc:  # engine errors on a frame
+                raise ServiceError(422, "video_invalid", f"video: {exc}") from None
+            out_json["elapsed_s"] = round(time.perf_counter() - start, 3)
+    finally:
+        metrics.active_streams.dec()
+        request.app.state.slots.release()
+    if format == "mot":
+        return PlainTextResponse(to_mot(out_json["frames"]))
+    return {"query_id": query_id, "duration_s": duration_s, **out_json}

@@ -1,0 +1,74 @@
+"""Request and response bodies of the HTTP API, and the WebSocket messages (documented in the
+OpenAPI schema at /docs and in the README)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+
+class ErrorBody(BaseModel):
+    code: str = Field(description="machine-readable problem, e.g. audio_decode, unknown_query")
+    message: str = Field(description="what was wrong with which input")
+
+
+class ErrorResponse(BaseModel):
+    error: ErrorBody
+
+
+class QueryCreated(BaseModel):
+    query_id: str = Field(description="sha256 of the uploaded audio bytes; valid in every worker sharing the store")
+    duration_s: float
+
+
+class TrackOut(BaseModel):
+    track_id: int
+    box_xyxy: list[float] = Field(description="[x0, y0, x1, y1] in pixels of the frame as sent")
+    score: float
+    refer_score: float
+
+
+class FrameTracks(BaseModel):
+    frame: int = Field(description="0-based frame index")
+    tracks: list[TrackOut]
+
+
+class VideoTracks(BaseModel):
+    query_id: str
+    duration_s: float
+    width: int
+    height: int
+    fps: float
+    num_frames: int
+    frames: list[FrameTracks]
+
+
+class ModelInfo(BaseModel):
+    config_name: str
+    query_kind: Literal["hubert", "text"]
+    image_hw: list[int]
+    sample_rate_hz: int
+    tracker: dict[str, float | int]
+    manifest: dict
+
+
+class Status(BaseModel):
+    status: str
+
+
+# ---- WebSocket messages (server -> client), for documentation and the client library --------------
+class TracksMessage(BaseModel):
+    type: Literal["tracks"] = "tracks"
+    frame: int
+    results: dict[str, list[TrackOut]]
+    latency_ms: float = Field(description="from the frame's arrival to this message, in the server")
+    timings_ms: dict[str, float] = Field(description="engine stages: preprocess, backbone, fusion, decoder, lifecycle")
+    dropped: list[int] = Field(description="frames overwritten by newer ones since the last message (backpressure)")
+
+
+class StreamErrorMessage(BaseModel):
+    type: Literal["error"] = "error"
+    frame: int | None
+    code: str
+    message: str

@@ -1,0 +1,229 @@
+"""ONNX export (export/onnx_export.py, manifest.py, quantize.py): every graph against the PyTorch model
+on random and on real Echo-Synth inputs, the checker, the manifest, int8 and the CLI wiring.
+
+One tiny model is exported once for the module (the dynamo exporter takes ~20 s on 2 cores).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from types import SimpleNamespace
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+
+from echotrack.audio import load_audio
+from echotrack.cli import build_parser
+from echotrack.config import EchoTrackConfig, load_config
+from echotrack.preprocess import preprocess_rgb, read_image
+from export import onnx_export
+from export.manifest import file_sha256
+from export.onnx_export import OPSET, export_model
+from model.data.datasets import detect_layout, list_sequences
+from model.data.synth import generate
+from model.echotrack import TrackQueries, build_echotrack
+
+TOL = 1e-4
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    root = tmp_path_factory.mktemp("export")
+    torch.manual_seed(0)
+    cfg = load_config("tiny")
+    model = build_echotrack(cfg).eval()
+    checkpoint = root / "model.pt"
+    torch.save({"config": cfg.to_dict(), "model": model.state_dict()}, checkpoint)
+    out = root / "onnx"
+    manifest_path = export_model(model, cfg, out, source_checkpoint=checkpoint)
+    data = root / "synth"
+    generate(data, num_videos=1, num_frames=2, seed=11, voices=["en-US"], speeds=[1.0], snr_db=[None],
+             size_hw=(64, 96), progress=False)
+    seq = list_sequences(data, "test")[0]
+    layout = detect_layout(data)
+    frames = [read_image(layout.image_path(seq.video, f)) for f in range(2)]
+    i = cfg.input
+    images = [preprocess_rgb(f, (i.image_height, i.image_width), i.pixel_mean, i.pixel_std)[None] for f in frames]
+    return SimpleNamespace(cfg=cfg, model=model, dir=out, manifest=json.loads(manifest_path.read_text()),
+                           checkpoint=checkpoint, wave=load_audio(seq.audio_path), images=images)
+
+
+def _run(exported, name: str, **feeds) -> list[np.ndarray]:
+    path = exported.dir / exported.manifest["graphs"][name]["file"]
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return session.run(None, {k: np.ascontiguousarray(v) for k, v in feeds.items()})
+
+
+def _assert_close(onnx_outputs, torch_outputs) -> None:
+    for got, want in zip(onnx_outputs, torch_outputs, strict=True):
+        want = want.detach().numpy()
+        assert got.shape == want.shape and got.dtype == want.dtype
+        if want.dtype == bool:
+            np.testing.assert_array_equal(got, want)
+        else:
+            assert np.abs(got - want).max() <= TOL
+
+
+def _torch_audio(model, wave: np.ndarray):
+    with torch.inference_mode():
+        return model.encode_query(torch.from_numpy(wave).reshape(1, -1), None)
+
+
+def _torch_visual(model, image: np.ndarray):
+    with torch.inference_mode():
+        return model.flatten_frame(model.encode_frame(torch.from_numpy(image)))  # [1, N, d], shapes
+
+
+def test_audio_encoder_matches_pytorch_for_any_length(exported):
+    rng = np.random.default_rng(0)
+    waves = [0.3 * rng.standard_normal(n).astype(np.float32) for n in (3200, 27_911)] + [exported.wave]
+    for wave in waves:
+        got = _run(exported, "audio_encoder", waveform_16k=wave[None])
+        _assert_close(got, _torch_audio(exported.model, wave))
+
+
+def test_backbone_matches_pytorch(exported):
+    rng = np.random.default_rng(1)
+    for image in [rng.standard_normal((1, 3, 64, 96)).astype(np.float32), exported.images[0]]:
+        (got,) = _run(exported, "backbone", image=image)
+        _assert_close([got], [_torch_visual(exported.model, image)[0]])
+
+
+def test_fusion_matches_pytorch_with_padding_and_on_real_inputs(exported):
+    model = exported.model
+    rng = np.random.default_rng(2)
+    visual = rng.standard_normal((1, 128, 32)).astype(np.float32)
+    audio = rng.standard_normal((1, 37, 32)).astype(np.float32)
+    mask = np.zeros((1, 37), bool)
+    mask[0, 30:] = True  # padded tail
+    real_visual = _torch_visual(model, exported.images[0])[0].numpy()
+    real_audio, real_mask = (t.numpy() for t in _torch_audio(model, exported.wave))
+    for v, a, m in [(visual, audio, mask), (real_visual, real_audio, real_mask)]:
+        got = _run(exported, "fusion", visual_tokens=v, audio_features=a, audio_padding_mask=m)
+        with torch.inference_mode():
+            want = model.fuse(torch.from_numpy(v), torch.from_numpy(a), torch.from_numpy(m))
+        _assert_close(got, want)
+
+
+def _decoder_feeds(fused_visual, fused_audio, mask, tracks: TrackQueries) -> dict[str, np.ndarray]:
+    return {"fused_visual": fused_visual, "fused_audio": fused_audio, "audio_padding_mask": mask,
+            **{f"track_{name}": t.detach().numpy() for name, t in
+               zip(("hs", "query_pos", "tgt", "boxes_cxcywh"), tracks._fields())}}
+
+
+def _torch_decoder(model, spatial_shapes, fused_visual, fused_audio, mask, tracks):
+    with torch.inference_mode():
+        out = model.decode(torch.from_numpy(fused_visual), torch.from_numpy(fused_audio), torch.from_numpy(mask),
+                           tracks, spatial_shapes)
+    return out, [out.pred_logits[-1], out.pred_boxes[-1], out.refer_logits[-1], out.hs, out.query_pos, out.tgt]
+
+
+@pytest.mark.parametrize("num_tracks", [0, 3])
+def test_decoder_matches_pytorch_for_a_dynamic_number_of_tracks(exported, num_tracks):
+    model = exported.model
+    generator = torch.Generator().manual_seed(num_tracks)
+    fused_visual = torch.randn(1, 128, 32, generator=generator).numpy()
+    fused_audio = torch.randn(1, 21, 32, generator=generator).numpy()
+    mask = np.zeros((1, 21), bool)
+    mask[0, 17:] = True
+    tracks = TrackQueries(*(torch.randn(1, num_tracks, 32, generator=generator) for _ in range(3)),
+                          torch.rand(1, num_tracks, 4, generator=generator))
+    spatial_shapes = _torch_visual(model, exported.images[0])[1]
+    got = _run(exported, "decoder", **_decoder_feeds(fused_visual, fused_audio, mask, tracks))
+    _, want = _torch_decoder(model, spatial_shapes, fused_visual, fused_audio, mask, tracks)
+    assert got[0].shape[1] == num_tracks + exported.cfg.transformer.num_queries
+    _assert_close(got, want)
+
+
+def test_decoder_matches_pytorch_on_two_real_frames_with_carried_tracks(exported):
+    model = exported.model
+    audio, mask = (t.numpy() for t in _torch_audio(model, exported.wave))
+    tracks = TrackQueries.empty(1, 32)
+    for image in exported.images:
+        visual, spatial_shapes = _torch_visual(model, image)
+        with torch.inference_mode():
+            fused_visual, fused_audio = (t.numpy() for t in model.fuse(visual, torch.from_numpy(audio),
+                                                                       torch.from_numpy(mask)))
+        got = _run(exported, "decoder", **_decoder_feeds(fused_visual, fused_audio, mask, tracks))
+        out, want = _torch_decoder(model, spatial_shapes, fused_visual, fused_audio, mask, tracks)
+        _assert_close(got, want)
+        tracks = out.carry(torch.tensor([5, 0, 2]))  # some rows, reordered, as the lifecycle may keep them
+    assert len(tracks) == 3
+
+
+def test_graphs_pass_the_full_checker_and_the_manifest_describes_them(exported):
+    manifest = exported.manifest
+    assert manifest["format_version"] == 1 and manifest["opset"] == OPSET >= 18
+    assert EchoTrackConfig.from_dict(manifest["config"]) == exported.cfg
+    assert manifest["thresholds"] == exported.cfg.to_dict()["tracker"]
+    assert manifest["preprocessing"] == {"image_hw": [64, 96], "pixel_mean": list(exported.cfg.input.pixel_mean),
+                                         "pixel_std": list(exported.cfg.input.pixel_std), "sample_rate_hz": 16000}
+    assert manifest["source_checkpoint"]["sha256"] == file_sha256(exported.checkpoint)
+    assert (exported.dir / manifest["source_checkpoint"]["path"]).resolve() == exported.checkpoint.resolve()
+    assert manifest["int8"] is False and manifest["exported_at"]
+    assert set(manifest["graphs"]) == {"audio_encoder", "backbone", "fusion", "decoder"}
+    for name, graph in manifest["graphs"].items():
+        path = exported.dir / graph["file"]
+        assert path.name == f"{name}.onnx" and graph["sha256"] == file_sha256(path)
+        onnx.checker.check_model(str(path), full_check=True)
+        proto = onnx.load(str(path))
+        assert {o.domain: o.version for o in proto.opset_import}[""] == OPSET
+        assert [i.name for i in proto.graph.input] == [i["name"] for i in graph["inputs"]]
+    io = {name: {v["name"]: (v["shape"], v["dtype"]) for v in g["inputs"] + g["outputs"]}
+          for name, g in manifest["graphs"].items()}
+    assert io["audio_encoder"]["waveform_16k"] == ([1, "S"], "float32")
+    assert io["audio_encoder"]["audio_padding_mask"][1] == "bool"
+    assert io["backbone"]["image"] == ([1, 3, 64, 96], "float32")
+    assert io["backbone"]["visual_tokens"] == ([1, 128, 32], "float32")
+    assert io["fusion"]["audio_features"] == ([1, "M", 32], "float32")
+    assert io["decoder"]["track_boxes_cxcywh"] == ([1, "T", 4], "float32")
+    assert io["decoder"]["refer_logits"] == ([1, "T + 8"], "float32")
+    assert list(io["decoder"])[-6:] == ["pred_logits", "pred_boxes_cxcywh", "refer_logits", "hs", "query_pos", "tgt"]
+
+
+def test_int8_export_quantizes_matmuls_and_loads_in_the_engine(exported, tmp_path, monkeypatch):
+    from service.engine import Engine
+
+    def reuse_fp32(spec, path):  # the fp32 export itself is tested above; reuse its files
+        shutil.copy(exported.dir / spec.file, path)
+        return path
+
+    monkeypatch.setattr(onnx_export, "export_graph", reuse_fp32)
+    manifest = json.loads(export_model(exported.model, exported.cfg, tmp_path, int8=True).read_text())
+    assert manifest["int8"] is True
+    fp32 = exported.manifest["graphs"]
+    assert manifest["graphs"]["backbone"]["sha256"] == fp32["backbone"]["sha256"]  # convolutions stay fp32
+    for name in ("audio_encoder", "fusion", "decoder"):
+        ops = {n.op_type for n in onnx.load(str(tmp_path / f"{name}.onnx")).graph.node}
+        assert "DynamicQuantizeLinear" in ops and ops & {"MatMulInteger", "ConvInteger"} == {"MatMulInteger"}
+        assert manifest["graphs"][name]["sha256"] != fp32[name]["sha256"]
+    engine = Engine(tmp_path, threads=1)
+    stream = engine.new_stream()
+    stream.add_query("q", engine.encode_query(exported.wave))
+    result = stream.step(np.zeros((64, 96, 3), np.uint8))
+    assert set(result.results) == {"q"}
+
+
+def test_export_cli_loads_the_weights_and_names_the_checkpoint(exported, tmp_path, monkeypatch, capsys):
+    calls = {}
+
+    def fake_export(model, cfg, out_dir, source_checkpoint=None, int8=False):
+        calls.update(model=model, cfg=cfg, out_dir=out_dir, checkpoint=source_checkpoint, int8=int8)
+        (tmp_path / "manifest.json").write_text(json.dumps(exported.manifest))
+        for graph in exported.manifest["graphs"].values():
+            shutil.copy(exported.dir / graph["file"], tmp_path)
+        return tmp_path / "manifest.json"
+
+    monkeypatch.setattr(onnx_export, "export_model", fake_export)
+    args = build_parser().parse_args(["export", "--weights", str(exported.checkpoint), "--out", str(tmp_path),
+                                      "--int8"])
+    assert args.func(args) == 0
+    assert calls["checkpoint"] == exported.checkpoint and calls["int8"] is True
+    assert calls["cfg"] == exported.cfg
+    state = exported.model.state_dict()
+    assert all(torch.equal(v, state[k]) for k, v in calls["model"].state_dict().items())
+    assert "decoder.onnx" in capsys.readouterr().out

@@ -1,0 +1,161 @@
+"""HTTP API of the service on the fake engine: queries, health, metrics, model, /v1/track, API key,
+replicas sharing a query store, and the Prometheus text format."""
+
+from __future__ import annotations
+
+import hashlib
+
+import cv2
+import numpy as np
+import pytest
+
+from service.app import create_app, resolve_model_dir
+from service.settings import Settings
+from service.testing import GREEN, RED, FakeEngine, frame_bytes, wav_bytes
+
+HEIGHT, WIDTH = 64, 96
+
+
+def test_health_ready_model(client):
+    assert client.get("/healthz").json() == {"status": "ok"}
+    assert client.get("/readyz").json() == {"status": "ready"}
+    info = client.get("/v1/model").json()
+    assert info["config_name"] == "tiny" and info["query_kind"] == "hubert"
+    assert info["tracker"]["det_threshold"] == pytest.approx(0.7)
+
+
+def test_query_id_is_content_hash_and_delete(client):
+    audio = wav_bytes(1.0, rate=44100)
+    r = client.post("/v1/queries", files={"audio": ("q.wav", audio, "audio/wav")})
+    assert r.status_code == 201
+    assert r.json() == {"query_id": hashlib.sha256(audio).hexdigest(), "duration_s": pytest.approx(1.0, abs=1e-3)}
+    again = client.post("/v1/queries", files={"audio": ("other-name.wav", audio, "audio/wav")})
+    assert again.json()["query_id"] == r.json()["query_id"]
+    assert client.delete(f"/v1/queries/{r.json()['query_id']}").status_code == 204
+    assert client.delete(f"/v1/queries/{r.json()['query_id']}").status_code == 404
+
+
+def test_flac_and_ogg_queries(client):
+    for fmt in ("FLAC", "OGG"):
+        r = client.post("/v1/queries", files={"audio": (f"q.{fmt.lower()}", wav_bytes(1.1, 16000, fmt), "audio/x")})
+        assert r.status_code == 201, (fmt, r.text)
+        assert r.json()["duration_s"] == pytest.approx(1.1, abs=0.01)
+
+
+def _video(path, frames: list[np.ndarray], fps: float = 10.0) -> None:
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (WIDTH, HEIGHT))
+    for rgb in frames:
+        writer.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    writer.release()
+
+
+def test_track_video_json_and_mot(client, tmp_path, post_query):
+    frames = []
+    for t in range(5):  # a red box moving right by 4 px a frame
+        rgb = np.full((HEIGHT, WIDTH, 3), 128, np.uint8)
+        rgb[20:40, 10 + 4 * t : 30 + 4 * t] = RED
+        frames.append(rgb)
+    _video(tmp_path / "v.avi", frames)
+    files = {"video": ("v.avi", (tmp_path / "v.avi").read_bytes(), "video/x-msvideo"),
+             "audio": ("q.wav", wav_bytes(1.0), "audio/wav")}
+    r = client.post("/v1/track", files=files)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["num_frames"] == 5 and (body["width"], body["height"]) == (WIDTH, HEIGHT)
+    ids = {f["tracks"][0]["track_id"] for f in body["frames"]}
+    assert ids == {1}  # one object, one stable ID
+    for t, f in enumerate(body["frames"]):  # MJPG is lossy: boxes within a pixel or two
+        np.testing.assert_allclose(f["tracks"][0]["box_xyxy"], [10 + 4 * t, 20, 30 + 4 * t, 40], atol=2)
+    mot = client.post("/v1/track?format=mot", files=files)
+    lines = mot.text.strip().splitlines()
+    assert len(lines) == 5 and lines[0].startswith("1,1,") and lines[0].endswith(",1,1,1")
+    # by query_id instead of audio
+    qid = post_query(client, 1.1)  # green: nothing in this video
+    r = client.post("/v1/track", files={"video": files["video"]}, data={"query_id": qid})
+    assert r.status_code == 200 and all(f["tracks"] == [] for f in r.json()["frames"])
+
+
+def test_metrics_exposition(client, post_query):
+    post_query(client)
+    with client.websocket_connect("/v1/stream") as ws:
+        ws.receive_json()  # ready
+        ws.send_bytes(frame_bytes({GREEN: (0, 0, 8, 8)}))
+        assert ws.receive_json()["type"] == "tracks"
+    text = client.get("/metrics").text
+    assert 'echotrack_http_requests_total{method="POST",route="/v1/queries",status="201"} 1' in text
+    assert 'echotrack_frames_total{outcome="processed"} 1' in text
+    assert 'echotrack_stage_latency_seconds_count{stage="backbone"} 1' in text
+    assert "echotrack_active_sessions 0" in text
+    # every sample line is "name{labels} value" with a float value
+    for line in text.splitlines():
+        if line and not line.startswith("#"):
+            float(line.rsplit(" ", 1)[1].replace("+Inf", "inf"))
+
+
+def test_api_key(make_client):
+    client = make_client(api_key="s3cret")
+    assert client.get("/healthz").status_code == 200
+    assert client.get("/v1/model").status_code == 401
+    assert client.get("/v1/model", headers={"X-API-Key": "wrong"}).status_code == 401
+    assert client.get("/v1/model", headers={"X-API-Key": "s3cret"}).status_code == 200
+    r = client.post("/v1/queries", files={"audio": ("q.wav", wav_bytes(1.0), "audio/wav")})
+    assert r.status_code == 401 and r.json()["error"]["code"] == "unauthorized"
+    from starlette.testclient import WebSocketDenialResponse
+
+    with pytest.raises(WebSocketDenialResponse) as denied, client.websocket_connect("/v1/stream"):
+        pass
+    assert denied.value.status_code == 401
+    with client.websocket_connect("/v1/stream?api_key=s3cret") as ws:
+        assert ws.receive_json()["type"] == "ready"
+
+
+def test_replicas_share_the_query_store(tmp_path, post_query):
+    """Two app instances (two workers or replicas) with one store directory: an id made on one
+    resolves on the other, which re-encodes it; a delete on one is seen by the other."""
+    from fastapi.testclient import TestClient
+
+    settings = Settings(query_store_dir=tmp_path / "store")
+    a = TestClient(create_app(settings, engine=FakeEngine()))
+    b = TestClient(create_app(settings, engine=FakeEngine()))
+    with a, b:
+        qid = post_query(a, 1.0)
+        with b.websocket_connect(f"/v1/stream?query_id={qid}") as ws:
+            assert ws.receive_json() == {"type": "query_added", "query_id": qid, "duration_s": pytest.approx(1.0)}
+            assert ws.receive_json()["query_ids"] == [qid]
+            ws.send_bytes(frame_bytes({RED: (10, 10, 20, 30)}))
+            assert ws.receive_json()["results"][qid][0]["box_xyxy"] == [10, 10, 20, 30]
+        assert b.app.state.store.misses == 1
+        assert b.delete(f"/v1/queries/{qid}").status_code == 204
+        with a.websocket_connect(f"/v1/stream?query_id={qid}") as ws:
+            assert ws.receive_json()["code"] == "unknown_query"
+
+
+def test_missing_model_dir_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="manifest.json"):
+        resolve_model_dir(tmp_path)
+
+
+def test_openapi_documents_the_api(client):
+    paths = client.get("/openapi.json").json()["paths"]
+    assert {"/v1/queries", "/v1/queries/{query_id}", "/v1/track", "/healthz", "/readyz", "/metrics",
+            "/v1/model"} <= set(paths)
+    assert "201" in paths["/v1/queries"]["post"]["responses"]
+
+
+
+# ---- property-based: requests generated from the OpenAPI schema must never get a 5xx ----------------
+try:
+    import schemathesis
+except ImportError:  # optional dev dependency
+    schemathesis = None
+
+if schemathesis is not None:
+    from hypothesis import HealthCheck, settings
+    from schemathesis.checks import not_a_server_error
+
+    _schema = schemathesis.openapi.from_asgi("/openapi.json", create_app(Settings(), engine=FakeEngine()))
+
+    @_schema.parametrize()
+    @settings(max_examples=15, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+    def test_schemathesis_finds_no_server_error(case):
+        case.call_and_validate(checks=[not_a_server_error])
