@@ -30,8 +30,8 @@ def preprocess_rgb(
 
 
 def decode_image(data: bytes, max_pixels: int | None = None) -> np.ndarray:
-    """Encoded JPEG / PNG bytes -> RGB uint8 ``[h, w, 3]``. ``max_pixels`` rejects huge frames before
-    decoding them fully (the header is read first)."""
+    """Encoded JPEG / PNG bytes -> RGB uint8 ``[h, w, 3]``; ``max_pixels`` bounds the decoded size.
+    (The service also checks the size in the PNG / JPEG header before calling this: ``service.limits``.)"""
     if not data:
         raise ImageError("empty image")
     buf = np.frombuffer(data, dtype=np.uint8)
