@@ -82,18 +82,19 @@ def ms_deform_attn_core(value: torch.Tensor, spatial_shapes: SpatialShapes, samp
     nL, nP = sampling_locations.shape[3], sampling_locations.shape[4]
     value_list = value.split([h * w for h, w in spatial_shapes], dim=1)  # nL x [B, H_l*W_l, nH, dh]
     sampling_grids = 2 * sampling_locations - 1  # grid_sample's [-1, 1] coordinates
-    sampled = []
+    # [B, Q, nH, nL, nP] -> [B, nH, Q, nL, nP] -> [B*nH, 1, Q, nL, nP]
+    weights = attention_weights.transpose(1, 2).flatten(0, 1).unsqueeze(1)
+    output = None
     for level, (h, w) in enumerate(spatial_shapes):
         # [B, H*W, nH, dh] -> [B, H*W, nH*dh] -> [B, nH*dh, H*W] -> [B*nH, dh, H, W]
         value_l = value_list[level].flatten(2).transpose(1, 2).reshape(B * nH, dh, h, w)
         # [B, Q, nH, nP, 2] -> [B, nH, Q, nP, 2] -> [B*nH, Q, nP, 2]
         grid_l = sampling_grids[:, :, :, level].transpose(1, 2).flatten(0, 1)
-        sampled.append(F.grid_sample(value_l, grid_l, mode="bilinear", padding_mode="zeros",
-                                     align_corners=False))  # [B*nH, dh, Q, nP]
-    # [B, Q, nH, nL, nP] -> [B, nH, Q, nL, nP] -> [B*nH, 1, Q, nL*nP]
-    weights = attention_weights.transpose(1, 2).reshape(B * nH, 1, -1, nL * nP)
-    # nL x [B*nH, dh, Q, nP] -> [B*nH, dh, Q, nL, nP] -> [B*nH, dh, Q, nL*nP] -> [B*nH, dh, Q]
-    output = (torch.stack(sampled, dim=-2).flatten(-2) * weights).sum(-1)
+        sampled = F.grid_sample(value_l, grid_l, mode="bilinear", padding_mode="zeros",
+                                align_corners=False)  # [B*nH, dh, Q, nP]
+        # Accumulate level by level (no [.., nL*nP] stack: that copy dominated the ONNX graph's time).
+        contribution = (sampled * weights[..., level, :]).sum(-1)  # [B*nH, dh, Q]
+        output = contribution if output is None else output + contribution
     output = output.reshape(B, nH * dh, -1)  # [B, nH*dh, Q]
     return output.transpose(1, 2).contiguous()  # [B, Q, nH*dh]
 

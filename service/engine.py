@@ -11,11 +11,13 @@ decides the tracks. The state between frames is four small arrays per query (``h
 Threads and memory. Each ONNX Runtime session gets ``intra_op_num_threads=threads``, one inter-op
 thread and sequential execution, so a stream never uses more than ``threads`` cores. ``Engine`` is
 shared by streams on several threads (``InferenceSession.run`` is thread-safe; all per-stream state is
-in the ``StreamSession``, used by one thread at a time). The CPU memory arena is disabled for the
-graphs with dynamic shapes (audio encoder: ``S``; fusion, decoder: ``M``, ``T``): an arena keeps the
-largest buffers it ever served, so one long query would pin that memory for the process's lifetime.
-The backbone's shapes are fixed by the config, so its arena is bounded and kept (it saves
-allocations on the heaviest graph).
+in the ``StreamSession``, used by one thread at a time). Intra-op threads do not spin after a run
+(``session.intra_op.allow_spinning = 0``): the four sessions run one after another on the same cores,
+and spinning threads of one stole the cores from the next (edge model, 2 cores: 9.3 -> 16.7 FPS).
+The CPU memory arena, which keeps the largest buffers it ever served, is kept for the per-frame graphs
+(backbone: fixed shapes; fusion and decoder: ``M`` bounded by ``input.max_audio_s`` and ``T`` by
+``tracker.max_tracks``, so the arena is bounded too; 16.7 -> 19.1 FPS) and disabled for the audio
+encoder, whose input length varies freely and which runs once per query.
 
 This module imports no torch (ARCHITECTURE.md, invariant 1): numpy, onnxruntime and ``echotrack`` only.
 """
@@ -47,7 +49,7 @@ GRAPHS = {  # name -> (inputs, outputs): the contract of export/onnx_export.py
                  "track_tgt", "track_boxes_cxcywh"],
                 ["pred_logits", "pred_boxes_cxcywh", "refer_logits", "hs", "query_pos", "tgt"]),
 }
-STATIC_SHAPE_GRAPHS = ("backbone",)  # keep the memory arena (see the module docstring)
+STATIC_SHAPE_GRAPHS = ("backbone", "fusion", "decoder")  # keep the memory arena (see the module docstring)
 STAGES = ("preprocess", "backbone", "fusion", "decoder", "lifecycle")
 
 
@@ -138,6 +140,9 @@ class Engine:
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.enable_cpu_mem_arena = name in STATIC_SHAPE_GRAPHS
+        # The four sessions run one after another on the same cores: threads that spin-wait after a run
+        # would steal the cores from the next session (measured: fusion 19 ms instead of 4 ms).
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         file = self.model_dir / self.manifest["graphs"][name]["file"]
         try:
             session = ort.InferenceSession(str(file), options, providers=["CPUExecutionProvider"])
