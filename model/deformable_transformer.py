@@ -79,7 +79,6 @@ def ms_deform_attn_core(value: torch.Tensor, spatial_shapes: SpatialShapes, samp
         [B, Q, nH * dh], heads concatenated.
     """
     B, _, nH, dh = value.shape
-    nL, nP = sampling_locations.shape[3], sampling_locations.shape[4]
     value_list = value.split([h * w for h, w in spatial_shapes], dim=1)  # nL x [B, H_l*W_l, nH, dh]
     sampling_grids = 2 * sampling_locations - 1  # grid_sample's [-1, 1] coordinates
     # [B, Q, nH, nL, nP] -> [B, nH, Q, nL, nP] -> [B*nH, 1, Q, nL, nP]
