@@ -185,8 +185,33 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _add_bench(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="CPU latency per stage, FPS and scaling curves of torch / ONNX Runtime backends")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--model", default=None, help="exported model directory (for the onnx backend)")
+    src.add_argument("--weights", default=None, help="run directory, model.pt, or 'default' (the bundled model)")
+    src.add_argument("--config", default=None, help="an untrained model of this preset or config JSON")
+    p.add_argument("--backends", default="torch,onnx,onnx-int8", help="comma-separated: torch, onnx, onnx-int8")
+    p.add_argument("--threads", default="1,2", help="comma-separated thread counts, each backend at each")
+    p.add_argument("--frames", type=int, default=60, help="measured frames per run (the demo clip, cycled)")
+    p.add_argument("--warmup", type=int, default=None, help="warm-up frames, not counted (default min(5, N/4))")
+    p.add_argument("--out", default="echotrack-bench", help="directory for bench.json, bench.md, bench.png")
+    p.add_argument("--scaling", action=argparse.BooleanOptionalAction, default=True,
+                   help="scaling curves: resolution, live tracks, audio length, queries (onnx)")
+
+    def run(args: argparse.Namespace) -> int:
+        if not _has_torch():
+            return _missing_extra("bench")
+        from export.bench import bench_from_args
+
+        bench_from_args(args)
+        return 0
+
+    p.set_defaults(func=run)
+
+
 SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_info, _add_synth, _add_train, _add_eval,
-                                                                   _add_serve, _add_demo, _add_export]
+                                                                   _add_serve, _add_demo, _add_export, _add_bench]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,635 @@
+"""``echotrack bench``: CPU latency of the PyTorch model and of its ONNX Runtime export (issue 4, "Benchmark").
+
+Every backend runs the same frames (the bundled demo clip, cycled) and the same spoken query, in one
+process, one after another:
+
+- ``torch``: PyTorch eager under ``inference_mode``, ``torch.set_num_threads(threads)``, the stages of
+  ``model.inference.TorchTracker.step`` timed one by one (:class:`TorchStream`);
+- ``onnx`` / ``onnx-int8``: ``service.engine.Engine`` on an fp32 / int8 export (``StreamSession.step``
+  reports the time per stage itself).
+
+The stages follow the model's split (paper Sec. 3, Fig. 2): ``audio_encode`` (HuBERT + projection,
+Sec. 3.1; once per query, timed on 3 s of speech), ``preprocess``, ``backbone`` (ResNet, input projection,
+flattening), ``fusion`` (Bi-FCFM, Eq. 1-10), ``decoder`` (deformable encoder, QIM, decoder, heads,
+Eq. 12-13) and ``lifecycle`` (``echotrack.tracking.TrackLifecycle``). For each: p50 / p90 / p99 in ms
+over the measured frames (warm-up frames excluded); end-to-end FPS is ``1000 / p50`` of the whole-frame
+time (and ``1000 / mean``).
+
+Achieved GFLOP/s: the FLOPs of each stage are counted once on the eager modules with
+``torch.utils.flop_counter.FlopCounterMode`` (matmuls, convolutions, attention; the bilinear sampling of
+deformable attention and element-wise ops are not counted, so these are lower bounds) and divided by the
+stage's p50. The reference is a 1024 x 1024 fp32 GEMM timed in the same run with the same thread count.
+
+Scaling curves (``onnx``, the largest thread count, a few frames per point): input resolution (the same
+weights exported at several sizes), live tracks ``T`` (the decoder graph fed directly), audio length,
+and the number of concurrent queries on one stream (one backbone run per frame, fusion + decoder per
+query).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from echotrack.audio import load_audio
+from echotrack.config import EchoTrackConfig
+from echotrack.models import DEFAULT_DIR
+from echotrack.preprocess import preprocess_rgb, read_image
+from echotrack.tracking import TrackLifecycle
+from model.echotrack import EchoTrack, TrackQueries
+
+BACKENDS = ("torch", "onnx", "onnx-int8")
+STAGES = ("audio_encode", "preprocess", "backbone", "fusion", "decoder", "lifecycle")
+FRAME_STAGES = STAGES[1:]
+DEMO_DIR = DEFAULT_DIR / "demo"
+QUERY_SECONDS = 3.0  # the audio-encode stage is timed on this much speech
+GEMM_SIZE = 1024
+
+
+@dataclass
+class BenchOptions:
+    """What to measure. ``frames`` are measured frames; ``warmup`` more run first and are not counted
+    (default ``min(5, max(1, frames // 4))``). Scaling points run ``scaling_frames`` frames each."""
+
+    backends: tuple[str, ...] = BACKENDS
+    threads: tuple[int, ...] = (1, 2)
+    frames: int = 60
+    warmup: int | None = None
+    audio_reps: int = 10
+    scaling: bool = True
+    scaling_frames: int = 8
+    resolutions_hw: tuple[tuple[int, int], ...] = ((160, 256), (192, 320), (256, 448))
+    tracks: tuple[int, ...] = (0, 10, 30, 60)
+    audio_seconds: tuple[float, ...] = (1.0, 3.0, 10.0, 30.0)
+    queries: tuple[int, ...] = (1, 2, 4)
+
+    def __post_init__(self) -> None:
+        unknown = [b for b in self.backends if b not in BACKENDS]
+        if unknown or not self.backends:
+            raise ValueError(f"backends: unknown {unknown} (choose from {', '.join(BACKENDS)})")
+        if not self.threads or any(not isinstance(t, int) or t < 1 for t in self.threads):
+            raise ValueError(f"threads must be positive integers, got {self.threads}")
+        if self.frames < 1:
+            raise ValueError(f"frames must be >= 1, got {self.frames}")
+        if self.warmup is None:
+            self.warmup = min(5, max(1, self.frames // 4))
+        if self.warmup < 0:
+            raise ValueError(f"warmup must be >= 0, got {self.warmup}")
+
+
+@dataclass
+class BenchModel:
+    """The eager model benchmarked, its config, and an existing export of it (``--model``) if any."""
+
+    model: EchoTrack
+    cfg: EchoTrackConfig
+    source: str  # what the weights are: a checkpoint path, or "random init (<preset>)"
+    model_dir: Path | None = None
+    model_dir_int8: bool = False
+
+
+# ---- statistics ----------------------------------------------------------------------------------
+def latency_stats(values_ms: Sequence[float]) -> dict[str, float]:
+    """p50 / p90 / p99 / mean of latencies in ms (numpy's linear-interpolation percentiles)."""
+    values = np.asarray(values_ms, dtype=np.float64)
+    p50, p90, p99 = np.percentile(values, [50, 90, 99])
+    return {"p50": float(p50), "p90": float(p90), "p99": float(p99), "mean": float(values.mean()),
+            "n": int(values.size)}
+
+
+def _timed(fn: Callable[[], Any], reps: int, warmup: int = 1) -> list[float]:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        times.append(1e3 * (time.perf_counter() - t0))
+    return times
+
+
+@contextmanager
+def torch_threads(threads: int):
+    """``torch.set_num_threads(threads)`` inside the block, the previous value restored after it."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+def gemm_peak(threads: int, size: int = GEMM_SIZE, reps: int = 10) -> dict[str, float]:
+    """GFLOP/s of a ``size x size`` fp32 matmul (``2 size^3`` FLOPs) on ``threads`` torch threads:
+    the best and the median of ``reps`` runs."""
+    generator = torch.Generator().manual_seed(0)
+    a = torch.randn(size, size, generator=generator)
+    b = torch.randn(size, size, generator=generator)
+    out = torch.empty(size, size)
+    with torch_threads(threads):
+        times = _timed(lambda: torch.mm(a, b, out=out), reps, warmup=3)
+    flops = 2.0 * size**3
+    return {"size": size, "threads": threads, "gflops": flops / (1e6 * min(times)),
+            "gflops_median": flops / (1e6 * float(np.median(times)))}
+
+
+# ---- FLOP counting on the eager modules ------------------------------------------------------------
+def _count_flops(fn: Callable[[], Any]) -> int:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    # Grad mode on: the counter's module tracker hooks autograd and fails under no_grad / inference_mode.
+    with torch.enable_grad(), counter:
+        fn()
+    return int(counter.get_total_flops())
+
+
+def stage_flops(model: EchoTrack, cfg: EchoTrackConfig, rgb: np.ndarray, query_16k: np.ndarray,
+                num_tracks: int) -> dict[str, int]:
+    """FLOPs of ``audio_encode`` (on ``query_16k``), ``backbone``, ``fusion`` and ``decoder`` (with
+    ``num_tracks`` carried track queries) for one frame; ``preprocess`` and ``lifecycle`` are numpy: 0."""
+    i, d = cfg.input, cfg.transformer.d_model
+    image = torch.from_numpy(preprocess_rgb(rgb, (i.image_height, i.image_width), i.pixel_mean, i.pixel_std))[None]
+    wave = torch.from_numpy(query_16k)[None]  # [1, S]
+    with torch.no_grad():
+        audio, audio_mask = model.encode_query(wave, None)  # [1, M, d], [1, M]
+        visual, shapes = model.flatten_frame(model.encode_frame(image))  # [1, N, d]
+        fused_visual, fused_audio = model.fuse(visual, audio, audio_mask)
+    generator = torch.Generator().manual_seed(0)
+    tracks = TrackQueries(*(torch.randn(1, num_tracks, d, generator=generator) for _ in range(3)),
+                          0.1 + 0.8 * torch.rand(1, num_tracks, 4, generator=generator))
+    return {
+        "audio_encode": _count_flops(lambda: model.encode_query(wave, None)),
+        "preprocess": 0,
+        "backbone": _count_flops(lambda: model.flatten_frame(model.encode_frame(image))),
+        "fusion": _count_flops(lambda: model.fuse(visual, audio, audio_mask)),
+        "decoder": _count_flops(lambda: model.decode(fused_visual, fused_audio, audio_mask, tracks, shapes)),
+        "lifecycle": 0,
+    }
+
+
+# ---- the PyTorch eager path, timed ----------------------------------------------------------------
+class TorchStream:
+    """``TorchTracker.step`` for one spoken query with a timer around each stage. The visual tokens
+    are flattened once per frame, in ``backbone`` (as in the exported backbone graph)."""
+
+    def __init__(self, model: EchoTrack, cfg: EchoTrackConfig, query_16k: np.ndarray) -> None:
+        self.model = model.eval()
+        self.cfg = cfg
+        wave = torch.from_numpy(np.asarray(query_16k, dtype=np.float32))[None]  # [1, S]
+        with torch.inference_mode():
+            self.audio, self.audio_mask = model.encode_query(wave, torch.zeros_like(wave, dtype=torch.bool))
+        self.lifecycle = TrackLifecycle.from_config(cfg.tracker)
+        self.tracks = TrackQueries.empty(1, model.d_model)
+
+    @property
+    def num_tracks(self) -> int:
+        return len(self.tracks)
+
+    @torch.inference_mode()
+    def step(self, rgb: np.ndarray) -> dict[str, float]:
+        """One frame; returns the time per stage in ms."""
+        i = self.cfg.input
+        t0 = time.perf_counter()
+        image = torch.from_numpy(preprocess_rgb(rgb, (i.image_height, i.image_width), i.pixel_mean,
+                                                i.pixel_std)).unsqueeze(0)  # [1, 3, H, W]
+        t1 = time.perf_counter()
+        visual, shapes = self.model.flatten_frame(self.model.encode_frame(image))  # [1, N, d]
+        t2 = time.perf_counter()
+        fused_visual, fused_audio = self.model.fuse(visual, self.audio, self.audio_mask)
+        t3 = time.perf_counter()
+        out = self.model.decode(fused_visual, fused_audio, self.audio_mask, self.tracks, shapes)
+        t4 = time.perf_counter()
+        decision = self.lifecycle.step_logits(out.pred_logits[-1, 0].numpy(), out.refer_logits[-1, 0].numpy(),
+                                              out.pred_boxes[-1, 0].numpy())
+        self.tracks = out.carry(torch.from_numpy(decision.keep_query_idx))
+        t5 = time.perf_counter()
+        return dict(zip(FRAME_STAGES, (1e3 * (b - a) for a, b in zip((t0, t1, t2, t3, t4), (t1, t2, t3, t4, t5)))))
+
+
+def _run_frames(step: Callable[[np.ndarray], dict[str, float]], num_tracks: Callable[[], int],
+                frames: list[np.ndarray], measured: int, warmup: int) -> dict[str, Any]:
+    """``warmup + measured`` frames (cycling ``frames``) -> per-stage and whole-frame stats, FPS."""
+    per_stage: dict[str, list[float]] = {s: [] for s in FRAME_STAGES}
+    whole, tracks = [], []
+    for k in range(warmup + measured):
+        live = num_tracks()
+        t0 = time.perf_counter()
+        timings = step(frames[k % len(frames)])
+        elapsed = 1e3 * (time.perf_counter() - t0)
+        if k < warmup:
+            continue
+        for stage in FRAME_STAGES:
+            per_stage[stage].append(timings[stage])
+        whole.append(elapsed)
+        tracks.append(live)
+    frame = latency_stats(whole)
+    return {"stages": {s: latency_stats(v) for s, v in per_stage.items()}, "frame": frame,
+            "fps": 1e3 / frame["p50"], "fps_mean": 1e3 / frame["mean"],
+            "live_tracks": {"mean": float(np.mean(tracks)), "max": int(np.max(tracks)),
+                            "median": float(np.median(tracks))}}
+
+
+def bench_torch(model: EchoTrack, cfg: EchoTrackConfig, frames: list[np.ndarray], query_16k: np.ndarray,
+                query_3s: np.ndarray, threads: int, options: BenchOptions) -> dict[str, Any]:
+    """The ``torch`` backend at ``threads``."""
+    with torch_threads(threads):
+        stream = TorchStream(model, cfg, query_16k)
+        result = _run_frames(stream.step, lambda: stream.num_tracks, frames, options.frames, options.warmup)
+        wave = torch.from_numpy(query_3s)[None]  # [1, S]
+        mask = torch.zeros_like(wave, dtype=torch.bool)
+        with torch.inference_mode():
+            audio = _timed(lambda: model.encode_query(wave, mask), options.audio_reps)
+    result["stages"] = {"audio_encode": latency_stats(audio), **result["stages"]}
+    return result
+
+
+def _stream_tracks(stream) -> int:
+    # StreamSession keeps the carried track queries private (EngineTracker reads them the same way).
+    return max((q.tracks["track_hs"].shape[1] for q in stream._queries.values()), default=0)
+
+
+def bench_engine(engine, frames: list[np.ndarray], query_16k: np.ndarray, query_3s: np.ndarray,
+                 measured: int, warmup: int, audio_reps: int, num_queries: int = 1) -> dict[str, Any]:
+    """``service.engine.Engine`` (an ``onnx`` / ``onnx-int8`` backend): ``num_queries`` copies of the
+    query on one stream; stage times are summed over the queries (``FrameResult.timings_ms``)."""
+    stream = engine.new_stream()
+    encoded = engine.encode_query(query_16k)
+    for q in range(num_queries):
+        stream.add_query(f"q{q}", encoded)
+    backbone_before = stream.backbone_runs
+    result = _run_frames(lambda rgb: stream.step(rgb).timings_ms, lambda: _stream_tracks(stream), frames,
+                         measured, warmup)
+    result["backbone_runs_per_frame"] = (stream.backbone_runs - backbone_before) / (measured + warmup)
+    audio = _timed(lambda: engine.encode_query(query_3s), audio_reps) if audio_reps else []
+    if audio:
+        result["stages"] = {"audio_encode": latency_stats(audio), **result["stages"]}
+    return result
+
+
+# ---- scaling curves (onnx) -------------------------------------------------------------------------
+def scale_resolution(bm: BenchModel, onnx_dir: Path, frames, query_16k, threads: int, options: BenchOptions,
+                     workdir: Path) -> list[dict[str, Any]]:
+    """FPS of the same weights exported at each of ``options.resolutions_hw``."""
+    from export.onnx_export import export_model
+    from service.engine import Engine
+
+    points = []
+    for height, width in options.resolutions_hw:
+        t0 = time.perf_counter()
+        if (height, width) == (bm.cfg.input.image_height, bm.cfg.input.image_width):
+            model_dir, export_s = onnx_dir, 0.0
+        else:
+            cfg = bm.cfg.replace(**{"input.image_height": height, "input.image_width": width})
+            model_dir = workdir / f"onnx-{height}x{width}"
+            export_model(bm.model, cfg, model_dir)
+            export_s = time.perf_counter() - t0
+        r = bench_engine(Engine(model_dir, threads=threads), frames, query_16k, query_16k,
+                         options.scaling_frames, 2, audio_reps=0)
+        points.append({"image_hw": [height, width], "fps": r["fps"], "frame_p50_ms": r["frame"]["p50"],
+                       "stages_p50_ms": {s: v["p50"] for s, v in r["stages"].items()}, "export_s": export_s})
+    return points
+
+
+def scale_tracks(engine, rgb: np.ndarray, query_16k: np.ndarray, options: BenchOptions) -> list[dict[str, Any]]:
+    """Decoder latency with ``T`` carried track queries: the decoder graph fed directly, the track rows
+    taken (cyclically) from a real first-frame decoder output."""
+    query = engine.encode_query(query_16k)
+    audio = {"audio_features": query.features, "audio_padding_mask": query.padding_mask}
+    (visual,) = engine.run("backbone", {"image": engine.preprocess(rgb)})
+    fused_visual, fused_audio = engine.run("fusion", {"visual_tokens": visual, **audio})
+    stream_inputs = {"fused_visual": fused_visual, "fused_audio": fused_audio,
+                     "audio_padding_mask": query.padding_mask}
+    d = engine.config.transformer.d_model
+    empty = {name: np.zeros((1, 0, 4 if name == "track_boxes_cxcywh" else d), dtype=np.float32)
+             for name in ("track_hs", "track_query_pos", "track_tgt", "track_boxes_cxcywh")}  # T = 0
+    _, boxes, _, hs, query_pos, tgt = engine.run("decoder", {**stream_inputs, **empty})
+    points = []
+    for num_tracks in options.tracks:
+        rows = np.arange(num_tracks) % hs.shape[1]  # [T]
+        tracks = {"track_hs": hs[:, rows], "track_query_pos": query_pos[:, rows], "track_tgt": tgt[:, rows],
+                  "track_boxes_cxcywh": boxes[:, rows]}
+        feeds = {**stream_inputs, **tracks}
+        times = _timed(lambda feeds=feeds: engine.run("decoder", feeds), options.scaling_frames, warmup=2)
+        stats = latency_stats(times)
+        points.append({"tracks": num_tracks, "decoder_p50_ms": stats["p50"], "decoder_p90_ms": stats["p90"]})
+    return points
+
+
+def scale_audio(engine, frames, query_16k: np.ndarray, options: BenchOptions) -> list[dict[str, Any]]:
+    """Audio-encode latency and per-frame FPS (fusion and decoder see ``M`` audio tokens) per length."""
+    i = engine.config.input
+    points = []
+    for seconds in options.audio_seconds:
+        seconds = min(max(seconds, i.min_audio_s), i.max_audio_s)
+        wave = np.resize(query_16k, int(round(seconds * i.sample_rate_hz)))  # tiled: [S]
+        r = bench_engine(engine, frames, wave, wave, options.scaling_frames, 2, audio_reps=3)
+        points.append({"seconds": seconds, "audio_tokens": int(engine.encode_query(wave).features.shape[1]),
+                       "audio_encode_p50_ms": r["stages"]["audio_encode"]["p50"], "fps": r["fps"],
+                       "frame_p50_ms": r["frame"]["p50"]})
+    return points
+
+
+def scale_queries(engine, frames, query_16k: np.ndarray, options: BenchOptions) -> list[dict[str, Any]]:
+    """FPS with ``n`` concurrent queries on one stream (the backbone runs once per frame)."""
+    points = []
+    for n in options.queries:
+        r = bench_engine(engine, frames, query_16k, query_16k, options.scaling_frames, 2, audio_reps=0,
+                         num_queries=n)
+        points.append({"queries": n, "fps": r["fps"], "frame_p50_ms": r["frame"]["p50"],
+                       "backbone_runs_per_frame": r["backbone_runs_per_frame"],
+                       "stages_p50_ms": {s: v["p50"] for s, v in r["stages"].items()}})
+    return points
+
+
+# ---- the whole benchmark ---------------------------------------------------------------------------
+def load_demo(clip_dir: str | Path = DEMO_DIR) -> tuple[list[np.ndarray], np.ndarray]:
+    """The demo clip's RGB frames (``frames/*.png``) and its spoken query (``query.wav``, 16 kHz)."""
+    clip_dir = Path(clip_dir)
+    paths = sorted((clip_dir / "frames").glob("*.png"))
+    if not paths:
+        raise FileNotFoundError(f"no frames/*.png in the demo clip {clip_dir}")
+    return [read_image(p) for p in paths], load_audio(clip_dir / "query.wav")
+
+
+def run_bench(bm: BenchModel, out_dir: str | Path, options: BenchOptions | None = None,
+              clip_dir: str | Path = DEMO_DIR, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run the benchmark, write ``bench.json``, ``bench.md`` and ``bench.png`` into ``out_dir``; returns
+    the report (``report["fps"][backend]``: FPS at the largest thread count)."""
+    import onnxruntime as ort
+
+    from export.onnx_export import export_model
+    from service.engine import Engine
+
+    options = options or BenchOptions()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    frames, query = load_demo(clip_dir)
+    i = bm.cfg.input
+    query_3s = np.resize(query, int(QUERY_SECONDS * i.sample_rate_hz)).astype(np.float32)  # tiled: [S]
+    report: dict[str, Any] = {
+        "config": bm.cfg.name, "weights": bm.source, "image_hw": [i.image_height, i.image_width],
+        "frames": options.frames, "warmup": options.warmup, "query_s": len(query) / i.sample_rate_hz,
+        "machine": {"cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine(),
+                    "torch": torch.__version__, "onnxruntime": ort.__version__},
+        "gemm_peak": {}, "runs": [], "export_s": {},
+    }
+    with tempfile.TemporaryDirectory(prefix="echotrack-bench-") as tmp:
+        exports: dict[str, Path] = {}
+        for backend in options.backends:
+            if backend == "torch":
+                continue
+            int8 = backend == "onnx-int8"
+            if bm.model_dir is not None and bm.model_dir_int8 == int8:
+                exports[backend] = bm.model_dir
+                continue
+            log(f"exporting {backend} ...")
+            t0 = time.perf_counter()
+            export_model(bm.model, bm.cfg, Path(tmp) / backend, int8=int8)
+            report["export_s"][backend] = time.perf_counter() - t0
+            exports[backend] = Path(tmp) / backend
+        for threads in options.threads:
+            report["gemm_peak"][str(threads)] = gemm_peak(threads)
+            for backend in options.backends:
+                log(f"{backend}, {threads} thread(s): {options.warmup} + {options.frames} frames ...")
+                if backend == "torch":
+                    r = bench_torch(bm.model, bm.cfg, frames, query, query_3s, threads, options)
+                else:
+                    r = bench_engine(Engine(exports[backend], threads=threads), frames, query, query_3s,
+                                     options.frames, options.warmup, options.audio_reps)
+                report["runs"].append({"backend": backend, "threads": threads, **r})
+        flops_tracks = int(np.median([r["live_tracks"]["median"] for r in report["runs"]]))
+        flops = stage_flops(bm.model, bm.cfg, frames[0], query_3s, flops_tracks)
+        report["flops"] = {"per_stage": flops, "decoder_tracks": flops_tracks, "audio_s": QUERY_SECONDS}
+        for run in report["runs"]:
+            peak = report["gemm_peak"][str(run["threads"])]["gflops"]
+            run["gflops"] = {s: {"achieved": flops[s] / (1e6 * run["stages"][s]["p50"]),
+                                 "share_of_peak": flops[s] / (1e6 * run["stages"][s]["p50"]) / peak}
+                             for s in ("audio_encode", "backbone", "fusion", "decoder")}
+            frame_flops = sum(flops[s] for s in FRAME_STAGES)
+            run["gflops"]["frame"] = {"achieved": frame_flops / (1e6 * run["frame"]["p50"]),
+                                      "share_of_peak": frame_flops / (1e6 * run["frame"]["p50"]) / peak}
+        top = max(options.threads)
+        report["fps"] = {r["backend"]: r["fps"] for r in report["runs"] if r["threads"] == top}
+        report["ratios"] = _ratios(report["runs"])
+        if bm.cfg.name == "edge":
+            report["targets"] = _edge_targets(report)
+        if options.scaling:
+            scaling_backend = "onnx" if "onnx" in exports else next(iter(exports), None)
+            if scaling_backend is None:
+                log("scaling curves skipped: they run on ONNX Runtime (add the onnx backend)")
+            else:
+                log(f"scaling curves ({scaling_backend}, {top} thread(s)) ...")
+                engine = Engine(exports[scaling_backend], threads=top)
+                report["scaling"] = {
+                    "backend": scaling_backend, "threads": top, "frames_per_point": options.scaling_frames,
+                    "resolution": scale_resolution(bm, exports[scaling_backend], frames, query, top, options,
+                                                   Path(tmp)),
+                    "tracks": scale_tracks(engine, frames[0], query, options),
+                    "audio_length": scale_audio(engine, frames, query, options),
+                    "queries": scale_queries(engine, frames, query, options),
+                }
+    (out_dir / "bench.json").write_text(json.dumps(report, indent=2))
+    (out_dir / "bench.md").write_text(format_markdown(report))
+    if "scaling" in report:
+        plot_scaling(report, out_dir / "bench.png")
+    return report
+
+
+def _ratios(runs: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """FPS ratios at each thread count: onnx/torch, onnx-int8/onnx, onnx-int8/torch."""
+    fps = {(r["backend"], r["threads"]): r["fps"] for r in runs}
+    ratios: dict[str, dict[str, float]] = {}
+    for num, den in (("onnx", "torch"), ("onnx-int8", "onnx"), ("onnx-int8", "torch")):
+        for (backend, threads), value in fps.items():
+            if backend == num and (den, threads) in fps:
+                ratios.setdefault(f"{num}/{den}", {})[str(threads)] = value / fps[(den, threads)]
+    return ratios
+
+
+def _edge_targets(report: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Issue 4's targets for ``edge`` on 2 threads, where measured (``met``: the measured value reaches it)."""
+    runs = {(r["backend"], r["threads"]): r for r in report["runs"]}
+    targets = {}
+    if ("onnx", 2) in runs:
+        fps = runs[("onnx", 2)]["fps"]
+        targets["onnx_fp32_fps_2_threads"] = {"target": ">= 20", "value": fps, "met": fps >= 20}
+        audio = runs[("onnx", 2)]["stages"]["audio_encode"]["p50"]
+        targets["audio_encode_3s_ms"] = {"target": "<= 30", "value": audio, "met": audio <= 30}
+    for key, name, bound in (("onnx/torch", "onnx_over_torch", 1.5), ("onnx-int8/onnx", "int8_over_fp32", 1.3)):
+        value = report["ratios"].get(key, {}).get("2")
+        if value is not None:
+            targets[name] = {"target": f">= {bound}", "value": value, "met": value >= bound}
+    return targets
+
+
+# ---- output ----------------------------------------------------------------------------------------
+def format_markdown(report: dict[str, Any]) -> str:
+    """The report as markdown tables: latency per stage, FPS, GFLOP/s, ratios, scaling curves."""
+    h, w = report["image_hw"]
+    lines = [f"## echotrack bench: `{report['config']}` ({h}x{w}), {report['weights']}", "",
+             f"{report['frames']} measured frames (+{report['warmup']} warm-up) of the demo clip; audio encode "
+             f"on {QUERY_SECONDS:g} s of speech; {report['machine']['cpu_count']} CPUs, torch "
+             f"{report['machine']['torch']}, onnxruntime {report['machine']['onnxruntime']}.", "",
+             "Latency in ms, p50 / p90 / p99; FPS = 1000 / p50 of the whole frame (mean in brackets).", "",
+             "| backend | threads | " + " | ".join(STAGES) + " | frame | FPS |",
+             "|---|---:|" + "---:|" * (len(STAGES) + 2)]
+    for r in report["runs"]:
+        cells = [" / ".join(f"{r['stages'][s][p]:.1f}" for p in ("p50", "p90", "p99")) if s in r["stages"] else "-"
+                 for s in STAGES]
+        frame = " / ".join(f"{r['frame'][p]:.1f}" for p in ("p50", "p90", "p99"))
+        lines.append(f"| {r['backend']} | {r['threads']} | " + " | ".join(cells)
+                     + f" | {frame} | **{r['fps']:.1f}** ({r['fps_mean']:.1f}) |")
+    flops = report["flops"]["per_stage"]
+    lines += ["", "Achieved GFLOP/s per stage (FLOPs counted on the eager model: "
+              + ", ".join(f"{s} {flops[s] / 1e9:.2f}" for s in ("audio_encode", "backbone", "fusion", "decoder"))
+              + f" GFLOP; decoder with {report['flops']['decoder_tracks']} tracks) and share of the "
+              f"{GEMM_SIZE}x{GEMM_SIZE} fp32 GEMM peak "
+              + ", ".join(f"{v['gflops']:.1f} GFLOP/s at {t} thread(s)" for t, v in report["gemm_peak"].items())
+              + ".", "",
+              "| backend | threads | audio_encode | backbone | fusion | decoder | frame |",
+              "|---|---:|---:|---:|---:|---:|---:|"]
+    for r in report["runs"]:
+        cells = [f"{r['gflops'][s]['achieved']:.1f} ({100 * r['gflops'][s]['share_of_peak']:.0f}%)"
+                 if s in r["stages"] or s == "frame" else "-"
+                 for s in ("audio_encode", "backbone", "fusion", "decoder", "frame")]
+        lines.append(f"| {r['backend']} | {r['threads']} | " + " | ".join(cells) + " |")
+    if report["ratios"]:
+        lines += ["", "| FPS ratio | " + " | ".join(f"{t} thread(s)" for t in sorted(
+            {t for v in report["ratios"].values() for t in v})) + " |"]
+        columns = sorted({t for v in report["ratios"].values() for t in v})
+        lines.append("|---|" + "---:|" * len(columns))
+        for name, values in report["ratios"].items():
+            lines.append(f"| {name} | " + " | ".join(f"{values[t]:.2f}x" if t in values else "-" for t in columns)
+                         + " |")
+    if report.get("targets"):
+        lines += ["", "| target (issue 4, edge, 2 threads) | required | measured | met |", "|---|---|---:|---|"]
+        for name, t in report["targets"].items():
+            lines.append(f"| {name} | {t['target']} | {t['value']:.2f} | {'yes' if t['met'] else 'no'} |")
+    if "scaling" in report:
+        lines += _scaling_markdown(report["scaling"])
+    return "\n".join(lines) + "\n"
+
+
+def _scaling_markdown(s: dict[str, Any]) -> list[str]:
+    lines = ["", f"### Scaling ({s['backend']}, {s['threads']} thread(s), {s['frames_per_point']} frames per point)",
+             "", "| input HxW | frame p50 ms | FPS |", "|---|---:|---:|"]
+    lines += [f"| {p['image_hw'][0]}x{p['image_hw'][1]} | {p['frame_p50_ms']:.1f} | {p['fps']:.1f} |"
+              for p in s["resolution"]]
+    lines += ["", "| live tracks T | decoder p50 ms | decoder p90 ms |", "|---:|---:|---:|"]
+    lines += [f"| {p['tracks']} | {p['decoder_p50_ms']:.2f} | {p['decoder_p90_ms']:.2f} |" for p in s["tracks"]]
+    lines += ["", "| audio s | audio tokens | audio encode p50 ms | frame p50 ms | FPS |", "|---:|---:|---:|---:|---:|"]
+    lines += [f"| {p['seconds']:g} | {p['audio_tokens']} | {p['audio_encode_p50_ms']:.1f} | {p['frame_p50_ms']:.1f} "
+              f"| {p['fps']:.1f} |" for p in s["audio_length"]]
+    lines += ["", "| queries | frame p50 ms | FPS | backbone runs / frame |", "|---:|---:|---:|---:|"]
+    lines += [f"| {p['queries']} | {p['frame_p50_ms']:.1f} | {p['fps']:.1f} | {p['backbone_runs_per_frame']:g} |"
+              for p in s["queries"]]
+    return lines
+
+
+def plot_scaling(report: dict[str, Any], path: str | Path) -> Path:
+    """The four scaling curves, one panel each, as a PNG (matplotlib, Agg)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    s = report["scaling"]
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.6), constrained_layout=True)
+    res = s["resolution"]
+    axes[0].plot([p["image_hw"][0] * p["image_hw"][1] / 1e3 for p in res], [p["fps"] for p in res], "o-")
+    for p in res:
+        axes[0].annotate(f"{p['image_hw'][0]}x{p['image_hw'][1]}",
+                         (p["image_hw"][0] * p["image_hw"][1] / 1e3, p["fps"]), fontsize=8)
+    axes[0].set(xlabel="input pixels (thousands)", ylabel="FPS", title="input resolution")
+    axes[1].plot([p["tracks"] for p in s["tracks"]], [p["decoder_p50_ms"] for p in s["tracks"]], "o-")
+    axes[1].set(xlabel="live tracks T", ylabel="decoder p50 (ms)", title="live tracks")
+    audio = s["audio_length"]
+    axes[2].plot([p["seconds"] for p in audio], [p["audio_encode_p50_ms"] for p in audio], "o-", label="audio encode")
+    axes[2].plot([p["seconds"] for p in audio], [p["frame_p50_ms"] for p in audio], "s--", label="per frame")
+    axes[2].set(xlabel="audio length (s)", ylabel="p50 (ms)", title="audio length")
+    axes[2].legend(fontsize=8)
+    axes[3].plot([p["queries"] for p in s["queries"]], [p["fps"] for p in s["queries"]], "o-")
+    axes[3].set(xlabel="concurrent queries", ylabel="FPS", title="queries on one stream")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"echotrack bench: {report['config']}, {s['backend']}, {s['threads']} thread(s)")
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# ---- CLI -------------------------------------------------------------------------------------------
+def load_bench_model(weights: str | None = None, config: str | None = None,
+                     model_dir: str | None = None) -> BenchModel:
+    """The model to benchmark: trained ``weights`` (a run, ``model.pt`` or ``default``), an untrained
+    ``config`` preset (latency does not depend on the weights), or an exported ``model_dir`` (its
+    source checkpoint, when the manifest names one that exists, for the eager and re-exported backends)."""
+    from model.echotrack import build_echotrack
+    from model.train import WEIGHTS, load_trained
+
+    if config is not None:
+        from echotrack.config import load_config
+
+        cfg = load_config(config)
+        torch.manual_seed(cfg.train.seed)
+        return BenchModel(build_echotrack(cfg).eval(), cfg, f"random init ({cfg.name})")
+    if model_dir is not None:
+        from service.engine import read_manifest
+
+        manifest = read_manifest(model_dir)
+        checkpoint = (manifest.get("source_checkpoint") or {}).get("path")
+        int8 = bool(manifest.get("int8", False))
+        if checkpoint is not None:
+            path = Path(checkpoint) if Path(checkpoint).is_absolute() else Path(model_dir) / checkpoint
+            if path.exists():
+                model, cfg = load_trained(path)
+                return BenchModel(model, cfg, str(path), Path(model_dir), int8)
+        cfg = EchoTrackConfig.from_dict(manifest["config"])
+        torch.manual_seed(cfg.train.seed)
+        return BenchModel(build_echotrack(cfg).eval(), cfg,
+                          f"{model_dir} (eager and re-exported backends: random init, no source checkpoint)",
+                          Path(model_dir), int8)
+    from echotrack.models import resolve_weights
+
+    path = resolve_weights(weights)
+    model, cfg = load_trained(path)
+    return BenchModel(model, cfg, str(path / WEIGHTS if path.is_dir() else path))
+
+
+def _int_list(text: str, name: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise ValueError(f"{name} must be comma-separated integers, got {text!r}") from None
+
+
+def bench_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    """``echotrack bench``: build the options, run, print the markdown and where the files are."""
+    options = BenchOptions(
+        backends=tuple(b.strip() for b in args.backends.split(",") if b.strip()),
+        threads=_int_list(args.threads, "--threads"), frames=args.frames, warmup=args.warmup,
+        scaling=args.scaling,
+    )
+    bm = load_bench_model(args.weights, args.config, args.model)
+    report = run_bench(bm, args.out, options)
+    out = Path(args.out)
+    print(format_markdown(report))
+    print(f"JSON: {out / 'bench.json'}")
+    print(f"markdown: {out / 'bench.md'}")
+    if "scaling" in report:
+        print(f"plot: {out / 'bench.png'}")
+    return report

@@ -1,0 +1,83 @@
+"""The CPU benchmark (export/bench.py): the report's structure and files on the tiny preset, the
+statistics against closed forms, the GEMM peak's FLOP count, and the CLI wiring. No timing assertions."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from echotrack.cli import build_parser
+from echotrack.config import load_config
+from export.bench import BenchModel, BenchOptions, _count_flops, latency_stats, run_bench
+from model.echotrack import build_echotrack
+
+
+def test_latency_stats_closed_form():
+    stats = latency_stats(np.arange(1, 102, dtype=float))  # 1 .. 101: percentile k is 1 + k
+    assert stats["p50"] == pytest.approx(51.0)
+    assert stats["p90"] == pytest.approx(91.0)
+    assert stats["p99"] == pytest.approx(100.0)
+    assert stats["mean"] == pytest.approx(51.0)
+    assert stats["n"] == 101
+
+
+def test_flop_count_of_a_linear_layer():
+    layer = torch.nn.Linear(16, 8)
+    x = torch.randn(5, 16)
+    assert _count_flops(lambda: layer(x)) == 2 * 5 * 16 * 8  # multiply-adds of a [5, 16] x [16, 8] GEMM
+
+
+def test_options_reject_unknown_backend():
+    with pytest.raises(ValueError, match="backends"):
+        BenchOptions(backends=("torch", "tensorrt"))
+    with pytest.raises(ValueError, match="threads"):
+        BenchOptions(threads=(0,))
+
+
+def test_cli_parses_bench():
+    args = build_parser().parse_args(["bench", "--config", "tiny", "--backends", "torch,onnx", "--threads", "1",
+                                      "--frames", "4", "--out", "x", "--no-scaling"])
+    assert (args.config, args.backends, args.threads, args.frames, args.scaling) == ("tiny", "torch,onnx", "1", 4,
+                                                                                     False)
+
+
+def test_run_bench_tiny(tmp_path):
+    cfg = load_config("tiny")
+    torch.manual_seed(0)
+    bm = BenchModel(build_echotrack(cfg).eval(), cfg, "random init (tiny)")
+    options = BenchOptions(backends=("torch", "onnx"), threads=(1,), frames=3, warmup=1, audio_reps=2,
+                           scaling_frames=2, resolutions_hw=((64, 96),), tracks=(0, 5), audio_seconds=(1.0, 2.0),
+                           queries=(1, 2))
+    report = run_bench(bm, tmp_path, options, log=lambda _: None)
+
+    saved = json.loads((tmp_path / "bench.json").read_text())
+    assert saved["fps"].keys() == {"torch", "onnx"}
+    assert all(v > 0 for v in saved["fps"].values())
+    assert [(r["backend"], r["threads"]) for r in saved["runs"]] == [("torch", 1), ("onnx", 1)]
+    for run in saved["runs"]:
+        assert set(run["stages"]) == {"audio_encode", "preprocess", "backbone", "fusion", "decoder", "lifecycle"}
+        for stats in [*run["stages"].values(), run["frame"]]:
+            assert stats["p50"] <= stats["p90"] <= stats["p99"]
+        assert run["frame"]["n"] == 3
+        # the whole frame includes every per-frame stage
+        assert run["frame"]["p50"] >= 0.9 * sum(run["stages"][s]["p50"] for s in ("backbone", "fusion", "decoder"))
+        assert set(run["gflops"]) == {"audio_encode", "backbone", "fusion", "decoder", "frame"}
+    assert saved["gemm_peak"]["1"]["gflops"] > 0
+    assert saved["ratios"]["onnx/torch"]["1"] == pytest.approx(saved["fps"]["onnx"] / saved["fps"]["torch"])
+    assert saved["flops"]["per_stage"]["backbone"] > 0
+
+    scaling = saved["scaling"]
+    assert [p["image_hw"] for p in scaling["resolution"]] == [[64, 96]]
+    assert [p["tracks"] for p in scaling["tracks"]] == [0, 5]
+    assert [p["seconds"] for p in scaling["audio_length"]] == [1.0, 2.0]
+    assert scaling["audio_length"][0]["audio_tokens"] < scaling["audio_length"][1]["audio_tokens"]
+    assert [p["queries"] for p in scaling["queries"]] == [1, 2]
+    assert all(p["backbone_runs_per_frame"] == 1 for p in scaling["queries"])  # shared by the queries
+
+    markdown = (tmp_path / "bench.md").read_text()
+    assert "| torch | 1 |" in markdown and "| onnx | 1 |" in markdown
+    assert (tmp_path / "bench.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert report["fps"] == saved["fps"]
