@@ -401,7 +401,7 @@ def run_bench(bm: BenchModel, out_dir: str | Path, options: BenchOptions | None 
             report["export_s"][backend] = time.perf_counter() - t0
             exports[backend] = Path(tmp) / backend
         for threads in options.threads:
-            report["gemm_peak"][str(threads)] = gemm_peak(threads)
+            before = gemm_peak(threads)
             for backend in options.backends:
                 log(f"{backend}, {threads} thread(s): {options.warmup} + {options.frames} frames ...")
                 if backend == "torch":
@@ -410,6 +410,10 @@ def run_bench(bm: BenchModel, out_dir: str | Path, options: BenchOptions | None 
                     r = bench_engine(Engine(exports[backend], threads=threads), frames, query, query_3s,
                                      options.frames, options.warmup, options.audio_reps)
                 report["runs"].append({"backend": backend, "threads": threads, **r})
+            # measured before and after the runs: on a shared machine the better of the two is the peak
+            after = gemm_peak(threads)
+            report["gemm_peak"][str(threads)] = {**max(before, after, key=lambda g: g["gflops"]),
+                                                 "gflops_before": before["gflops"], "gflops_after": after["gflops"]}
         flops_tracks = int(np.median([r["live_tracks"]["median"] for r in report["runs"]]))
         flops = stage_flops(bm.model, bm.cfg, frames[0], query_3s, flops_tracks)
         report["flops"] = {"per_stage": flops, "decoder_tracks": flops_tracks, "audio_s": QUERY_SECONDS}
@@ -491,7 +495,7 @@ def format_markdown(report: dict[str, Any]) -> str:
                  for s in STAGES]
         frame = " / ".join(f"{r['frame'][p]:.1f}" for p in ("p50", "p90", "p99"))
         lines.append(f"| {r['backend']} | {r['threads']} | " + " | ".join(cells)
-                     + f" | {frame} | **{r['fps']:.1f}** ({r['fps_mean']:.1f}) |")
+                     + f" | {frame} | **{_fps(r['fps'])}** ({_fps(r['fps_mean'])}) |")
     flops = report["flops"]["per_stage"]
     lines += ["", "Achieved GFLOP/s per stage (FLOPs counted on the eager model: "
               + ", ".join(f"{s} {flops[s] / 1e9:.2f}" for s in ("audio_encode", "backbone", "fusion", "decoder"))
@@ -523,10 +527,14 @@ def format_markdown(report: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _fps(fps: float) -> str:
+    return f"{fps:.1f}" if fps >= 10 else f"{fps:.3g}"
+
+
 def _scaling_markdown(s: dict[str, Any]) -> list[str]:
     lines = ["", f"### Scaling ({s['backend']}, {s['threads']} thread(s), {s['frames_per_point']} frames per point)",
              "", "| input HxW | frame p50 ms | FPS |", "|---|---:|---:|"]
-    lines += [f"| {p['image_hw'][0]}x{p['image_hw'][1]} | {p['frame_p50_ms']:.1f} | {p['fps']:.1f} |"
+    lines += [f"| {p['image_hw'][0]}x{p['image_hw'][1]} | {p['frame_p50_ms']:.1f} | {_fps(p['fps'])} |"
               for p in s["resolution"]]
     lines += ["", "| live tracks T | decoder p50 ms | decoder p90 ms |", "|---:|---:|---:|"]
     lines += [f"| {p['tracks']} | {p['decoder_p50_ms']:.2f} | {p['decoder_p90_ms']:.2f} |" for p in s["tracks"]]
@@ -564,6 +572,7 @@ def plot_scaling(report: dict[str, Any], path: str | Path) -> Path:
     axes[3].plot([p["queries"] for p in s["queries"]], [p["fps"] for p in s["queries"]], "o-")
     axes[3].set(xlabel="concurrent queries", ylabel="FPS", title="queries on one stream")
     for ax in axes:
+        ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
     fig.suptitle(f"echotrack bench: {report['config']}, {s['backend']}, {s['threads']} thread(s)")
     path = Path(path)

@@ -31,6 +31,7 @@ def main() -> None:
     p.add_argument("--test-command", required=True, help="the echotrack synth command of the test set")
     p.add_argument("--train-command", required=True)
     p.add_argument("--eval-command", required=True)
+    p.add_argument("--eval-note", default="", help="what the evaluated model was, if not the bundled export")
     p.add_argument("--out", type=Path, default=DEFAULT_DIR)
     args = p.parse_args()
 
@@ -62,6 +63,12 @@ Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `e
 - trained for {len(epochs)} epochs ({state['epoch']} in the checkpoint), {hours:.2f} h of wall time on a
   2-core CPU (shared with other work while it ran)
 
+## Status
+
+{"Reaches" if report["HOTA"] >= 50 else "Does not reach"} the project's target of HOTA >= 50 on this test set
+(HOTA {report["HOTA"]:.2f}).{" It is a checkpoint of a run still in progress (see DEVELOPERS.md to continue it and refresh"
+" this bundle)." if report["HOTA"] < 50 else ""}
+
 ## Reproduce
 
 ```bash
@@ -78,6 +85,9 @@ Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `e
 {loss_rows}
 
 ## Test metrics (Echo-Synth test set: unseen seed, voices, speeds and noise)
+
+Thresholds as in the paper: class score > {state['config']['tracker']['det_threshold']}, refer score >
+{state['config']['tracker']['refer_threshold']}. {args.eval_note}
 
 {_table(rows)}
 """

@@ -65,7 +65,8 @@ def test_run_bench_tiny(tmp_path):
         # the whole frame includes every per-frame stage
         assert run["frame"]["p50"] >= 0.9 * sum(run["stages"][s]["p50"] for s in ("backbone", "fusion", "decoder"))
         assert set(run["gflops"]) == {"audio_encode", "backbone", "fusion", "decoder", "frame"}
-    assert saved["gemm_peak"]["1"]["gflops"] > 0
+    peak = saved["gemm_peak"]["1"]
+    assert peak["gflops"] == max(peak["gflops_before"], peak["gflops_after"]) > 0
     assert saved["ratios"]["onnx/torch"]["1"] == pytest.approx(saved["fps"]["onnx"] / saved["fps"]["torch"])
     assert saved["flops"]["per_stage"]["backbone"] > 0
 
