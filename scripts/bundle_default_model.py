@@ -53,6 +53,11 @@ def main() -> None:
         f"| {r['epoch']} | {float(r['loss']):.3f} | {float(r['seconds'] or 0) / 60:.1f} |" for r in epochs
     )
     params = sum(v.numel() for v in state["model"].values())
+    met = report["HOTA"] >= 50
+    status = (f"{'Reaches' if met else 'Does not reach'} the project's target of HOTA >= 50 on this test set "
+              f"(HOTA {report['HOTA']:.2f}).")
+    if not met:
+        status += " It is a checkpoint of a run still in progress (DEVELOPERS.md: continue it, refresh this bundle)."
     card = f"""# Default model: EchoTrack `edge`, trained on Echo-Synth
 
 Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `echotrack eval`'s
@@ -65,9 +70,7 @@ Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `e
 
 ## Status
 
-{"Reaches" if report["HOTA"] >= 50 else "Does not reach"} the project's target of HOTA >= 50 on this test set
-(HOTA {report["HOTA"]:.2f}).{" It is a checkpoint of a run still in progress (see DEVELOPERS.md to continue it and refresh"
-" this bundle)." if report["HOTA"] < 50 else ""}
+{status}
 
 ## Reproduce
 
