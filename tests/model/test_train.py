@@ -1,4 +1,5 @@
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -70,7 +71,11 @@ def test_data_parallel_with_torchrun_two_processes(synth_data, tmp_path):
     cfg_path = tmp_path / "tiny.json"
     _cfg().to_json(cfg_path)
     out = tmp_path / "ddp"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29533",
+    with socket.socket() as sock:  # a free loopback port for the rendezvous
+        sock.bind(("127.0.0.1", 0))
+        port = str(sock.getsockname()[1])
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+           "--master_port", port,
            "-m", "echotrack.cli", "train", "--config", str(cfg_path), "--data", str(synth_data),
            "--out", str(out), "--epochs", "1", "--clips-per-epoch", "4", "--threads", "1", "--no-progress"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
