@@ -17,7 +17,6 @@ A shape lists ints and symbolic names (``"M"``, ``"T"``, ``"T + 8"``), as the ON
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -25,18 +24,7 @@ from typing import Any
 import onnx
 
 from echotrack.config import EchoTrackConfig
-
-FORMAT_VERSION = 1
-MANIFEST = "manifest.json"
-
-
-def file_sha256(path: str | Path, chunk_bytes: int = 1 << 20) -> str:
-    """Hex sha256 of a file, read in chunks."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(chunk_bytes):
-            digest.update(chunk)
-    return digest.hexdigest()
+from echotrack.model_format import FORMAT_VERSION, MANIFEST, file_sha256  # noqa: F401 (re-exported)
 
 
 def _value_info(value: onnx.ValueInfoProto) -> dict[str, Any]:

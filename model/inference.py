@@ -14,7 +14,7 @@ import torch
 
 from echotrack.config import EchoTrackConfig
 from echotrack.preprocess import preprocess_rgb
-from echotrack.tracking import ReferredTrack, TrackLifecycle
+from echotrack.tracking import ReferredTrack, TrackLifecycle, box_cxcywh_to_xyxy_px
 from model.echotrack import EchoTrack, TrackQueries
 
 
@@ -111,9 +111,8 @@ def predict_split(tracker: TorchTracker, root, split: str, pred_dir, progress: b
             height, width = rgb.shape[:2]
             for key, referred in tracker.step(rgb).items():
                 for r in referred:
-                    cx, cy, w, h = r.box_cxcywh.tolist()
-                    rows[key].append([frame + 1, r.track_id, (cx - w / 2) * width, (cy - h / 2) * height,
-                                      w * width, h * height, 1, 1, 1])
+                    x0, y0, x1, y1 = box_cxcywh_to_xyxy_px(r.box_cxcywh, (width, height))[0].tolist()
+                    rows[key].append([frame + 1, r.track_id, x0, y0, x1 - x0, y1 - y0, 1, 1, 1])
             bar.update(1)
         for key, seq_rows in rows.items():
             write_mot(pred_dir / f"{key}.txt", seq_rows)

@@ -24,7 +24,6 @@ This module imports no torch (ARCHITECTURE.md, invariant 1): numpy, onnxruntime 
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from dataclasses import dataclass, field
@@ -36,11 +35,10 @@ import onnxruntime as ort
 
 from echotrack.audio import AudioError, check_duration
 from echotrack.config import EchoTrackConfig
+from echotrack.model_format import FORMAT_VERSION, MANIFEST, file_sha256
 from echotrack.preprocess import preprocess_rgb
 from echotrack.tracking import ReferredTrack, TrackLifecycle
 
-MANIFEST = "manifest.json"
-FORMAT_VERSION = 1
 GRAPHS = {  # name -> (inputs, outputs): the contract of export/onnx_export.py
     "audio_encoder": (["waveform_16k"], ["audio_features", "audio_padding_mask"]),
     "backbone": (["image"], ["visual_tokens"]),
@@ -75,14 +73,6 @@ class FrameResult:
     timings_ms: dict[str, float]  # preprocess, backbone, fusion, decoder, lifecycle (summed over queries)
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(1 << 20):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 def read_manifest(model_dir: str | Path, verify: bool = True) -> dict[str, Any]:
     """``<model_dir>/manifest.json``, checked: format version, the four graphs, and (``verify``) each
     file's sha256. Raises ``FileNotFoundError`` for a missing directory / file, ``EngineError`` otherwise."""
@@ -106,7 +96,7 @@ def read_manifest(model_dir: str | Path, verify: bool = True) -> dict[str, Any]:
         file = model_dir / graphs[name]["file"]
         if not file.is_file():
             raise FileNotFoundError(f"graph file {file} listed in {path} not found")
-        if verify and _sha256(file) != graphs[name]["sha256"]:
+        if verify and file_sha256(file) != graphs[name]["sha256"]:
             raise EngineError(f"graph file {file} does not match the sha256 in {path} "
                               "(modified or corrupted; re-export the model)")
     return manifest
