@@ -81,6 +81,12 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
     p.add_argument("--clips-per-epoch", type=int, default=None, help="clips sampled per epoch (default: all)")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a config field, e.g. --set fusion.kind=xattn (repeatable; VALUE is JSON "
+                        "or a plain string)")
+    p.add_argument("--speech-init", default=None, metavar="RUN",
+                   help="start the audio encoder (and its word head) from another run's checkpoint instead of "
+                        "running the speech warm-up (runs that differ only elsewhere share one warm-up)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

@@ -73,10 +73,11 @@ class InputConfig:
 
 @dataclass
 class BackboneConfig:
-    """ResNet with torchvision parameter names and frozen BatchNorm (Sec. 3.1)."""
+    """ResNet with torchvision parameter names (Sec. 3.1); frozen BatchNorm or, from scratch, GroupNorm."""
 
     depth: int = 50  # 18, 34 or 50
     base_width: int = 64  # channels of conv1/layer1; 64 is torchvision's, smaller widths are for `edge`
+    norm: str = "frozen_bn"  # "frozen_bn" (DETR, for ImageNet weights) or "group_norm" (trained from scratch)
     weights_path: str | None = None  # torchvision-format state dict (.pth); None trains from scratch
     train_backbone: bool = True  # False freezes every backbone parameter
     lr_multiplier: float = 0.1  # backbone lr = lr * lr_multiplier (1e-5 with lr 1e-4, as in MOTR)
@@ -85,6 +86,10 @@ class BackboneConfig:
         if self.depth not in (18, 34, 50):
             _fail(f"{prefix}.depth", f"must be 18, 34 or 50, got {self.depth!r}")
         _positive(prefix, self, "base_width")
+        _choice(prefix, self, "norm", ("frozen_bn", "group_norm"))
+        if self.norm == "group_norm" and self.weights_path is not None:
+            _fail(f"{prefix}.norm", "torchvision weights need 'frozen_bn' (their BatchNorm statistics "
+                  "do not fit GroupNorm); use group_norm only for a backbone trained from scratch")
         if self.base_width % 8:
             _fail(f"{prefix}.base_width", f"must be a multiple of 8, got {self.base_width}")
 
@@ -110,11 +115,17 @@ class QueryEncoderConfig:
     conv_stride: tuple[int, ...] = (5, 2, 2, 2, 2, 2, 2)
     num_conv_pos_embeddings: int = 128
     num_conv_pos_embedding_groups: int = 16
+    # From-scratch HuBERT only (a pretrained one keeps its own): "group" is HuBERT-Base's normalisation of
+    # the conv feature extractor (first layer only); "layer" normalises every conv layer, and
+    # stable_layer_norm puts LayerNorm before each transformer block -- both train much faster from scratch.
+    feat_extract_norm: str = "group"
+    stable_layer_norm: bool = False
     vocab_size: int = 30522  # text mode only (BERT's vocabulary size)
     max_text_tokens: int = 32  # text mode only
 
     def validate(self, prefix: str = "query_encoder") -> None:
         _choice(prefix, self, "kind", ("hubert", "text"))
+        _choice(prefix, self, "feat_extract_norm", ("group", "layer"))
         _positive(prefix, self, "hidden_size", "num_layers", "num_heads", "intermediate_size")
         if self.hidden_size % self.num_heads:
             _fail(f"{prefix}.num_heads", f"hidden_size {self.hidden_size} is not divisible by {self.num_heads}")
@@ -256,9 +267,20 @@ class TrainConfig:
     # MOTR-style noise on track queries during training: random drop and false positives.
     track_drop_prob: float = 0.1
     track_fp_prob: float = 0.1
+    # Bag-of-words warm-up of a from-scratch audio encoder before the first epoch (model/speech_warmup.py).
+    speech_warmup_steps: int = 0
+    speech_warmup_lr: float = 1e-3
+    speech_warmup_batch: int = 8
+    speech_aux_weight: float = 0.0  # > 0 keeps the bag-of-words loss on every clip's query
 
     def validate(self, prefix: str = "train") -> None:
-        _positive(prefix, self, "epochs", "clip_frames", "batch_size", "lr_drop_epoch")
+        _positive(prefix, self, "epochs", "clip_frames", "batch_size", "lr_drop_epoch", "speech_warmup_batch")
+        if not isinstance(self.speech_warmup_steps, int) or self.speech_warmup_steps < 0:
+            _fail(f"{prefix}.speech_warmup_steps", f"must be a non-negative integer, got {self.speech_warmup_steps!r}")
+        if self.speech_aux_weight < 0:
+            _fail(f"{prefix}.speech_aux_weight", "must be >= 0")
+        if self.speech_warmup_lr <= 0:
+            _fail(f"{prefix}.speech_warmup_lr", "must be > 0")
         if self.lr <= 0:
             _fail(f"{prefix}.lr", "must be > 0")
         if self.clip_frames < 1:
@@ -294,6 +316,10 @@ class EchoTrackConfig:
         self.loss.validate()
         self.tracker.validate()
         self.train.validate()
+        speech = self.train.speech_warmup_steps or self.train.speech_aux_weight
+        if speech and (self.query_encoder.kind != "hubert" or self.query_encoder.freeze):
+            _fail("train.speech_warmup_steps", "the speech warm-up and aux loss train a from-scratch HuBERT: "
+                  "they need query_encoder.kind 'hubert' and query_encoder.freeze false (or set both to 0)")
         if self.tracker.keep_threshold > self.tracker.det_threshold:
             _fail("tracker.keep_threshold", "must not exceed tracker.det_threshold")
 

@@ -1,4 +1,4 @@
-"""Visual encoder: ResNet with frozen BatchNorm and Deformable DETR's multi-scale input projection.
+"""Visual encoder: ResNet (frozen BatchNorm or GroupNorm) and Deformable DETR's multi-scale input projection.
 
 Paper Sec. 3.1 ("Audio-video Encoding"): each frame is encoded by a ResNet-50 into the visual features
 V. As in Deformable DETR (which EchoTrack decodes with), the encoder sees 4 feature levels: the outputs
@@ -9,6 +9,12 @@ The ResNet is written here (no torchvision dependency) with torchvision's exact 
 (``conv1``, ``bn1``, ``layer1.0.conv1``, ``layer2.0.downsample.0`` / ``.1``, ...), so a torchvision
 ImageNet state dict (``.pth``) loads key for key through :func:`load_torchvision_state_dict`.
 ``base_width`` scales every channel width (64 is torchvision's), for the small ``edge`` variant.
+
+Normalisation (``backbone.norm``): ``frozen_bn`` is DETR's frozen BatchNorm, right for ImageNet weights;
+a network trained from scratch (no weights can reach our machines) needs trainable normalisation that
+works at batch size 1, so the ``edge`` preset uses ``group_norm`` (GroupNorm, Wu & He 2018) and trains the
+whole ResNet, stem included. The stem (``conv1``, ``bn1``, ``layer1``) is frozen only when pretrained
+weights are loaded, as in DETR.
 """
 
 from __future__ import annotations
@@ -53,6 +59,14 @@ class FrozenBatchNorm2d(nn.Module):
 
     def extra_repr(self) -> str:
         return f"{self.weight.shape[0]}, eps={self.eps}"
+
+
+def group_norm(num_channels: int) -> nn.GroupNorm:
+    """GroupNorm with up to 32 groups (Wu & He 2018); parameters named ``weight`` / ``bias`` like BatchNorm."""
+    return nn.GroupNorm(_num_groups(num_channels), num_channels)
+
+
+NORM_LAYERS: dict[str, NormLayer] = {"frozen_bn": FrozenBatchNorm2d, "group_norm": group_norm}
 
 
 def _conv3x3(in_channels: int, out_channels: int, stride: int = 1) -> nn.Conv2d:
@@ -206,19 +220,21 @@ def load_torchvision_state_dict(resnet: ResNet, path: str | Path) -> None:
 class Backbone(nn.Module):
     """ResNet returning stages 2-4 (strides 8, 16, 32) for the multi-scale deformable encoder.
 
-    ``train_backbone=False`` freezes every parameter. With ``train_backbone=True`` the stem
-    (``conv1``, ``bn1``) and ``layer1`` stay frozen anyway, as in DETR / Deformable DETR: low-level
-    filters transfer from ImageNet and training them costs memory for no gain.
+    ``train_backbone=False`` freezes every parameter. With ``train_backbone=True`` and ``freeze_stem``
+    the stem (``conv1``, ``bn1``) and ``layer1`` stay frozen, as in DETR / Deformable DETR: low-level
+    filters transfer from ImageNet and training them costs memory for no gain. A backbone trained from
+    scratch must train its stem too (``freeze_stem=False``): random frozen filters are a handicap.
     """
 
-    def __init__(self, resnet: ResNet, train_backbone: bool) -> None:
+    def __init__(self, resnet: ResNet, train_backbone: bool, freeze_stem: bool = True) -> None:
         super().__init__()
         self.body = resnet
         self.strides: list[int] = [8, 16, 32]
         self.num_channels: list[int] = resnet.stage_channels[1:]
         self.train_backbone = train_backbone
+        self.freeze_stem = freeze_stem
         for name, parameter in resnet.named_parameters():
-            trainable = train_backbone and name.startswith(("layer2.", "layer3.", "layer4."))
+            trainable = train_backbone and (not freeze_stem or name.startswith(("layer2.", "layer3.", "layer4.")))
             parameter.requires_grad_(trainable)
 
     def forward(self, images: Tensor) -> list[Tensor]:
@@ -277,11 +293,14 @@ class MultiScaleProjection(nn.Module):
 
 
 def build_backbone(cfg: EchoTrackConfig) -> Backbone:
-    """ResNet from ``cfg.backbone``, with torchvision weights from ``weights_path`` when set."""
-    resnet = ResNet(cfg.backbone.depth, cfg.backbone.base_width)
-    if cfg.backbone.weights_path is not None:
+    """ResNet from ``cfg.backbone``, with torchvision weights from ``weights_path`` when set.
+
+    The stem is frozen only on top of pretrained weights (module docstring)."""
+    resnet = ResNet(cfg.backbone.depth, cfg.backbone.base_width, NORM_LAYERS[cfg.backbone.norm])
+    pretrained = cfg.backbone.weights_path is not None
+    if pretrained:
         load_torchvision_state_dict(resnet, cfg.backbone.weights_path)
-    return Backbone(resnet, train_backbone=cfg.backbone.train_backbone)
+    return Backbone(resnet, train_backbone=cfg.backbone.train_backbone, freeze_stem=pretrained)
 
 
 def build_input_projection(cfg: EchoTrackConfig, backbone: Backbone) -> MultiScaleProjection:
@@ -291,6 +310,6 @@ def build_input_projection(cfg: EchoTrackConfig, backbone: Backbone) -> MultiSca
 
 
 __all__ = [
-    "Backbone", "BasicBlock", "Bottleneck", "FrozenBatchNorm2d", "MultiScaleProjection", "ResNet",
-    "build_backbone", "build_input_projection", "load_torchvision_state_dict",
+    "NORM_LAYERS", "Backbone", "BasicBlock", "Bottleneck", "FrozenBatchNorm2d", "MultiScaleProjection", "ResNet",
+    "build_backbone", "build_input_projection", "group_norm", "load_torchvision_state_dict",
 ]

@@ -11,6 +11,8 @@ follows no object (it must learn to let it die).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import Tensor
 
@@ -29,6 +31,7 @@ def clip_loss(
     track_drop_prob: float = 0.0,
     track_fp_prob: float = 0.0,
     generator: torch.Generator | None = None,
+    query_loss: Callable[[Tensor, Tensor], Tensor] | None = None,
 ) -> dict[str, Tensor]:
     """Loss of one clip.
 
@@ -36,6 +39,9 @@ def clip_loss(
         images: ``[T, 3, H, W]`` the clip's frames, normalised.
         query_inputs: what ``model.encode_query`` takes, batch 1 (``waveform_16k [1, S]``, mask).
         targets: one ``FrameTargets`` per frame.
+        query_loss: optional auxiliary loss on the encoded query, ``(features, padding_mask) -> scalar``
+            (already weighted; the speech bag-of-words term of ``model.speech_warmup``), returned as
+            ``"loss_words"`` and added to ``"loss"``.
     Returns:
         the criterion's loss dict averaged over frames; ``"loss"`` is the weighted total to minimise.
     """
@@ -66,7 +72,11 @@ def clip_loss(
                 keep_ids = torch.cat([keep_ids, keep_ids.new_full((1,), NO_OBJECT_ID)])
         tracks = out.carry(keep_idx)
         track_obj_ids = keep_ids
-    return criterion.clip_loss(frame_losses)
+    losses = criterion.clip_loss(frame_losses)
+    if query_loss is not None:
+        losses["loss_words"] = query_loss(audio, audio_mask)
+        losses["loss"] = losses["loss"] + losses["loss_words"]
+    return losses
 
 
 def _best_unmatched_detect_query(logits: Tensor, num_tracks: int, matched: Tensor) -> Tensor | None:

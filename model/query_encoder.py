@@ -31,6 +31,7 @@ import torch
 import transformers
 from torch import Tensor, nn
 
+from echotrack import text
 from echotrack.config import EchoTrackConfig, QueryEncoderConfig
 
 _NORM_EPS = 1e-7  # Wav2Vec2FeatureExtractor's do_normalize epsilon
@@ -162,8 +163,8 @@ def build_hubert(cfg: QueryEncoderConfig) -> transformers.HubertModel:
         conv_stride=list(cfg.conv_stride),
         num_conv_pos_embeddings=cfg.num_conv_pos_embeddings,
         num_conv_pos_embedding_groups=cfg.num_conv_pos_embedding_groups,
-        feat_extract_norm="group",  # HuBERT-Base's choice
-        do_stable_layer_norm=False,
+        feat_extract_norm=cfg.feat_extract_norm,  # "group" is HuBERT-Base's choice
+        do_stable_layer_norm=cfg.stable_layer_norm,
         apply_spec_augment=False,
         mask_time_prob=0.0,
         layerdrop=0.0,
@@ -193,15 +194,18 @@ def waveform_batch(waveforms: Sequence[np.ndarray | Tensor]) -> tuple[Tensor, Te
 
 
 class ByteTokenizer:
-    """Download-free tokenizer: UTF-8 bytes shifted by 3, with 0 = [PAD], 1 = [CLS], 2 = [SEP]."""
+    """Download-free tokenizer: UTF-8 bytes shifted by 3, with 0 = [PAD], 1 = [CLS], 2 = [SEP].
 
-    pad_id, cls_id, sep_id = 0, 1, 2
-    vocab_size = 256 + 3
+    The byte rule is ``echotrack.text.encode`` (torch-free, also run by the ONNX engine); this class adds
+    the batched tensors.
+    """
+
+    pad_id, cls_id, sep_id = text.PAD_ID, text.CLS_ID, text.SEP_ID
+    vocab_size = text.VOCAB_SIZE
 
     def encode(self, sentence: str, max_tokens: int) -> list[int]:
         """[CLS] bytes [SEP], the bytes truncated so that the whole fits in ``max_tokens``."""
-        body = [b + 3 for b in sentence.encode("utf-8")][: max(max_tokens - 2, 0)]
-        return [self.cls_id, *body, self.sep_id]
+        return text.encode(sentence, max_tokens)
 
     def batch_encode(self, sentences: Sequence[str], max_tokens: int) -> tuple[Tensor, Tensor]:
         """-> token_ids [B, T] long, padding_mask [B, T] bool (True = [PAD]); T = longest sentence."""

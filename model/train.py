@@ -19,6 +19,7 @@ step, so all ranks stay identical; rank 0 writes the run directory.
 from __future__ import annotations
 
 import csv
+import json
 import math
 import os
 import signal
@@ -38,7 +39,8 @@ CHECKPOINT = "checkpoint.pt"
 WEIGHTS = "model.pt"
 CONFIG = "config.json"
 METRICS = "metrics.csv"
-LOGGED = ("loss", "loss_cls", "loss_l1", "loss_giou", "loss_refer")  # last decoder layer; aux layers are summed
+# last decoder layer (aux layers are summed into "loss"); loss_words: the speech auxiliary term
+LOGGED = ("loss", "loss_cls", "loss_l1", "loss_giou", "loss_refer", "loss_words")
 
 
 @dataclass
@@ -51,6 +53,7 @@ class TrainOptions:
     log_every: int = 20
     threads: int | None = None
     progress: bool = True
+    speech_init: Path | None = None  # a run (or checkpoint.pt) whose audio encoder replaces the warm-up
 
 
 class _Interrupted(Exception):
@@ -94,11 +97,38 @@ def query_inputs(model: EchoTrack, item: dict) -> tuple[torch.Tensor, ...]:
     return model.query_encoder.tokenize([item["sentence"]])
 
 
+class SpeechAux:
+    """The bag-of-words head and vocabulary of the speech warm-up / auxiliary loss (``model.speech_warmup``)."""
+
+    def __init__(self, d_model: int, vocab: list[str]) -> None:
+        from model.speech_warmup import BagOfWordsHead
+
+        self.vocab = list(vocab)
+        self.head = BagOfWordsHead(d_model, len(self.vocab))
+
+    def state_dict(self) -> dict:
+        return {"vocab": self.vocab, "head": self.head.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["vocab"] != self.vocab:
+            raise ValueError("--resume: the training split's vocabulary differs from the checkpoint's")
+        self.head.load_state_dict(state["head"])
+
+    def loss(self, sentence: str, weight: float):
+        from model.speech_warmup import word_targets, words_loss
+
+        targets = word_targets([sentence], self.vocab)
+        return lambda audio, mask: weight * words_loss(self.head, audio, mask, targets)
+
+
 def train_step(model: EchoTrack, criterion: ClipCriterion, item: dict, cfg: EchoTrackConfig,
-               generator: torch.Generator) -> dict[str, torch.Tensor]:
+               generator: torch.Generator, speech: SpeechAux | None = None) -> dict[str, torch.Tensor]:
     targets = [to_frame_targets(t) for t in item["targets"]]
+    query_loss = None
+    if speech is not None and cfg.train.speech_aux_weight > 0:
+        query_loss = speech.loss(item["sentence_text"], cfg.train.speech_aux_weight)
     return clip_loss(model, criterion, item["images"], query_inputs(model, item), targets,
-                     cfg.train.track_drop_prob, cfg.train.track_fp_prob, generator)
+                     cfg.train.track_drop_prob, cfg.train.track_fp_prob, generator, query_loss)
 
 
 def _epoch_order(num_items: int, epoch: int, seed: int, count: int | None) -> list[int]:
@@ -110,8 +140,8 @@ def _epoch_order(num_items: int, epoch: int, seed: int, count: int | None) -> li
     return order
 
 
-def _average_gradients(model: EchoTrack, world_size: int) -> None:
-    for p in model.parameters():
+def _average_gradients(parameters, world_size: int) -> None:
+    for p in parameters:
         if p.requires_grad:
             if p.grad is None:
                 p.grad = torch.zeros_like(p)
@@ -159,28 +189,43 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
         out.mkdir(parents=True, exist_ok=True)
         cfg.to_json(out / CONFIG)
 
+    dataset = build_clip_dataset(cfg, options.data_dir, "train")
+    if len(dataset) == 0:
+        raise ValueError(f"no training clips in {options.data_dir} (split 'train')")
     torch.manual_seed(cfg.train.seed)
     model = build_echotrack(cfg).train()
     criterion = build_criterion(cfg)
     optimizer = build_optimizer(model, cfg)
+    speech = None
+    if cfg.train.speech_warmup_steps or cfg.train.speech_aux_weight:
+        from model.speech_warmup import vocabulary
+
+        speech = SpeechAux(cfg.transformer.d_model, vocabulary([seq.sentence for seq in dataset.sequences]))
+        optimizer.add_param_group({"params": list(speech.head.parameters()), "lr": cfg.train.lr})
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.train.lr_drop_epoch, gamma=0.1)
     noise_rng = torch.Generator().manual_seed(cfg.train.seed + rank)
     start_epoch, start_step, global_step = 0, 0, 0
+    if options.speech_init is not None and not options.resume:
+        _load_speech_init(model, speech, Path(options.speech_init))
     if options.resume:
         state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
+        if speech is not None:
+            speech.load_state_dict(state["speech"])
         scheduler.load_state_dict(state["scheduler"])
         noise_rng.set_state(state["noise_rng"][rank] if rank < len(state["noise_rng"]) else state["noise_rng"][0])
         torch.set_rng_state(state["torch_rng"])
         start_epoch, start_step, global_step = state["epoch"], state["step_in_epoch"], state["global_step"]
+    log = _MetricsLog(out / METRICS) if rank == 0 else None
+    warmup = not options.resume and options.speech_init is None and cfg.train.speech_warmup_steps > 0
+    if warmup and rank == 0:  # the other ranks receive the warmed-up weights with the broadcast below
+        _speech_warmup(model, speech, dataset, cfg, options, log)
     if world_size > 1:
         for p in model.state_dict().values():
             dist.broadcast(p, src=0)
-
-    dataset = build_clip_dataset(cfg, options.data_dir, "train")
-    if len(dataset) == 0:
-        raise ValueError(f"no training clips in {options.data_dir} (split 'train')")
+        for p in speech.head.state_dict().values() if speech is not None else ():
+            dist.broadcast(p, src=0)
 
     def checkpoint(epoch: int, step_in_epoch: int) -> None:
         if world_size > 1:
@@ -195,13 +240,16 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
             "scheduler": scheduler.state_dict(), "noise_rng": noise_states, "torch_rng": torch.get_rng_state(),
             "epoch": epoch, "step_in_epoch": step_in_epoch, "global_step": global_step,
             "world_size": world_size, "config": cfg.to_dict(),
+            "speech": speech.state_dict() if speech is not None else None,
         })
 
     def on_signal(signum, frame):  # noqa: ARG001
         raise _Interrupted()
 
+    if warmup:
+        checkpoint(0, 0)  # --resume after this point skips the warm-up
     previous = signal.signal(signal.SIGTERM, on_signal)
-    log = _MetricsLog(out / METRICS) if rank == 0 else None
+    trained = list(model.parameters()) + (list(speech.head.parameters()) if speech is not None else [])
     epoch, step = start_epoch, start_step
     try:
         for epoch in range(start_epoch, epochs):
@@ -214,13 +262,13 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
             started = time.perf_counter()
             for step in range(first, len(shard)):
                 rng_at_step = (noise_rng.get_state(), torch.get_rng_state())  # restored on interrupt
-                losses = train_step(model, criterion, dataset[shard[step]], cfg, noise_rng)
+                losses = train_step(model, criterion, dataset[shard[step]], cfg, noise_rng, speech)
                 optimizer.zero_grad(set_to_none=True)
                 losses["loss"].backward()
                 if world_size > 1:
-                    _average_gradients(model, world_size)
+                    _average_gradients(trained, world_size)
                 if cfg.train.clip_max_norm > 0:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.clip_max_norm)
+                    torch.nn.utils.clip_grad_norm_(trained, cfg.train.clip_max_norm)
                 optimizer.step()
                 global_step += 1
                 values = {k: float(losses[k].detach()) for k in LOGGED if k in losses}
@@ -260,6 +308,48 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
     return out
 
 
+def _load_speech_init(model: EchoTrack, speech: SpeechAux | None, source: Path) -> None:
+    """The audio encoder (``query_encoder.*``) and word head of another run's checkpoint."""
+    path = source / CHECKPOINT if source.is_dir() else source
+    if not path.exists():
+        raise FileNotFoundError(f"--speech-init: no checkpoint at {path}")
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    prefix = "query_encoder."
+    encoder_state = {k[len(prefix):]: v for k, v in state["model"].items() if k.startswith(prefix)}
+    try:
+        model.query_encoder.load_state_dict(encoder_state)
+    except RuntimeError as exc:
+        raise ValueError(f"--speech-init: the audio encoder of {path} does not fit this config: {exc}") from None
+    if speech is not None:
+        if not state.get("speech"):
+            raise ValueError(f"--speech-init: {path} holds no speech word head (was it trained with one?)")
+        speech.load_state_dict(state["speech"])
+
+
+def _speech_warmup(model: EchoTrack, speech: SpeechAux, dataset, cfg: EchoTrackConfig, options: TrainOptions,
+                   log: _MetricsLog | None) -> None:
+    """``train.speech_warmup_steps`` of the bag-of-words objective on the split's utterances."""
+    from model.speech_warmup import warmup_speech_encoder
+
+    def write(step: int, loss: float, lr: float) -> None:
+        if log is not None:
+            log.write({"kind": "speech_warmup", "epoch": 0, "step": step, "lr": lr, "loss": loss})
+
+    result = warmup_speech_encoder(
+        model.query_encoder, dataset.utterances(), cfg.train.speech_warmup_steps, cfg.train.speech_warmup_lr,
+        head=speech.head, vocab=speech.vocab, batch_size=cfg.train.speech_warmup_batch, seed=cfg.train.seed,
+        progress=options.progress, log=write,
+    )
+    if log is not None:
+        log.write({"kind": "speech_warmup_done", "epoch": 0, "step": cfg.train.speech_warmup_steps,
+                   "lr": cfg.train.speech_warmup_lr, "seconds": round(result["seconds"], 1),
+                   "loss": result["loss"]})
+    (Path(options.out_dir) / "speech_warmup.json").write_text(json.dumps(result, indent=2) + "\n")
+    if options.progress:
+        print(f"speech warm-up: loss {result['loss']:.4f}, exact word sets {100 * result['exact_word_sets']:.1f} % "
+              f"of utterances ({int(result['vocabulary'])} words), {result['seconds']:.0f} s")
+
+
 class _MetricsLog:
     """Append-only CSV; columns are fixed by the first row written in this run."""
 
@@ -293,10 +383,29 @@ def load_trained(run_or_weights: str | Path, map_location: str = "cpu") -> tuple
     return model.eval(), cfg
 
 
+def _parse_override(item: str) -> tuple[str, object]:
+    """``FIELD=VALUE`` -> (FIELD, VALUE parsed as JSON, or the raw string)."""
+    import json
+
+    key, sep, raw = item.partition("=")
+    if not sep or not key:
+        raise SystemExit(f"--set: expected FIELD=VALUE, got {item!r}")
+    try:
+        return key.strip(), json.loads(raw)
+    except json.JSONDecodeError:
+        return key.strip(), raw
+
+
 def main_from_args(args) -> int:
     options = TrainOptions(
         data_dir=Path(args.data), out_dir=Path(args.out), epochs=args.epochs, resume=args.resume,
         clips_per_epoch=args.clips_per_epoch, threads=args.threads, progress=not args.no_progress,
+        speech_init=Path(args.speech_init) if args.speech_init else None,
     )
-    train(None if args.resume else load_config(args.config), options)
+    if args.resume and (args.set or args.speech_init):
+        raise SystemExit("--resume continues a run with its saved config: --set and --speech-init do not apply")
+    cfg = None if args.resume else load_config(args.config)
+    if cfg is not None and args.set:
+        cfg = cfg.replace(**dict(_parse_override(item) for item in args.set))
+    train(cfg, options)
     return 0

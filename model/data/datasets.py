@@ -362,6 +362,7 @@ class ClipDataset(Dataset):
       (all 0: one "object" class), ``"class_ids"`` ``[G]`` long (the dataset's class), ``"obj_ids"``
       ``[G]`` long and ``"referred"`` ``[G]`` bool (the object is referred in that frame);
     * ``"waveform_16k"``: float32 ``[S]`` (``query_mode="audio"``) or ``"sentence"``: str (``"text"``);
+    * ``"sentence_text"``: the transcript in both modes;
     * ``"video"``, ``"expression"``, ``"frames"`` (the 0-based frame indices).
     """
 
@@ -438,11 +439,22 @@ class ClipDataset(Dataset):
             "expression": seq.name,
             "frames": frames,
         }
+        item["sentence_text"] = seq.sentence  # the transcript, in both modes (speech auxiliary loss)
         if self.query_mode == "audio":
             item["waveform_16k"] = torch.from_numpy(self._waveform(seq).copy())
         else:
             item["sentence"] = seq.sentence
         return item
+
+    def utterances(self) -> list[tuple[np.ndarray, str]]:
+        """``(waveform_16k, sentence)`` of every distinct audio file of the split (audio mode)."""
+        if self.query_mode != "audio":
+            raise ValueError("utterances() needs query_mode='audio'")
+        seen: dict[Path, tuple[np.ndarray, str]] = {}
+        for seq in self.sequences:
+            if seq.audio_path not in seen:
+                seen[seq.audio_path] = (self._waveform(seq), seq.sentence)
+        return list(seen.values())
 
     def _target(self, seq: ExpressionSequence, frame: int) -> dict[str, torch.Tensor]:
         labels = read_labels(self.layout.label_path(seq.video, frame))  # [K, 6]

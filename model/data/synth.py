@@ -136,12 +136,12 @@ def _sample_object(rng, obj_id: int, num_frames: int, ego_speed: float, palette:
             facing = "rear"
         elif base == "oncoming":
             x0 = -_LANE_M if cls != "cyclist" else -(_ROAD_HALF_M - 0.6)
-            z0 = rng.uniform(25.0, 80.0)
+            z0 = rng.uniform(20.0, 55.0)
             vz[:] = -rng.uniform(5.0, 12.0) if cls != "cyclist" else -rng.uniform(3.0, 6.0)
             facing = "front"
         else:  # parked at the roadside
             x0 = side * rng.uniform(_ROAD_HALF_M + 0.8, _ROAD_HALF_M + 2.0)
-            z0 = rng.uniform(6.0, 60.0)
+            z0 = rng.uniform(6.0, 45.0)
             facing = rng.choice(["rear", "front"])
         if behaviour == "turning":  # lateral drift during part of the video only
             start = int(rng.integers(0, max(1, num_frames // 2)))

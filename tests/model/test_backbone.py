@@ -193,3 +193,36 @@ def test_build_from_tiny_config() -> None:
     outputs = proj(backbone(images))
     assert len(outputs) == cfg.transformer.num_feature_levels
     assert outputs[-1].shape[-2:] == (1, 2)  # 64x96 / 64, rounded up
+
+
+def test_stem_trains_from_scratch_and_is_frozen_on_pretrained_weights(tmp_path) -> None:
+    cfg = load_config("tiny")
+    scratch = build_backbone(cfg)
+    assert all(p.requires_grad for p in scratch.parameters())
+    path = tmp_path / "resnet18.pth"
+    torch.save(ResNet(18, base_width=cfg.backbone.base_width).state_dict(), path)
+    pretrained = build_backbone(cfg.replace(**{"backbone.weights_path": str(path)}))
+    for name, p in pretrained.body.named_parameters():
+        assert p.requires_grad == name.startswith(("layer2", "layer3", "layer4")), name
+
+
+def test_group_norm_backbone_trains_every_norm_and_keeps_the_shapes() -> None:
+    cfg = load_config("tiny")
+    images = torch.randn(1, 3, 64, 96)
+    frozen_bn = build_backbone(cfg)
+    group = build_backbone(cfg.replace(**{"backbone.norm": "group_norm"}))
+    assert not any(isinstance(m, FrozenBatchNorm2d) for m in group.modules())
+    norms = [m for m in group.modules() if isinstance(m, nn.GroupNorm)]
+    assert len(norms) == 1 + 2 * 8 + 3  # stem, two per BasicBlock, three downsample branches
+    assert all(m.weight.requires_grad and m.bias.requires_grad for m in norms)
+    assert [o.shape for o in group(images)] == [o.shape for o in frozen_bn(images)]
+    # GroupNorm normalises per sample: a frame's features do not depend on the rest of the batch
+    both = group(torch.cat([images, torch.randn(1, 3, 64, 96)]))
+    torch.testing.assert_close(both[-1][:1], group(images)[-1], rtol=1e-4, atol=1e-4)
+
+
+def test_group_norm_cannot_load_torchvision_weights() -> None:
+    with pytest.raises(ValueError, match="backbone.norm"):
+        load_config("tiny").replace(**{"backbone.norm": "group_norm", "backbone.weights_path": "r18.pth"})
+    with pytest.raises(ValueError, match="backbone.norm"):
+        load_config("tiny").replace(**{"backbone.norm": "batch_norm"})

@@ -47,8 +47,7 @@ def test_gradients_reach_every_trainable_parameter_and_no_frozen_one(tiny_cfg, m
         clip_loss(model, criterion, images, query, targets)["loss"].backward()
         optimizer.step()
     frozen = {n for n, p in model.named_parameters() if not p.requires_grad}
-    assert frozen, "the ResNet stem (conv1, layer1) should be frozen"
-    assert all(n.startswith("backbone.") for n in frozen)
+    assert frozen == set(), "a from-scratch model trains everything, the ResNet stem included"
     missing = [n for n, p in model.named_parameters()
                if p.requires_grad and (p.grad is None or not p.grad.abs().sum() > 0)]
     assert missing == []

@@ -1,0 +1,146 @@
+"""Speech warm-up: teach a from-scratch audio encoder which words an utterance contains.
+
+The paper starts from HuBERT-Base pretrained on LibriSpeech (Sec. 3.1), so its audio tokens already
+carry the words of the expression and the refer loss (Eq. 14) only has to align them with the tracks.
+No pretrained weights can reach our machines, and the refer loss alone is far too weak a signal to
+learn speech recognition from scratch. So before the tracking epochs, ``train.speech_warmup_steps``
+steps train the audio encoder on the training split's own utterances with a bag-of-words objective
+(and ``train.speech_aux_weight`` keeps it as an auxiliary term of every tracking step):
+
+    p = sigmoid(W · Avg(A) + b),   L_words = BCE(p, y),   y_w = 1 iff word w occurs in the transcript,
+
+where ``A`` are the encoder's audio tokens (the same ``Avg`` as ``Q_a`` of Eq. 12) over the vocabulary of
+the training transcripts. Only transcripts are used (every audio layout ships its ``sentence``), no
+attribute labels; the head is discarded afterwards. ``echotrack train`` logs the loss and, at the end,
+the share of utterances whose word set is recovered exactly.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from model.fusion import masked_mean
+from model.query_encoder import AudioEncoder, waveform_batch
+
+_WORD = re.compile(r"[a-z]+")
+
+
+def words(sentence: str) -> list[str]:
+    """Lower-case alphabetic words of a transcript, in order."""
+    return _WORD.findall(sentence.lower())
+
+
+def vocabulary(sentences: Sequence[str]) -> list[str]:
+    """Sorted set of the words of ``sentences``."""
+    return sorted({w for s in sentences for w in words(s)})
+
+
+def word_targets(sentences: Sequence[str], vocab: Sequence[str]) -> Tensor:
+    """``[N, V]`` float multi-hot: 1 where word ``vocab[v]`` occurs in sentence ``n``."""
+    index = {w: i for i, w in enumerate(vocab)}
+    targets = torch.zeros(len(sentences), len(vocab))
+    for n, sentence in enumerate(sentences):
+        for w in words(sentence):
+            if w in index:
+                targets[n, index[w]] = 1.0
+    return targets
+
+
+def words_loss(head: BagOfWordsHead, audio: Tensor, padding_mask: Tensor | None, targets: Tensor) -> Tensor:
+    """``L_words`` of the module docstring: mean BCE of ``head``'s word logits against ``targets [B, V]``."""
+    return F.binary_cross_entropy_with_logits(head(audio, padding_mask), targets)
+
+
+class BagOfWordsHead(nn.Module):
+    """``Avg(A) -> word logits``: ``forward(audio [B, M, d], padding_mask [B, M]) -> [B, V]``."""
+
+    def __init__(self, d_model: int, vocab_size: int) -> None:
+        super().__init__()
+        self.linear = nn.Linear(d_model, vocab_size)
+
+    def forward(self, audio: Tensor, padding_mask: Tensor | None) -> Tensor:
+        return self.linear(masked_mean(audio, padding_mask).squeeze(1))
+
+
+def warmup_speech_encoder(
+    encoder: AudioEncoder,
+    utterances: Sequence[tuple[np.ndarray, str]],
+    steps: int,
+    lr: float,
+    head: BagOfWordsHead | None = None,
+    vocab: Sequence[str] | None = None,
+    batch_size: int = 8,
+    seed: int = 0,
+    progress: bool = True,
+    log: Callable[[int, float, float], None] | None = None,
+    log_every: int = 20,
+) -> dict[str, float]:
+    """Train ``encoder`` for ``steps`` AdamW steps of the bag-of-words loss (module docstring).
+
+    Args:
+        utterances: ``(waveform_16k [S] float32, transcript)`` pairs.
+        head, vocab: the head to train and its vocabulary (``echotrack train`` keeps training both as
+            an auxiliary loss); None builds them from the transcripts.
+        log: called as ``log(step, loss, lr)`` every ``log_every`` steps.
+
+    Returns:
+        ``{"loss": mean loss of the last 10% of steps, "exact_word_sets": share of utterances whose
+        predicted word set (p > 0.5) equals the transcript's, "vocabulary": V, "seconds": wall time}``.
+    """
+    from tqdm import tqdm
+
+    if not utterances:
+        raise ValueError("speech warm-up: no utterances in the training split")
+    if steps <= 0:
+        raise ValueError(f"speech warm-up: steps must be positive, got {steps}")
+    sentences = [s for _, s in utterances]
+    vocab = list(vocab) if vocab is not None else vocabulary(sentences)
+    if not vocab:
+        raise ValueError("speech warm-up: the transcripts contain no words")
+    targets = word_targets(sentences, vocab)  # [N, V]
+    head = head if head is not None else BagOfWordsHead(encoder.d_model, len(vocab))
+    if head.linear.out_features != len(vocab):
+        raise ValueError(f"speech warm-up: head has {head.linear.out_features} outputs for {len(vocab)} words")
+    params = [p for p in encoder.parameters() if p.requires_grad] + list(head.parameters())
+    optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=lr, total_steps=steps, pct_start=0.1)
+    generator = torch.Generator().manual_seed(seed)
+    was_training = encoder.training
+    encoder.train()
+    started = time.perf_counter()
+    recent: list[float] = []
+    bar = tqdm(range(steps), desc="speech warm-up", disable=not progress, dynamic_ncols=True)
+    for step in bar:
+        batch = torch.randint(len(utterances), (min(batch_size, len(utterances)),), generator=generator)
+        waves, mask = waveform_batch([utterances[i][0] for i in batch.tolist()])
+        audio, audio_mask = encoder(waves, mask)
+        loss = words_loss(head, audio, audio_mask, targets[batch])
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        optimizer.step()
+        schedule.step()
+        value = float(loss.detach())
+        if step >= steps - max(steps // 10, 1):
+            recent.append(value)
+        bar.set_postfix(loss=f"{value:.4f}")
+        if log is not None and (step + 1) % log_every == 0:
+            log(step + 1, value, optimizer.param_groups[0]["lr"])
+    bar.close()
+    encoder.eval()
+    exact = 0
+    with torch.no_grad():
+        for n, (wave, _) in enumerate(utterances):
+            audio, audio_mask = encoder(*waveform_batch([wave]))
+            predicted = head(audio, audio_mask)[0] > 0  # p > 0.5
+            exact += bool(torch.equal(predicted, targets[n] > 0.5))
+    encoder.train(was_training)
+    return {"loss": float(np.mean(recent)), "exact_word_sets": exact / len(utterances),
+            "vocabulary": float(len(vocab)), "seconds": time.perf_counter() - started}

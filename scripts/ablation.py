@@ -1,0 +1,102 @@
+"""The paper's component ablation (Sec. 5.5: fusion and ACTL) at an equal, reduced training budget.
+
+Four variants of one config, identical but for the fusion and the refer head:
+
+    baseline  fusion.kind=xattn (TransRMOT's one-way cross-attention) + linear refer head
+    +Bi-FCFM  fusion.kind=bifcfm                                       + linear refer head
+    +ACTL     fusion.kind=xattn                                        + ACTL refer head (Eq. 12-14)
+    both      fusion.kind=bifcfm                                       + ACTL   (= the config itself)
+
+Every variant trains with ``echotrack train`` for the same number of clips, from the same speech warm-up
+(``--speech-init``: the warm-up touches only the audio encoder, which all four share), and is scored with
+``echotrack eval`` on the same test split. A variant whose run directory already holds ``model.pt`` is
+not retrained (pass a run of the config itself trained for the same budget as ``both`` to reuse it), and
+one whose ``eval/metrics.json`` exists is not re-evaluated, so the script can be rerun after an interrupt.
+Writes ``ablation.json`` and ``ablation.md`` (the README table) into ``--out``.
+
+    python scripts/ablation.py --data data/echosynth-train --test data/echosynth-test \\
+        --speech-init runs/edge --clips 2000 --out runs/ablation
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+VARIANTS = {
+    "baseline": {"fusion.kind": "xattn", "fusion.use_frequency": False, "fusion.use_g_a2v": False,
+                 "fusion.use_g_v2a": False, "heads.refer_head": "linear"},
+    "+Bi-FCFM": {"heads.refer_head": "linear"},
+    "+ACTL": {"fusion.kind": "xattn", "fusion.use_frequency": False, "fusion.use_g_a2v": False,
+              "fusion.use_g_v2a": False},
+    "both": {},
+}
+DIRS = {"baseline": "baseline", "+Bi-FCFM": "bifcfm", "+ACTL": "actl", "both": "both"}
+METRICS = ("HOTA", "DetA", "AssA", "MOTA", "IDF1")
+
+
+def _run(cmd: list[str]) -> None:
+    print("+", " ".join(cmd), flush=True)
+    subprocess.run(cmd, check=True)
+
+
+def _last_epoch(run: Path) -> dict[str, str]:
+    with (run / "metrics.csv").open() as f:
+        rows = [r for r in csv.DictReader(f) if r["kind"] == "epoch"]
+    if not rows:
+        raise SystemExit(f"{run}/metrics.csv has no finished epoch")
+    return rows[-1]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="edge")
+    p.add_argument("--data", required=True, help="training set")
+    p.add_argument("--test", required=True, help="test set (split 'test')")
+    p.add_argument("--speech-init", required=True, help="run or checkpoint.pt holding the speech warm-up")
+    p.add_argument("--clips", type=int, default=2000, help="training clips per variant (one epoch)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--only", nargs="*", default=None, help="variants to run (default: all)")
+    p.add_argument("--out", type=Path, required=True)
+    args = p.parse_args()
+    exe = str(Path(sys.executable).with_name("echotrack"))
+    args.out.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for name, overrides in VARIANTS.items():
+        run = args.out / DIRS[name]
+        if args.only is not None and name not in args.only:
+            continue
+        if not (run / "model.pt").exists():
+            sets = [a for k, v in overrides.items() for a in ("--set", f"{k}={json.dumps(v)}")]
+            _run([exe, "train", "--config", args.config, *sets, "--data", args.data, "--out", str(run),
+                  "--epochs", "1", "--clips-per-epoch", str(args.clips), "--speech-init", args.speech_init,
+                  "--threads", str(args.threads), "--no-progress"])
+        if not (run / "eval" / "metrics.json").exists():
+            _run([exe, "eval", "--data", args.test, "--split", "test", "--weights", str(run),
+                  "--out", str(run / "eval"), "--threads", str(args.threads), "--no-progress"])
+        report = json.loads((run / "eval" / "metrics.json").read_text())
+        epoch = _last_epoch(run)
+        results[name] = {
+            **{k: report["combined"][k] for k in METRICS},
+            "loss": float(epoch["loss"]), "loss_refer": float(epoch["loss_refer"]),
+            "num_sequences": report["num_sequences"], "overrides": overrides,
+        }
+    (args.out / "ablation.json").write_text(json.dumps(results, indent=2) + "\n")
+    lines = ["| variant | fusion | refer head | " + " | ".join(METRICS) + " | train loss | refer loss |",
+             "|---|---|---|" + "---|" * (len(METRICS) + 2)]
+    for name, r in results.items():
+        fusion = "vanilla x-attn" if r["overrides"].get("fusion.kind") == "xattn" else "Bi-FCFM"
+        head = "linear" if r["overrides"].get("heads.refer_head") == "linear" else "ACTL"
+        lines.append(f"| {name} | {fusion} | {head} | " + " | ".join(f"{r[k]:.2f}" for k in METRICS)
+                     + f" | {r['loss']:.3f} | {r['loss_refer']:.3f} |")
+    table = "\n".join(lines) + "\n"
+    (args.out / "ablation.md").write_text(table)
+    print(table)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,112 @@
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from echotrack.config import load_config
+from model import train as train_mod
+from model.data.synth import generate
+from model.echotrack import build_echotrack
+from model.speech_warmup import vocabulary, warmup_speech_encoder, word_targets, words
+from model.train import TrainOptions, train
+
+
+def test_vocabulary_and_word_targets():
+    sentences = ["The red cars, turning left.", "red BUS"]
+    assert words(sentences[0]) == ["the", "red", "cars", "turning", "left"]
+    vocab = vocabulary(sentences)
+    assert vocab == ["bus", "cars", "left", "red", "the", "turning"]
+    targets = word_targets(sentences, vocab)
+    assert targets.tolist() == [[0, 1, 1, 1, 1, 1], [1, 0, 0, 1, 0, 0]]
+
+
+def test_warmup_learns_which_words_each_utterance_holds():
+    torch.manual_seed(0)
+    cfg = load_config("tiny")
+    encoder = build_echotrack(cfg).query_encoder
+    t = np.arange(8000) / 16000
+    utterances = [(np.sin(2 * np.pi * 300 * t).astype(np.float32), "red car"),
+                  (np.sign(np.sin(2 * np.pi * 40 * t)).astype(np.float32), "blue bus"),
+                  (np.random.default_rng(0).standard_normal(6000).astype(np.float32), "red bus")]
+    before = {k: v.clone() for k, v in encoder.state_dict().items()}
+    result = warmup_speech_encoder(encoder, utterances, steps=150, lr=3e-3, batch_size=3, progress=False)
+    assert result["vocabulary"] == 4
+    assert result["exact_word_sets"] == 1.0
+    assert result["loss"] < 0.2  # ln 2 = 0.69 at chance
+    assert any(not torch.equal(before[k], v) for k, v in encoder.state_dict().items() if "hubert" in k)
+
+
+def test_warmup_rejects_bad_inputs():
+    encoder = build_echotrack(load_config("tiny")).query_encoder
+    with pytest.raises(ValueError, match="no utterances"):
+        warmup_speech_encoder(encoder, [], steps=1, lr=1e-3)
+    with pytest.raises(ValueError, match="steps"):
+        warmup_speech_encoder(encoder, [(np.zeros(4000, np.float32), "a")], steps=0, lr=1e-3)
+
+
+def test_speech_settings_need_a_trainable_hubert():
+    with pytest.raises(ValueError, match="train.speech_warmup_steps"):
+        load_config("tiny").replace(**{"query_encoder.kind": "text", "train.speech_aux_weight": 1.0})
+    with pytest.raises(ValueError, match="train.speech_warmup_steps"):
+        load_config("tiny").replace(**{"query_encoder.freeze": True, "train.speech_warmup_steps": 5})
+    with pytest.raises(ValueError, match="train.speech_aux_weight"):
+        load_config("tiny").replace(**{"train.speech_aux_weight": -1.0})
+
+
+@pytest.fixture(scope="module")
+def synth_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth")
+    generate(root, num_videos=2, num_frames=3, seed=5, voices=["en-US"], speeds=[1.0], snr_db=[None],
+             size_hw=(64, 96), progress=False)
+    return root
+
+
+def _speech_cfg():
+    return load_config("tiny").replace(**{"train.epochs": 1, "train.speech_warmup_steps": 4,
+                                          "train.speech_warmup_batch": 2, "train.speech_aux_weight": 0.5})
+
+
+def test_train_runs_the_warmup_then_keeps_the_words_loss(synth_data, tmp_path):
+    run = train(_speech_cfg(), TrainOptions(data_dir=synth_data, out_dir=tmp_path / "run", clips_per_epoch=3,
+                                            progress=False, log_every=1))
+    rows = list(csv.DictReader((run / "metrics.csv").open()))
+    assert rows[0]["kind"] == "speech_warmup_done"  # warm-up logs every 20 steps: 4 steps give the summary only
+    assert any(r["kind"] == "speech_warmup_done" for r in rows)
+    steps = [r for r in rows if r["kind"] == "step"]
+    assert steps and all(float(r["loss_words"]) > 0 for r in steps)
+    state = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert state["speech"]["vocab"] and state["speech"]["vocab"] == sorted(set(state["speech"]["vocab"]))
+    assert state["speech"]["head"]["linear.weight"].shape[0] == len(state["speech"]["vocab"])
+
+
+def test_speech_init_reuses_another_runs_encoder_instead_of_warming_up(synth_data, tmp_path, monkeypatch):
+    source = train(_speech_cfg(), TrainOptions(data_dir=synth_data, out_dir=tmp_path / "src", clips_per_epoch=1,
+                                               progress=False))
+    source_state = torch.load(source / "checkpoint.pt", weights_only=False)
+    loaded = {}
+    real_load = train_mod._load_speech_init
+
+    def spy(model, speech, path):
+        real_load(model, speech, path)
+        loaded.update({k: v.clone() for k, v in model.query_encoder.state_dict().items()})
+
+    monkeypatch.setattr(train_mod, "_load_speech_init", spy)
+    monkeypatch.setattr(train_mod, "_speech_warmup", lambda *a, **k: pytest.fail("warm-up should be skipped"))
+    cfg = _speech_cfg().replace(**{"fusion.kind": "xattn", "fusion.use_frequency": False,
+                                   "fusion.use_g_a2v": False, "fusion.use_g_v2a": False})
+    run = train(cfg, TrainOptions(data_dir=synth_data, out_dir=tmp_path / "abl", clips_per_epoch=1, progress=False,
+                                  speech_init=source))
+    encoder = {k[len("query_encoder."):]: v for k, v in source_state["model"].items() if k.startswith("query_encoder.")}
+    assert loaded.keys() == encoder.keys() and all(torch.equal(loaded[k], encoder[k]) for k in encoder)
+    assert not any(r.startswith("speech_warmup") for r in (run / "metrics.csv").read_text().splitlines())
+    with pytest.raises(FileNotFoundError, match="--speech-init"):
+        train(cfg, TrainOptions(data_dir=synth_data, out_dir=tmp_path / "bad", speech_init=tmp_path / "nowhere"))
+
+
+def test_parse_override():
+    assert train_mod._parse_override("fusion.kind=xattn") == ("fusion.kind", "xattn")
+    assert train_mod._parse_override("train.lr=0.001") == ("train.lr", 0.001)
+    assert train_mod._parse_override("fusion.use_frequency=false") == ("fusion.use_frequency", False)
+    with pytest.raises(SystemExit, match="FIELD=VALUE"):
+        train_mod._parse_override("fusion.kind")
