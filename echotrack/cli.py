@@ -87,6 +87,10 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speech-init", default=None, metavar="RUN",
                    help="start the audio encoder (and its word head) from another run's checkpoint instead of "
                         "running the speech warm-up (runs that differ only elsewhere share one warm-up)")
+    p.add_argument("--init-from", default=None, metavar="RUN",
+                   help="start every weight whose name and shape match from another run (fine-tuning)")
+    p.add_argument("--init-skip", action="append", default=[], metavar="PREFIX",
+                   help="with --init-from: parameter-name prefixes to keep freshly initialised, e.g. fusion.")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

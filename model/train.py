@@ -54,6 +54,8 @@ class TrainOptions:
     threads: int | None = None
     progress: bool = True
     speech_init: Path | None = None  # a run (or checkpoint.pt) whose audio encoder replaces the warm-up
+    init_from: Path | None = None  # a run (or checkpoint.pt / model.pt) to start every matching weight from
+    init_skip: tuple[str, ...] = ()  # parameter-name prefixes that keep their fresh initialisation
 
 
 class _Interrupted(Exception):
@@ -205,8 +207,12 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.train.lr_drop_epoch, gamma=0.1)
     noise_rng = torch.Generator().manual_seed(cfg.train.seed + rank)
     start_epoch, start_step, global_step = 0, 0, 0
+    if options.speech_init is not None and options.init_from is not None:
+        raise ValueError("--speech-init and --init-from both set the audio encoder; give one")
     if options.speech_init is not None and not options.resume:
         _load_speech_init(model, speech, Path(options.speech_init))
+    if options.init_from is not None and not options.resume:
+        _load_init(model, speech, Path(options.init_from), options.init_skip, verbose=options.progress or rank == 0)
     if options.resume:
         state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         model.load_state_dict(state["model"])
@@ -218,7 +224,8 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
         torch.set_rng_state(state["torch_rng"])
         start_epoch, start_step, global_step = state["epoch"], state["step_in_epoch"], state["global_step"]
     log = _MetricsLog(out / METRICS) if rank == 0 else None
-    warmup = not options.resume and options.speech_init is None and cfg.train.speech_warmup_steps > 0
+    warmup = (not options.resume and options.speech_init is None and options.init_from is None
+              and cfg.train.speech_warmup_steps > 0)
     if warmup and rank == 0:  # the other ranks receive the warmed-up weights with the broadcast below
         _speech_warmup(model, speech, dataset, cfg, options, log)
     if world_size > 1:
@@ -326,6 +333,29 @@ def _load_speech_init(model: EchoTrack, speech: SpeechAux | None, source: Path) 
         speech.load_state_dict(state["speech"])
 
 
+def _load_init(model: EchoTrack, speech: SpeechAux | None, source: Path, skip: tuple[str, ...],
+               verbose: bool) -> None:
+    """Every weight of another run whose name and shape match, except the ``skip`` prefixes (fine-tuning
+    protocol of ``scripts/ablation.py``: a shared trained model, the ablated parts freshly initialised)."""
+    path = source / CHECKPOINT if source.is_dir() else source
+    if not path.exists():
+        raise FileNotFoundError(f"--init-from: no checkpoint at {path}")
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    if "model" not in state:
+        raise ValueError(f"--init-from: {path} is not a checkpoint.pt / model.pt (no 'model' entry)")
+    own = model.state_dict()
+    loaded = {k: v for k, v in state["model"].items()
+              if k in own and v.shape == own[k].shape and not k.startswith(tuple(skip))}
+    if not loaded:
+        raise ValueError(f"--init-from: no weight of {path} fits this model")
+    model.load_state_dict({**own, **{k: v.to(own[k].dtype) for k, v in loaded.items()}})
+    if speech is not None and state.get("speech") and state["speech"]["vocab"] == speech.vocab:
+        speech.load_state_dict(state["speech"])
+    if verbose:
+        print(f"--init-from {path}: {len(loaded)} of {len(own)} tensors loaded; fresh: "
+              f"{sorted({k.split('.')[0] for k in own if k not in loaded})}")
+
+
 def _speech_warmup(model: EchoTrack, speech: SpeechAux, dataset, cfg: EchoTrackConfig, options: TrainOptions,
                    log: _MetricsLog | None) -> None:
     """``train.speech_warmup_steps`` of the bag-of-words objective on the split's utterances."""
@@ -401,9 +431,11 @@ def main_from_args(args) -> int:
         data_dir=Path(args.data), out_dir=Path(args.out), epochs=args.epochs, resume=args.resume,
         clips_per_epoch=args.clips_per_epoch, threads=args.threads, progress=not args.no_progress,
         speech_init=Path(args.speech_init) if args.speech_init else None,
+        init_from=Path(args.init_from) if args.init_from else None, init_skip=tuple(args.init_skip),
     )
-    if args.resume and (args.set or args.speech_init):
-        raise SystemExit("--resume continues a run with its saved config: --set and --speech-init do not apply")
+    if args.resume and (args.set or args.speech_init or args.init_from):
+        raise SystemExit("--resume continues a run with its saved config: --set, --speech-init and --init-from "
+                         "do not apply")
     cfg = None if args.resume else load_config(args.config)
     if cfg is not None and args.set:
         cfg = cfg.replace(**dict(_parse_override(item) for item in args.set))

@@ -7,15 +7,18 @@ Four variants of one config, identical but for the fusion and the refer head:
     +ACTL     fusion.kind=xattn                                        + ACTL refer head (Eq. 12-14)
     both      fusion.kind=bifcfm                                       + ACTL   (= the config itself)
 
-Every variant trains with ``echotrack train`` for the same number of clips, from the same speech warm-up
-(``--speech-init``: the warm-up touches only the audio encoder, which all four share), and is scored with
-``echotrack eval`` on the same test split. A variant whose run directory already holds ``model.pt`` is
-not retrained (pass a run of the config itself trained for the same budget as ``both`` to reuse it), and
-one whose ``eval/metrics.json`` exists is not re-evaluated, so the script can be rerun after an interrupt.
-Writes ``ablation.json`` and ``ablation.md`` (the README table) into ``--out``.
+Training four detectors from scratch is beyond a CPU budget, so the protocol is fine-tuning at an equal
+budget: every variant starts from the same trained run (``--init-from``) with the parts under study --
+the fusion (``fusion.*``) and the refer heads (``refer_embed.*``) -- freshly initialised in all four,
+``both`` included, then trains ``--clips`` clips with ``echotrack train`` (same data order and schedule)
+and is scored with ``echotrack eval`` on the same test split. The backbone, the audio encoder, the
+Deformable-DETR transformer and the class / box heads start trained, so the differences measure how well
+each fusion and refer head learn to select the referred objects. A variant whose run directory holds
+``model.pt`` is not retrained and one with ``eval/metrics.json`` is not re-evaluated, so the script can
+be rerun after an interrupt. Writes ``ablation.json`` and ``ablation.md`` (the README table) into ``--out``.
 
-    python scripts/ablation.py --data data/echosynth-train --test data/echosynth-test \\
-        --speech-init runs/edge --clips 2000 --out runs/ablation
+    python scripts/ablation.py --data data/echosynth-train --test data/echosynth-test \
+        --init-from runs/edge --clips 600 --out runs/ablation
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ VARIANTS = {
 }
 DIRS = {"baseline": "baseline", "+Bi-FCFM": "bifcfm", "+ACTL": "actl", "both": "both"}
 METRICS = ("HOTA", "DetA", "AssA", "MOTA", "IDF1")
+FRESH = ("fusion.", "refer_embed.")  # freshly initialised in every variant
 
 
 def _run(cmd: list[str]) -> None:
@@ -57,9 +61,9 @@ def main() -> None:
     p.add_argument("--config", default="edge")
     p.add_argument("--data", required=True, help="training set")
     p.add_argument("--test", required=True, help="test set (split 'test')")
-    p.add_argument("--speech-init", required=True, help="run or checkpoint.pt holding the speech warm-up")
-    p.add_argument("--clips", type=int, default=2000, help="training clips per variant (one epoch)")
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--init-from", required=True, help="the trained run every variant starts from")
+    p.add_argument("--clips", type=int, default=600, help="training clips per variant (one epoch)")
+    p.add_argument("--threads", type=int, default=2)
     p.add_argument("--only", nargs="*", default=None, help="variants to run (default: all)")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args()
@@ -73,7 +77,8 @@ def main() -> None:
         if not (run / "model.pt").exists():
             sets = [a for k, v in overrides.items() for a in ("--set", f"{k}={json.dumps(v)}")]
             _run([exe, "train", "--config", args.config, *sets, "--data", args.data, "--out", str(run),
-                  "--epochs", "1", "--clips-per-epoch", str(args.clips), "--speech-init", args.speech_init,
+                  "--epochs", "1", "--clips-per-epoch", str(args.clips), "--init-from", args.init_from,
+                  *(a for prefix in FRESH for a in ("--init-skip", prefix)),
                   "--threads", str(args.threads), "--no-progress"])
         if not (run / "eval" / "metrics.json").exists():
             _run([exe, "eval", "--data", args.test, "--split", "test", "--weights", str(run),

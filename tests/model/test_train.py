@@ -84,3 +84,28 @@ def test_data_parallel_with_torchrun_two_processes(synth_data, tmp_path):
     state = torch.load(out / "checkpoint.pt", weights_only=False)
     assert state["world_size"] == 2 and state["global_step"] == 2  # 4 clips split over 2 ranks
     assert (out / "model.pt").exists()
+
+
+def test_init_from_loads_matching_weights_and_keeps_skipped_prefixes_fresh(synth_data, tmp_path, monkeypatch):
+    opts = dict(data_dir=synth_data, epochs=1, clips_per_epoch=1, progress=False)
+    source = train(_cfg(), TrainOptions(out_dir=tmp_path / "src", **opts))
+    trained = _weights(source)
+    seen = {}
+    real_load = train_mod._load_init
+
+    def spy(model, speech, path, skip, verbose):
+        fresh = {k: v.clone() for k, v in model.state_dict().items()}
+        real_load(model, speech, path, skip, verbose)
+        seen.update(fresh=fresh, after={k: v.clone() for k, v in model.state_dict().items()})
+
+    monkeypatch.setattr(train_mod, "_load_init", spy)
+    cfg = _cfg().replace(**{"heads.refer_head": "linear"})  # refer_embed no longer fits: stays fresh anyway
+    train(cfg, TrainOptions(out_dir=tmp_path / "ft", init_from=source, init_skip=("fusion.",), **opts))
+    fresh, after = seen["fresh"], seen["after"]
+    for key, value in after.items():
+        if key.startswith(("fusion.", "refer_embed.")):
+            assert torch.equal(value, fresh[key]), key
+        else:
+            assert torch.equal(value, trained[key]), key
+    with pytest.raises(FileNotFoundError, match="--init-from"):
+        train(cfg, TrainOptions(out_dir=tmp_path / "bad", init_from=tmp_path / "nowhere", **opts))
