@@ -42,15 +42,26 @@ def main() -> None:
     (args.out / "config.json").write_text(json.dumps(state["config"], indent=2) + "\n")
 
     with (args.run / "metrics.csv").open() as f:
-        epochs = [r for r in csv.DictReader(f) if r["kind"] == "epoch"]
-    hours = sum(float(r["seconds"] or 0) for r in epochs) / 3600
+        rows_csv = list(csv.DictReader(f))
+    epochs = [r for r in rows_csv if r["kind"] == "epoch"]
+    warmups = [r for r in rows_csv if r["kind"] == "speech_warmup_done"]
+    hours = sum(float(r["seconds"] or 0) for r in epochs + warmups) / 3600
+    warmup_line = ""
+    if warmups:
+        summary_path = args.run / "speech_warmup.json"  # written since the run format has it; else the csv row
+        vocab = (f" over {int(json.loads(summary_path.read_text())['vocabulary'])} words"
+                 if summary_path.exists() else "")
+        warmup_line = (f"\n- speech warm-up (`model/speech_warmup.py`): {int(float(warmups[0]['step']))} steps, "
+                       f"{float(warmups[0]['seconds']) / 60:.1f} min, final bag-of-words loss "
+                       f"{float(warmups[0]['loss']):.3f}{vocab}, then kept as an auxiliary loss")
     report = json.loads(args.eval.read_text())
     rows = [("COMBINED", report["num_sequences"], report["combined"])]
     for key, groups in report.get("breakdown", {}).items():
         for value, m in groups.items():
             rows.append((f"{key}={value}", m.get("num_sequences", 0), m))
     loss_rows = "\n".join(
-        f"| {r['epoch']} | {float(r['loss']):.3f} | {float(r['seconds'] or 0) / 60:.1f} |" for r in epochs
+        f"| {r['epoch']} | {float(r['loss']):.3f} | {float(r['loss_refer'] or 'nan'):.3f} | "
+        f"{float(r.get('loss_words') or 'nan'):.3f} | {float(r['seconds'] or 0) / 60:.1f} |" for r in epochs
     )
     params = sum(v.numel() for v in state["model"].values())
     met = report["HOTA"] >= 50
@@ -66,7 +77,7 @@ Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `e
 - config: `edge` (`config.json` beside this card); {params / 1e6:.2f} M values in the state dict,
   stored as float16 and loaded into float32
 - trained for {len(epochs)} epochs ({state['epoch']} in the checkpoint), {hours:.2f} h of wall time on a
-  2-core CPU (shared with other work while it ran)
+  2-core CPU (shared with other work while it ran){warmup_line}
 
 ## Status
 
@@ -83,8 +94,8 @@ Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `e
 
 ## Training loss per epoch
 
-| epoch | mean loss | minutes |
-|---|---|---|
+| epoch | mean loss | refer (last layer) | words | minutes |
+|---|---|---|---|---|
 {loss_rows}
 
 ## Test metrics (Echo-Synth test set: unseen seed, voices, speeds and noise)

@@ -13,7 +13,7 @@ from pathlib import Path
 import cv2
 
 from echotrack.models import DEFAULT_DIR
-from model.data.datasets import detect_layout, list_sequences
+from model.data.datasets import detect_layout, labels_to_boxes_cxcywh, list_sequences, read_labels
 from model.data.synth import generate
 
 
@@ -45,11 +45,21 @@ def main() -> None:
         for frame in range(seq.num_frames):
             shutil.copyfile(layout.image_path(seq.video, frame), frames_dir / f"{frame:06d}.png")
         h, w = cv2.imread(str(frames_dir / "000000.png")).shape[:2]
+        boxes = {}  # frame -> {object id: [x0, y0, x1, y1] pixels}: every visible object, referred or not
+        for frame in range(seq.num_frames):
+            labels = read_labels(layout.label_path(seq.video, frame))
+            cxcywh, keep = labels_to_boxes_cxcywh(labels)
+            boxes[str(frame)] = {
+                str(int(obj_id)): [round(float(v), 2) for v in
+                                   ((cx - bw / 2) * w, (cy - bh / 2) * h, (cx + bw / 2) * w, (cy + bh / 2) * h)]
+                for obj_id, (cx, cy, bw, bh) in zip(labels[keep, 1], cxcywh, strict=True)
+            }
         shutil.copyfile(seq.audio_path, args.out / "query.wav")
         (args.out / "query.txt").write_text(seq.sentence + "\n")
         (args.out / "expression.json").write_text(json.dumps(
             {"sentence": seq.sentence, "label": {str(k): v for k, v in sorted(seq.referred_ids.items())},
-             "seed": args.seed, "frames": seq.num_frames, "size_hw": [h, w], **seq.metadata}, indent=1) + "\n")
+             "boxes_xyxy_px": boxes, "seed": args.seed, "frames": seq.num_frames, "size_hw": [h, w],
+             **seq.metadata}, indent=1) + "\n")
     print(f"demo clip: {frames_dir} ({seq.num_frames} frames), query: {seq.sentence!r}")
 
 
