@@ -1,7 +1,9 @@
-"""Command-line client: stream a video file, a folder of frames or a camera, with a spoken query, to
-an EchoTrack server; print per-frame tracks; write JSON / MOT and optionally an annotated MP4.
+"""Command-line client: stream a video file, a folder of frames or a camera, with a spoken query (or a
+written one, for a model trained in text mode), to an EchoTrack server; print per-frame tracks; write
+JSON / MOT and optionally an annotated MP4.
 
     python -m clients.cli --audio query.wav --video drive.mp4 --json tracks.json --mp4 annotated.mp4
+    python -m clients.cli --text "the red cars turning left" --video drive.mp4   # a text-mode model
 
 Frames are sent one at a time and each result is awaited (lock-step), so a file is processed whole,
 never dropped; a camera is live (``--camera 0``), and the server's backpressure applies.
@@ -72,8 +74,10 @@ def run(args: argparse.Namespace) -> int:
         query_ids = list(args.query_id or [])
         if args.audio:
             query_ids.append(client.create_query(args.audio).query_id)
+        if args.text is not None:
+            query_ids.append(client.create_text_query(args.text).query_id)
         if not query_ids:
-            raise ValueError("give a spoken query with --audio FILE or --query-id ID")
+            raise ValueError("give a query with --audio FILE, --text SENTENCE or --query-id ID")
         with client.stream(query_ids) as stream:
             for message in stream.setup:
                 if message["type"] == "error":
@@ -114,7 +118,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="echotrack-client", description=__doc__.splitlines()[0])
     p.add_argument("--server", default="http://127.0.0.1:8000")
     p.add_argument("--api-key", default=None)
-    p.add_argument("--audio", default=None, help="spoken query file (wav / flac / ogg / mp3)")
+    query = p.add_mutually_exclusive_group()
+    query.add_argument("--audio", default=None, help="spoken query file (wav / flac / ogg / mp3)")
+    query.add_argument("--text", default=None, help="written query, for a model trained in text mode")
     p.add_argument("--query-id", action="append", help="an existing query id (repeatable)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--video", help="video file")

@@ -3,6 +3,8 @@
 
     with EchoTrackClient("http://127.0.0.1:8000") as client:
         query_id = client.create_query("query.wav").query_id
+        # a model trained in text mode takes the sentence instead:
+        # query_id = client.create_text_query("the red cars turning left").query_id
         with client.stream([query_id]) as stream:
             for jpeg in frames:
                 stream.send_frame(jpeg)
@@ -39,7 +41,11 @@ class ServiceError(RuntimeError):
 @dataclass
 class QueryInfo:
     query_id: str
-    duration_s: float
+    duration_s: float | None  # None for a written query
+
+    @classmethod
+    def from_json(cls, body: dict) -> QueryInfo:
+        return cls(query_id=body["query_id"], duration_s=body.get("duration_s"))
 
 
 def encode_frame(frame: bytes | np.ndarray, quality: int = 90) -> bytes:
@@ -96,8 +102,22 @@ def _refused(exc) -> ServiceError:
     return ServiceError(response.status_code, code, message, float(retry) if retry else None)
 
 
-def _query_message(audio: str | Path | bytes) -> str:
-    return json.dumps({"type": "query", "audio_b64": base64.b64encode(_audio_part(audio)[1]).decode()})
+def _query_message(audio: str | Path | bytes | None = None, text: str | None = None) -> str | None:
+    """The in-band ``query`` message of a stream: the spoken query's file, or the written query."""
+    if audio is not None and text is not None:
+        raise ValueError("give the stream's query as audio or as text, not both")
+    if text is not None:
+        return json.dumps({"type": "query", "text": text})
+    if audio is not None:
+        return json.dumps({"type": "query", "audio_b64": base64.b64encode(_audio_part(audio)[1]).decode()})
+    return None
+
+
+def _added(message: dict) -> str:
+    """The ``query_id`` of the answer to an in-band query; :class:`ServiceError` if it was an error."""
+    if message["type"] != "query_added":
+        raise ServiceError(400, message.get("code", "query_failed"), message.get("message", str(message)))
+    return message["query_id"]
 
 
 # ---- sync ----------------------------------------------------------------------------------------
@@ -134,45 +154,56 @@ class EchoTrackClient:
     def create_query(self, audio: str | Path | bytes) -> QueryInfo:
         """Upload a spoken query (a path or the file's bytes)."""
         r = _check(self._http.post("/v1/queries", files={"audio": _audio_part(audio)}))
-        return QueryInfo(**r.json())
+        return QueryInfo.from_json(r.json())
+
+    def create_text_query(self, text: str) -> QueryInfo:
+        """Create a written query (for a model trained in text mode; ``duration_s`` is None)."""
+        return QueryInfo.from_json(_check(self._http.post("/v1/queries", data={"text": text})).json())
 
     def delete_query(self, query_id: str) -> None:
         _check(self._http.delete(f"/v1/queries/{query_id}"))
 
     def track_video(self, video: str | Path, audio: str | Path | bytes | None = None, query_id: str | None = None,
-                    format: str = "json") -> dict | str:
-        """``POST /v1/track``: per-frame tracks of a whole video file (dict), or MOT text."""
+                    format: str = "json", text: str | None = None) -> dict | str:
+        """``POST /v1/track``: per-frame tracks of a whole video file (dict), or MOT text. The query is
+        ``audio``, ``text`` (a text-mode model) or an existing ``query_id``."""
         path = Path(video)
         if not path.is_file():
             raise FileNotFoundError(f"video file not found: {path}")
+        form = {name: value for name, value in (("query_id", query_id), ("text", text)) if value is not None}
         with path.open("rb") as f:
             files: dict[str, Any] = {"video": (path.name, f, "application/octet-stream")}
             if audio is not None:
                 files["audio"] = _audio_part(audio)
-            r = _check(self._http.post("/v1/track", files=files, params={"format": format},
-                                       data={"query_id": query_id} if query_id else None))
+            r = _check(self._http.post("/v1/track", files=files, params={"format": format}, data=form or None))
         return r.text if format == "mot" else r.json()
 
     def stream(self, query_ids: Iterable[str] = (), audio: str | Path | bytes | None = None,
-               open_timeout_s: float = 10.0) -> Stream:
-        """Open ``WS /v1/stream`` with these queries (and the spoken query ``audio`` sent in-band);
-        returns once the server's ``ready`` (and ``query_added`` for ``audio``) arrived."""
+               open_timeout_s: float = 10.0, text: str | None = None) -> Stream:
+        """Open ``WS /v1/stream`` with these queries (and the spoken query ``audio``, or the written query
+        ``text`` for a text-mode model, sent in-band); returns once the server's ``ready`` (and
+        ``query_added`` for ``audio`` / ``text``) arrived."""
         from websockets.exceptions import InvalidStatus
         from websockets.sync.client import connect
 
+        query_message = _query_message(audio, text)
         headers = {"X-API-Key": self.api_key} if self.api_key else None
         try:
             ws = connect(_ws_url(self.base_url, query_ids, None), additional_headers=headers,
                          open_timeout=open_timeout_s, max_size=None).__enter__()  # Stream closes it
         except InvalidStatus as exc:
             raise _refused(exc) from None
-        return Stream(ws, audio)
+        try:
+            return Stream(ws, query_message)
+        except BaseException:  # e.g. the in-band query was refused: do not leave the stream open
+            ws.close()
+            raise
 
 
 class Stream:
     """A live stream (sync). ``receive`` returns the next server message as a dict."""
 
-    def __init__(self, ws, audio: str | Path | bytes | None = None) -> None:
+    def __init__(self, ws, query_message: str | None = None) -> None:
         self._ws = ws
         self.setup: list[dict] = []  # messages up to and including "ready" (query_added, errors)
         self.query_ids: list[str] = []
@@ -182,13 +213,11 @@ class Stream:
             if message["type"] == "ready":
                 self.query_ids = list(message["query_ids"])
                 break
-        if audio is not None:
-            self._ws.send(_query_message(audio))
+        if query_message is not None:
+            self._ws.send(query_message)
             message = self.receive()
             self.setup.append(message)
-            if message["type"] != "query_added":
-                raise ServiceError(400, message.get("code", "query_failed"), message.get("message", str(message)))
-            self.query_ids.append(message["query_id"])
+            self.query_ids.append(_added(message))
 
     def __enter__(self) -> Stream:
         return self
@@ -251,16 +280,20 @@ class AsyncEchoTrackClient:
 
     async def create_query(self, audio: str | Path | bytes) -> QueryInfo:
         r = _check(await self._http.post("/v1/queries", files={"audio": _audio_part(audio)}))
-        return QueryInfo(**r.json())
+        return QueryInfo.from_json(r.json())
+
+    async def create_text_query(self, text: str) -> QueryInfo:
+        return QueryInfo.from_json(_check(await self._http.post("/v1/queries", data={"text": text})).json())
 
     async def delete_query(self, query_id: str) -> None:
         _check(await self._http.delete(f"/v1/queries/{query_id}"))
 
     async def stream(self, query_ids: Iterable[str] = (), audio: str | Path | bytes | None = None,
-                     open_timeout_s: float = 10.0) -> AsyncStream:
+                     open_timeout_s: float = 10.0, text: str | None = None) -> AsyncStream:
         from websockets.asyncio.client import connect
         from websockets.exceptions import InvalidStatus
 
+        query_message = _query_message(audio, text)
         headers = {"X-API-Key": self.api_key} if self.api_key else None
         try:
             ws = await connect(_ws_url(self.base_url, query_ids, None), additional_headers=headers,
@@ -268,7 +301,11 @@ class AsyncEchoTrackClient:
         except InvalidStatus as exc:
             raise _refused(exc) from None
         stream = AsyncStream(ws)
-        await stream._setup(audio)
+        try:
+            await stream._setup(query_message)
+        except BaseException:
+            await ws.close()
+            raise
         return stream
 
 
@@ -278,20 +315,18 @@ class AsyncStream:
         self.setup: list[dict] = []
         self.query_ids: list[str] = []
 
-    async def _setup(self, audio) -> None:
+    async def _setup(self, query_message: str | None) -> None:
         while True:
             message = await self.receive()
             self.setup.append(message)
             if message["type"] == "ready":
                 self.query_ids = list(message["query_ids"])
                 break
-        if audio is not None:
-            await self._ws.send(_query_message(audio))
+        if query_message is not None:
+            await self._ws.send(query_message)
             message = await self.receive()
             self.setup.append(message)
-            if message["type"] != "query_added":
-                raise ServiceError(400, message.get("code", "query_failed"), message.get("message", str(message)))
-            self.query_ids.append(message["query_id"])
+            self.query_ids.append(_added(message))
 
     async def __aenter__(self) -> AsyncStream:
         return self

@@ -5,7 +5,9 @@ Written by ``export.onnx_export.export_model``, read (and its hashes verified) b
     {"format_version": 1,
      "config": EchoTrackConfig.to_dict(),
      "opset": 18,
-     "graphs": {"audio_encoder" | "backbone" | "fusion" | "decoder":
+     "query": {"kind": "hubert" | "text", "graph": "audio_encoder" | "text_encoder",
+               "tokenizer": null | {"kind": "byte", "max_tokens": N}},
+     "graphs": {"audio_encoder" (spoken) | "text_encoder" (written) | "backbone" | "fusion" | "decoder":
                 {"file", "sha256", "inputs": [{"name", "shape", "dtype"}], "outputs": [...]}},
      "preprocessing": {"image_hw", "pixel_mean", "pixel_std", "sample_rate_hz"},
      "thresholds": TrackerConfig fields,
@@ -13,6 +15,7 @@ Written by ``export.onnx_export.export_model``, read (and its hashes verified) b
      "int8": bool, "exported_at": ISO time, "exporter": {"torch", "onnx"}}
 
 A shape lists ints and symbolic names (``"M"``, ``"T"``, ``"T + 8"``), as the ONNX graph declares them.
+``query`` is ``echotrack.model_format.query_entry`` (documented there).
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from typing import Any
 import onnx
 
 from echotrack.config import EchoTrackConfig
-from echotrack.model_format import FORMAT_VERSION, MANIFEST, file_sha256  # noqa: F401 (re-exported)
+from echotrack.model_format import FORMAT_VERSION, MANIFEST, file_sha256, graph_names
 
 
 def _value_info(value: onnx.ValueInfoProto) -> dict[str, Any]:
@@ -42,9 +45,13 @@ def graph_io(path: str | Path) -> dict[str, list[dict[str, Any]]]:
             "outputs": [_value_info(v) for v in graph.output]}
 
 
-def build_manifest(cfg: EchoTrackConfig, files: dict[str, Path], opset: int,
+def build_manifest(cfg: EchoTrackConfig, files: dict[str, Path], opset: int, query: dict[str, Any],
                    source_checkpoint: dict[str, str] | None, int8: bool, **extra: Any) -> dict[str, Any]:
-    """The manifest for graph ``files`` (name -> path, all in one directory) exported from ``cfg``."""
+    """The manifest for graph ``files`` (name -> path, all in one directory) exported from ``cfg``;
+    ``query`` from ``echotrack.model_format.query_entry``."""
+    if query["kind"] != cfg.query_encoder.kind or set(files) != set(graph_names(query["kind"])):
+        raise ValueError(f"query entry {query} and graphs {sorted(files)} do not match "
+                         f"query_encoder.kind {cfg.query_encoder.kind!r}")
     graphs = {name: {"file": path.name, "sha256": file_sha256(path), **graph_io(path)}
               for name, path in files.items()}
     i = cfg.input
@@ -52,6 +59,7 @@ def build_manifest(cfg: EchoTrackConfig, files: dict[str, Path], opset: int,
         "format_version": FORMAT_VERSION,
         "config": cfg.to_dict(),
         "opset": opset,
+        "query": query,
         "graphs": graphs,
         "preprocessing": {"image_hw": [i.image_height, i.image_width], "pixel_mean": list(i.pixel_mean),
                           "pixel_std": list(i.pixel_std), "sample_rate_hz": i.sample_rate_hz},

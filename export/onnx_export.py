@@ -2,8 +2,15 @@
 
 The split is the one of ``model.echotrack.EchoTrack`` (paper Sec. 3, Fig. 2); each graph has batch 1:
 
-- ``audio_encoder``: HuBERT + projection (Sec. 3.1), ``waveform_16k [1, S]`` -> ``audio_features [1, M, d]``,
-  ``audio_padding_mask [1, M]``; ``S`` dynamic. Run once per spoken query.
+- ``audio_encoder`` (spoken queries, ``query_encoder.kind "hubert"``): HuBERT + projection (Sec. 3.1),
+  ``waveform_16k [1, S]`` -> ``audio_features [1, M, d]``, ``audio_padding_mask [1, M]``; ``S`` dynamic.
+  Run once per spoken query.
+- ``text_encoder`` instead, for a text-mode model (``"text"``, EchoTrack_RMOT, Sec. 5.4): BERT + projection,
+  ``token_ids [1, M]`` int64 and ``token_padding_mask [1, M]`` bool -> the same two outputs, one query token
+  per text token (``M`` dynamic, at most ``query_encoder.max_text_tokens``). The outputs keep their
+  ``audio_*`` names: they are the query tokens the fusion and the decoder take, whatever the modality.
+  Only the :class:`~model.query_encoder.ByteTokenizer` is exported (the engine tokenizes with
+  ``echotrack.text``); a model with a pretrained Hugging Face tokenizer is refused.
 - ``backbone``: ResNet + input projection, flattened: ``image [1, 3, H, W]`` -> ``visual_tokens [1, N, d]``;
   ``H, W`` fixed by ``input.image_height/width``. Run once per frame, whatever the number of queries.
 - ``fusion``: Bi-FCFM (Eq. 1-10): ``visual_tokens``, ``audio_features``, ``audio_padding_mask`` ->
@@ -35,13 +42,17 @@ import onnx
 import torch
 from torch import Tensor, nn
 
+from echotrack import text
 from echotrack.config import EchoTrackConfig
+from echotrack.model_format import query_entry
 from export.manifest import build_manifest, file_sha256, write_manifest
 from model.echotrack import EchoTrack, TrackQueries
+from model.query_encoder import ByteTokenizer
 
 OPSET = 18
-GRAPH_NAMES = ("audio_encoder", "backbone", "fusion", "decoder")
-INT8_GRAPHS = ("audio_encoder", "fusion", "decoder")  # MatMul/Gemm-heavy; the Conv backbone stays fp32
+# MatMul/Gemm-heavy graphs, quantized by --int8; the Conv backbone stays fp32
+INT8_GRAPHS = ("audio_encoder", "text_encoder", "fusion", "decoder")
+EXAMPLE_SENTENCE = "the red cars turning left"  # example input of the text encoder; any length runs
 
 
 class AudioEncoderGraph(nn.Module):
@@ -53,6 +64,18 @@ class AudioEncoderGraph(nn.Module):
 
     def forward(self, waveform_16k: Tensor) -> tuple[Tensor, Tensor]:
         return self.model.encode_query(waveform_16k, None)
+
+
+class TextEncoderGraph(nn.Module):
+    """``token_ids [1, M]``, ``token_padding_mask [1, M]`` -> ``(audio_features [1, M, d],
+    audio_padding_mask [1, M])`` (the query tokens of a written query)."""
+
+    def __init__(self, model: EchoTrack) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, token_ids: Tensor, token_padding_mask: Tensor) -> tuple[Tensor, Tensor]:
+        return self.model.encode_query(token_ids, token_padding_mask)
 
 
 class BackboneGraph(nn.Module):
@@ -117,28 +140,57 @@ class GraphSpec:
         return f"{self.name}.onnx"
 
 
+def query_spec(model: EchoTrack, cfg: EchoTrackConfig) -> dict[str, Any]:
+    """The manifest's ``"query"`` entry for ``model`` (``echotrack.model_format.query_entry``).
+
+    Raises ``ValueError`` for a text-mode model whose tokenizer is not the :class:`ByteTokenizer` (the
+    engine has no other one: a Hugging Face tokenizer from ``query_encoder.pretrained_path``).
+    """
+    kind = cfg.query_encoder.kind
+    if kind == "hubert":
+        return query_entry(kind)
+    tokenizer = getattr(model.query_encoder, "tokenizer", None)
+    if not isinstance(tokenizer, ByteTokenizer):
+        raise ValueError(f"export of a text-mode model needs the built-in ByteTokenizer, but the model uses "
+                         f"{type(tokenizer).__name__} (the tokenizer files in query_encoder.pretrained_path "
+                         f"{cfg.query_encoder.pretrained_path!r}); the engine can only tokenize bytes: train "
+                         "with a pretrained_path that has no tokenizer files, or without pretrained_path")
+    return query_entry(kind, {"kind": text.TOKENIZER_KIND, "max_tokens": model.query_encoder.max_tokens})
+
+
+def _query_graph(model: EchoTrack, cfg: EchoTrackConfig, generator: torch.Generator) -> GraphSpec:
+    """The query encoder's graph with its example input: 1 s of noise, or :data:`EXAMPLE_SENTENCE`."""
+    if cfg.query_encoder.kind == "hubert":
+        waveform = 0.1 * torch.randn(1, cfg.input.sample_rate_hz, generator=generator)  # 1 s: [1, S]
+        return GraphSpec("audio_encoder", AudioEncoderGraph(model), (waveform,), ["waveform_16k"],
+                         ["audio_features", "audio_padding_mask"], [{1: "S"}])
+    token_ids, token_padding_mask = model.query_encoder.tokenize([EXAMPLE_SENTENCE])  # [1, M], [1, M]
+    return GraphSpec("text_encoder", TextEncoderGraph(model), (token_ids, token_padding_mask),
+                     ["token_ids", "token_padding_mask"], ["audio_features", "audio_padding_mask"],
+                     [{1: "M"}, {1: "M"}])
+
+
 def graph_specs(model: EchoTrack, cfg: EchoTrackConfig, example_tracks: int = 3) -> list[GraphSpec]:
     """The four graphs of ``model`` with example inputs at the config's sizes (``example_tracks`` rows of
-    track queries for the decoder; any ``T >= 0`` runs)."""
-    if cfg.query_encoder.kind != "hubert":
-        raise ValueError(f"export needs a spoken-query model (query_encoder.kind 'hubert'), "
-                         f"got {cfg.query_encoder.kind!r}")
+    track queries for the decoder; any ``T >= 0`` runs). The first is the query encoder's:
+    ``audio_encoder`` or, for a text-mode model, ``text_encoder`` (``ValueError`` unless its tokenizer is
+    the ByteTokenizer, see :func:`query_spec`)."""
+    query_spec(model, cfg)
     model = model.eval()
     d = cfg.transformer.d_model
     height, width = cfg.input.image_height, cfg.input.image_width
     generator = torch.Generator().manual_seed(0)
-    waveform = 0.1 * torch.randn(1, cfg.input.sample_rate_hz, generator=generator)  # 1 s: [1, S]
+    query = _query_graph(model, cfg, generator)
     image = torch.randn(1, 3, height, width, generator=generator)
     with torch.no_grad():
         visual, spatial_shapes = model.flatten_frame(model.encode_frame(image))  # [1, N, d]
-        audio, audio_mask = model.encode_query(waveform, None)  # [1, M, d], [1, M]
+        audio, audio_mask = model.encode_query(*query.example_inputs)  # [1, M, d], [1, M]
     tracks = [torch.randn(1, example_tracks, d, generator=generator) for _ in range(3)]
     boxes = torch.rand(1, example_tracks, 4, generator=generator)
     audio_axes = {1: "M"}
     track_axes = {1: "T"}
     return [
-        GraphSpec("audio_encoder", AudioEncoderGraph(model), (waveform,), ["waveform_16k"],
-                  ["audio_features", "audio_padding_mask"], [{1: "S"}]),
+        query,
         GraphSpec("backbone", BackboneGraph(model), (image,), ["image"], ["visual_tokens"], [{}]),
         GraphSpec("fusion", FusionGraph(model), (visual, audio, audio_mask),
                   ["visual_tokens", "audio_features", "audio_padding_mask"], ["fused_visual", "fused_audio"],
@@ -216,9 +268,10 @@ def export_model(model: EchoTrack, cfg: EchoTrackConfig, out_dir: str | Path,
     """Export the four graphs and ``manifest.json`` into ``out_dir``; returns the manifest's path.
 
     ``source_checkpoint``: the ``model.pt`` the weights came from (its sha256 goes into the manifest).
-    ``int8``: dynamic int8 quantization (MatMul / Gemm weights) of the audio encoder, fusion and decoder
-    graphs (``export.quantize``); the backbone stays fp32.
+    ``int8``: dynamic int8 quantization (MatMul / Gemm weights) of the audio (or text) encoder, fusion and
+    decoder graphs (``export.quantize``); the backbone stays fp32.
     """
+    query = query_spec(model, cfg)  # refuses an unexportable tokenizer before any graph is written
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     files: dict[str, Path] = {}
@@ -237,7 +290,7 @@ def export_model(model: EchoTrack, cfg: EchoTrackConfig, out_dir: str | Path,
     if source_checkpoint is not None:
         source_checkpoint = Path(source_checkpoint)
         checkpoint = {"path": _portable_path(source_checkpoint, out_dir), "sha256": file_sha256(source_checkpoint)}
-    manifest = build_manifest(cfg, files, opset=OPSET, source_checkpoint=checkpoint, int8=int8,
+    manifest = build_manifest(cfg, files, opset=OPSET, query=query, source_checkpoint=checkpoint, int8=int8,
                               exported_at=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                               exporter={"torch": torch.__version__, "onnx": onnx.__version__})
     return write_manifest(manifest, out_dir)

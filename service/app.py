@@ -24,9 +24,10 @@ from service.store import QueryStore
 
 log = logging.getLogger("echotrack.service")
 
-DESCRIPTION = """Auditory referring multi-object tracking: upload a spoken query, stream frames, get
-back the boxes and track IDs of exactly the objects the sentence refers to. The WebSocket protocol of
-`/v1/stream` is described in the README and in `service/routers/stream.py`."""
+DESCRIPTION = """Auditory referring multi-object tracking: upload a spoken query (or, to a model trained in
+text mode, a written one: `GET /v1/model` says which), stream frames, get back the boxes and track IDs of
+exactly the objects the sentence refers to. The WebSocket protocol of `/v1/stream` is described in the
+README and in `service/routers/stream.py`."""
 
 
 def resolve_model_dir(model_dir: str | Path | None) -> Path:

@@ -1,5 +1,6 @@
-"""``echotrack demo``: the bundled model on the bundled short Echo-Synth clip with its spoken query;
-writes an annotated MP4 and the tracks JSON and says where they are. Torch-free (ONNX Runtime).
+"""``echotrack demo``: the bundled model on the bundled short Echo-Synth clip with its spoken query (a
+model trained in text mode gets the clip's sentence instead); writes an annotated MP4 and the tracks
+JSON and says where they are. Torch-free (ONNX Runtime).
 
 A clip directory is either the demo layout (``frames/*.png``, ``query.wav`` (or .flac / .ogg / .mp3),
 optional ``query.txt`` with the sentence) or an Echo-Synth / Echo-KITTI root, of which the first video
@@ -83,7 +84,10 @@ def run_demo(model_dir: str | Path | None = None, clip_dir: str | Path | None = 
         from service.engine import Engine
 
         engine = Engine(resolve_model_dir(model_dir), threads=threads)
-    query = engine.encode_query(load_audio(clip.audio_path, 16000))
+    if getattr(engine, "query_kind", "hubert") == "text":  # a model trained on written queries
+        query = engine.encode_text(clip.sentence)
+    else:
+        query = engine.encode_query(load_audio(clip.audio_path, 16000))
     session = engine.new_stream()
     session.add_query("query", query)
     out = Path(out_dir)
@@ -97,7 +101,7 @@ def run_demo(model_dir: str | Path | None = None, clip_dir: str | Path | None = 
             tracks = tracks_json(result.results.get("query", []), (rgb.shape[1], rgb.shape[0]))
             frames_out.append({"frame": index, "file": path.name, "tracks": tracks})
             writer.write(draw_tracks(rgb, {"query": tracks}, caption=clip.sentence or None))
+    duration_s = None if query.duration_s is None else round(float(query.duration_s), 3)  # None: text query
     tracks_path.write_text(json.dumps({"sentence": clip.sentence, "audio": str(clip.audio_path),
-                                       "duration_s": round(float(query.duration_s), 3), "frames": frames_out},
-                                      indent=1))
+                                       "duration_s": duration_s, "frames": frames_out}, indent=1))
     return DemoResult(video_path, tracks_path, len(frames_out), clip.sentence)

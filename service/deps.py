@@ -1,5 +1,6 @@
 """Shared pieces of the routers: dependencies (settings, engine, store, metrics, API key), the
-audio-to-query encoder and its error mapping, and the JSON form of referred tracks."""
+query encoder (audio or text, as the model was trained) and its error mapping, and the JSON form of
+referred tracks."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from fastapi import Request
 from starlette.requests import HTTPConnection
 
 from echotrack.audio import AudioError, check_duration, load_audio
+from echotrack.text import TextError, check_sentence
 from echotrack.tracking import ReferredTrack, box_cxcywh_to_xyxy_px
 from service.limits import ServiceError
 from service.metrics import ServiceMetrics
@@ -19,6 +21,16 @@ from service.store import QueryStore
 
 SAMPLE_RATE_HZ = 16000
 SUPPORTED_AUDIO = "wav, flac, ogg or mp3"
+QUERY_KIND_OF_MODEL = {"hubert": "audio", "text": "text"}  # query_encoder.kind -> the queries it takes
+
+
+class QueryKindError(ValueError):
+    """An audio query for a model trained on written queries, or text for one trained on speech."""
+
+
+def model_query_kind(engine: Any) -> str:
+    """``"audio"`` or ``"text"``: the queries the served model takes (``Engine.query_kind``)."""
+    return QUERY_KIND_OF_MODEL[engine.query_kind]
 
 
 def get_settings(conn: HTTPConnection) -> Settings:
@@ -58,10 +70,33 @@ def require_api_key(request: Request) -> None:
         raise ServiceError(401, "unauthorized", "missing or wrong API key (send header X-API-Key)")
 
 
-def make_encoder(engine: Any, settings: Settings):
-    """Raw audio bytes -> the engine's encoded query, after decoding and the duration limits."""
+def text_bytes(sentence: str) -> bytes:
+    """A written query as the UTF-8 bytes the store hashes and keeps; ``TextError`` if it has none (lone
+    surrogates, e.g. from a JSON ``"\\ud800"`` escape)."""
+    try:
+        return sentence.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        raise TextError(f"the text query is not valid Unicode: {exc}") from None
 
-    def encode(data: bytes) -> Any:
+
+def make_encoder(engine: Any, settings: Settings):
+    """``(kind, raw bytes) -> the engine's encoded query``: audio after decoding and the duration limits,
+    text (UTF-8) after :func:`echotrack.text.check_sentence`. A kind the model was not trained on raises
+    :class:`QueryKindError` before anything is decoded."""
+    expected = model_query_kind(engine)
+
+    def encode(kind: str, data: bytes) -> Any:
+        if kind != expected:
+            trained = "written (text)" if expected == "text" else "spoken (audio)"
+            raise QueryKindError(f"this model was trained on {trained} queries "
+                                 f"(query_encoder.kind {engine.query_kind!r}); send the query as {expected}, "
+                                 f"not {kind}")
+        if kind == "text":
+            try:
+                sentence = data.decode("utf-8")
+            except UnicodeDecodeError as exc:
+                raise TextError(f"the text query is not valid UTF-8: {exc}") from None
+            return engine.encode_text(check_sentence(sentence))
         waveform_16k = load_audio(data, SAMPLE_RATE_HZ)  # [S]
         check_duration(waveform_16k, SAMPLE_RATE_HZ, settings.min_audio_s, settings.max_audio_s)
         return engine.encode_query(waveform_16k)
@@ -69,9 +104,14 @@ def make_encoder(engine: Any, settings: Settings):
     return encode
 
 
-def audio_service_error(exc: Exception, field: str = "audio") -> ServiceError:
-    """An ``AudioError`` / engine ``ValueError`` as a 4xx naming the field and the problem."""
+def query_service_error(exc: Exception, field: str = "audio") -> ServiceError:
+    """An ``AudioError`` / ``TextError`` / :class:`QueryKindError` / engine ``ValueError`` as a 4xx naming
+    the field and the problem."""
     message = f"{field}: {exc}"
+    if isinstance(exc, QueryKindError):
+        return ServiceError(422, "wrong_query_kind", message)
+    if isinstance(exc, TextError):
+        return ServiceError(422, "text_empty" if "empty" in str(exc) else "text_invalid", message)
     text = str(exc)
     if isinstance(exc, AudioError):
         if "empty" in text:

@@ -1,12 +1,15 @@
 """The torch-free streaming engine: an exported model directory run with ONNX Runtime (issue 4, "Engine").
 
-Per spoken query the ``audio_encoder`` graph runs once (:meth:`Engine.encode_query`, cached by the
-caller as an :class:`EncodedQuery`). Per frame a :class:`StreamSession` preprocesses the frame
-(``echotrack.preprocess.preprocess_rgb``), runs the ``backbone`` once, then ``fusion`` (Bi-FCFM,
-Eq. 1-10) and ``decoder`` (deformable encoder, QIM, decoder, heads, Eq. 12-13) once per active query,
-and each query's ``echotrack.tracking.TrackLifecycle`` -- the class the PyTorch evaluation runs --
-decides the tracks. The state between frames is four small arrays per query (``hs``, ``query_pos``,
-``tgt`` ``[1, T, d]`` and ``boxes_cxcywh [1, T, 4]``), the rows ``keep_query_idx`` of the last outputs.
+Per query the query encoder runs once, cached by the caller as an :class:`EncodedQuery`: the
+``audio_encoder`` graph for a spoken query (:meth:`Engine.encode_query`), or, for a model trained in
+text mode (manifest ``query.kind == "text"``), the ``text_encoder`` graph on the sentence's byte tokens
+(:meth:`Engine.encode_text`, tokenized by ``echotrack.text`` as in PyTorch). Per frame a
+:class:`StreamSession` preprocesses the frame (``echotrack.preprocess.preprocess_rgb``), runs the
+``backbone`` once, then ``fusion`` (Bi-FCFM, Eq. 1-10) and ``decoder`` (deformable encoder, QIM, decoder,
+heads, Eq. 12-13) once per active query, and each query's ``echotrack.tracking.TrackLifecycle`` -- the
+class the PyTorch evaluation runs -- decides the tracks. The state between frames is four small arrays
+per query (``hs``, ``query_pos``, ``tgt`` ``[1, T, d]`` and ``boxes_cxcywh [1, T, 4]``), the rows
+``keep_query_idx`` of the last outputs.
 
 Threads and memory. Each ONNX Runtime session gets ``intra_op_num_threads=threads``, one inter-op
 thread and sequential execution, so a stream never uses more than ``threads`` cores. ``Engine`` is
@@ -15,9 +18,9 @@ in the ``StreamSession``, used by one thread at a time). Intra-op threads do not
 (``session.intra_op.allow_spinning = 0``): the four sessions run one after another on the same cores,
 and spinning threads of one stole the cores from the next (edge model, 2 cores: 9.3 -> 16.7 FPS).
 The CPU memory arena, which keeps the largest buffers it ever served, is kept for the per-frame graphs
-(backbone: fixed shapes; fusion and decoder: ``M`` bounded by ``input.max_audio_s`` and ``T`` by
-``tracker.max_tracks``, so the arena is bounded too; 16.7 -> 19.1 FPS) and disabled for the audio
-encoder, whose input length varies freely and which runs once per query.
+(backbone: fixed shapes; fusion and decoder: ``M`` bounded by ``input.max_audio_s`` or
+``query_encoder.max_text_tokens``, and ``T`` by ``tracker.max_tracks``, so the arena is bounded too;
+16.7 -> 19.1 FPS) and disabled for the audio and text encoders, which run once per query.
 
 This module imports no torch (ARCHITECTURE.md, invariant 1): numpy, onnxruntime and ``echotrack`` only.
 """
@@ -33,14 +36,16 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
+from echotrack import text
 from echotrack.audio import AudioError, check_duration
 from echotrack.config import EchoTrackConfig
-from echotrack.model_format import FORMAT_VERSION, MANIFEST, file_sha256
+from echotrack.model_format import FORMAT_VERSION, MANIFEST, QUERY_GRAPHS, file_sha256, graph_names, manifest_query
 from echotrack.preprocess import preprocess_rgb
 from echotrack.tracking import ReferredTrack, TrackLifecycle
 
 GRAPHS = {  # name -> (inputs, outputs): the contract of export/onnx_export.py
     "audio_encoder": (["waveform_16k"], ["audio_features", "audio_padding_mask"]),
+    "text_encoder": (["token_ids", "token_padding_mask"], ["audio_features", "audio_padding_mask"]),
     "backbone": (["image"], ["visual_tokens"]),
     "fusion": (["visual_tokens", "audio_features", "audio_padding_mask"], ["fused_visual", "fused_audio"]),
     "decoder": (["fused_visual", "fused_audio", "audio_padding_mask", "track_hs", "track_query_pos",
@@ -57,11 +62,11 @@ class EngineError(ValueError):
 
 @dataclass
 class EncodedQuery:
-    """A spoken query after the audio encoder: encode once, reuse on every frame and stream."""
+    """A query after the audio (or text) encoder: encode once, reuse on every frame and stream."""
 
     features: np.ndarray  # [1, M, d] float32
-    padding_mask: np.ndarray  # [1, M] bool, True at padded frames
-    duration_s: float
+    padding_mask: np.ndarray  # [1, M] bool, True at padded frames / tokens
+    duration_s: float | None  # seconds of a spoken query; None for a written one
 
 
 @dataclass
@@ -74,8 +79,9 @@ class FrameResult:
 
 
 def read_manifest(model_dir: str | Path, verify: bool = True) -> dict[str, Any]:
-    """``<model_dir>/manifest.json``, checked: format version, the four graphs, and (``verify``) each
-    file's sha256. Raises ``FileNotFoundError`` for a missing directory / file, ``EngineError`` otherwise."""
+    """``<model_dir>/manifest.json``, checked: format version, the query entry, the four graphs of its
+    query kind, and (``verify``) each file's sha256. Raises ``FileNotFoundError`` for a missing directory /
+    file, ``EngineError`` otherwise."""
     model_dir = Path(model_dir)
     path = model_dir / MANIFEST
     if not path.is_file():
@@ -88,11 +94,12 @@ def read_manifest(model_dir: str | Path, verify: bool = True) -> dict[str, Any]:
     if manifest.get("format_version") != FORMAT_VERSION:
         raise EngineError(f"{path}: format_version {manifest.get('format_version')!r} is not supported "
                           f"(expected {FORMAT_VERSION})")
+    names = _query_graphs(manifest_query(manifest), path)
     graphs = manifest.get("graphs", {})
-    missing = [name for name in GRAPHS if name not in graphs]
+    missing = [name for name in names if name not in graphs]
     if missing:
-        raise EngineError(f"{path}: graphs {missing} missing (expected {list(GRAPHS)})")
-    for name in GRAPHS:
+        raise EngineError(f"{path}: graphs {missing} missing (expected {list(names)})")
+    for name in names:
         file = model_dir / graphs[name]["file"]
         if not file.is_file():
             raise FileNotFoundError(f"graph file {file} listed in {path} not found")
@@ -102,6 +109,19 @@ def read_manifest(model_dir: str | Path, verify: bool = True) -> dict[str, Any]:
     return manifest
 
 
+def _query_graphs(query: Any, path: Path) -> tuple[str, ...]:
+    """The graphs a manifest's ``query`` entry needs; ``EngineError`` for an unknown kind or tokenizer."""
+    if not isinstance(query, dict) or query.get("kind") not in QUERY_GRAPHS:
+        raise EngineError(f"{path}: query {query!r} is not supported (expected kind one of {list(QUERY_GRAPHS)})")
+    tokenizer = query.get("tokenizer")
+    if query["kind"] == "text" and not (isinstance(tokenizer, dict) and tokenizer.get("kind") == text.TOKENIZER_KIND
+                                        and isinstance(tokenizer.get("max_tokens"), int)
+                                        and tokenizer["max_tokens"] >= 2):
+        raise EngineError(f"{path}: query tokenizer {tokenizer!r} is not supported (expected "
+                          f"{{'kind': {text.TOKENIZER_KIND!r}, 'max_tokens': N >= 2}})")
+    return graph_names(query["kind"])
+
+
 class Engine:
     """The ONNX Runtime sessions of one exported model, shared by all streams.
 
@@ -109,6 +129,9 @@ class Engine:
         model_dir: a directory written by ``echotrack export``.
         threads: intra-op threads of each session (the cores one stream uses).
         verify: check the sha256 of every graph file against the manifest before loading.
+
+    ``query_kind`` is ``"hubert"`` (spoken queries: :meth:`encode_query`) or ``"text"`` (written queries:
+    :meth:`encode_text`), from the manifest; the other method raises ``EngineError``.
     """
 
     def __init__(self, model_dir: str | Path, threads: int = 2, verify: bool = True) -> None:
@@ -121,7 +144,13 @@ class Engine:
         except (KeyError, ValueError, TypeError) as exc:
             raise EngineError(f"{self.model_dir / MANIFEST}: bad config: {exc}") from None
         self.threads = threads
-        self.sessions = {name: self._session(name) for name in GRAPHS}
+        query = manifest_query(self.manifest)
+        self.query_kind: str = query["kind"]  # "hubert" or "text"
+        self.tokenizer: dict[str, Any] | None = query.get("tokenizer")  # {"kind": "byte", "max_tokens": N}
+        if self.query_kind != self.config.query_encoder.kind:
+            raise EngineError(f"{self.model_dir / MANIFEST}: query kind {self.query_kind!r} differs from the "
+                              f"config's query_encoder.kind {self.config.query_encoder.kind!r}")
+        self.sessions = {name: self._session(name) for name in graph_names(self.query_kind)}
 
     def _session(self, name: str) -> ort.InferenceSession:
         options = ort.SessionOptions()
@@ -147,15 +176,19 @@ class Engine:
         return session
 
     def run(self, name: str, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
-        """Run graph ``name`` (``audio_encoder``, ``backbone``, ``fusion``, ``decoder``); outputs in order."""
+        """Run graph ``name`` (``audio_encoder`` or ``text_encoder``, ``backbone``, ``fusion``, ``decoder``);
+        outputs in order."""
         return self.sessions[name].run(None, feeds)
 
     def encode_query(self, waveform_16k: np.ndarray) -> EncodedQuery:
         """A 16 kHz mono waveform ``[S]`` (or ``[1, S]``) in ``[-1, 1]`` -> its :class:`EncodedQuery`.
 
-        Raises ``EngineError`` for a wrong shape, non-finite samples, or a duration outside
-        ``input.min_audio_s .. input.max_audio_s``.
+        Raises ``EngineError`` for a wrong shape, non-finite samples, a duration outside
+        ``input.min_audio_s .. input.max_audio_s``, or a model trained on written queries.
         """
+        if self.query_kind != "hubert":
+            raise EngineError("this model was trained on written queries (query_encoder.kind 'text'): "
+                              "send the query as text, not audio")
         wave = np.asarray(waveform_16k, dtype=np.float32)
         if wave.ndim == 2 and wave.shape[0] == 1:
             wave = wave[0]
@@ -170,6 +203,25 @@ class Engine:
             raise EngineError(f"waveform_16k: {exc}") from None
         features, padding_mask = self.run("audio_encoder", {"waveform_16k": wave[None]})
         return EncodedQuery(features, padding_mask.astype(bool), wave.shape[0] / i.sample_rate_hz)
+
+    def encode_text(self, sentence: str) -> EncodedQuery:
+        """A written query -> its :class:`EncodedQuery` (``duration_s`` None), for a text-mode model.
+
+        The sentence is tokenized as PyTorch's ``ByteTokenizer`` does (``echotrack.text.encode``: its
+        UTF-8 bytes, truncated to ``max_tokens`` with [CLS] and [SEP]). Raises ``EngineError`` for an
+        empty sentence or a model trained on spoken queries.
+        """
+        if self.query_kind != "text":
+            raise EngineError("this model was trained on spoken queries (query_encoder.kind 'hubert'): "
+                              "send the query as audio, not text")
+        try:
+            sentence = text.check_sentence(sentence)
+        except text.TextError as exc:
+            raise EngineError(str(exc)) from None
+        token_ids = np.asarray([text.encode(sentence, self.tokenizer["max_tokens"])], dtype=np.int64)  # [1, M]
+        features, padding_mask = self.run("text_encoder", {"token_ids": token_ids,
+                                                           "token_padding_mask": np.zeros(token_ids.shape, bool)})
+        return EncodedQuery(features, padding_mask.astype(bool), None)
 
     def preprocess(self, rgb: np.ndarray) -> np.ndarray:
         """RGB uint8 ``[h, w, 3]`` -> the backbone's ``image [1, 3, H, W]`` (the shared pre-processing)."""
@@ -206,7 +258,7 @@ class StreamSession:
     def add_query(self, key: str, query: EncodedQuery) -> None:
         """Track ``query`` from the next frame on under ``key`` (replacing a query of the same key)."""
         if not isinstance(query, EncodedQuery):
-            raise EngineError(f"query {key!r} must be an EncodedQuery (from Engine.encode_query)")
+            raise EngineError(f"query {key!r} must be an EncodedQuery (from Engine.encode_query or encode_text)")
         lifecycle = TrackLifecycle.from_config(self.engine.config.tracker)
         self._queries[key] = _QueryState(query, lifecycle, self._empty_tracks())
 
@@ -282,7 +334,7 @@ class EngineTracker:
         self.stream.add_query(key, self.engine.encode_query(waveform_16k))
 
     def add_text_query(self, key: str, sentence: str) -> None:
-        raise EngineError("the exported model takes spoken queries only (text mode is not exported)")
+        self.stream.add_query(key, self.engine.encode_text(sentence))
 
     def remove_query(self, key: str) -> None:
         self.stream.remove_query(key)

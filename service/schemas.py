@@ -18,8 +18,10 @@ class ErrorResponse(BaseModel):
 
 
 class QueryCreated(BaseModel):
-    query_id: str = Field(description="sha256 of the uploaded audio bytes; valid in every worker sharing the store")
-    duration_s: float
+    query_id: str = Field(description="content hash: sha256 of the kind ('audio' or 'text'), a NUL byte and the "
+                                      "uploaded audio file's bytes or the sentence's UTF-8; valid in every worker "
+                                      "sharing the store")
+    duration_s: float | None = Field(description="seconds of a spoken query; null for a written one")
 
 
 class TrackOut(BaseModel):
@@ -36,7 +38,7 @@ class FrameTracks(BaseModel):
 
 class VideoTracks(BaseModel):
     query_id: str
-    duration_s: float
+    duration_s: float | None = Field(description="seconds of a spoken query; null for a written one")
     width: int
     height: int
     fps: float
@@ -46,7 +48,11 @@ class VideoTracks(BaseModel):
 
 class ModelInfo(BaseModel):
     config_name: str
-    query_kind: Literal["hubert", "text"]
+    query_kind: Literal["hubert", "text"] = Field(
+        description="hubert: the model takes spoken queries (file 'audio'); text: written ones (field 'text')")
+    max_text_tokens: int | None = Field(
+        None, description="text mode: a sentence's UTF-8 bytes are cut to this many tokens, [CLS] and [SEP] "
+                          "included; null for spoken queries")
     image_hw: list[int]
     sample_rate_hz: int
     tracker: dict[str, float | int]

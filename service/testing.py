@@ -2,8 +2,9 @@
 contract; for tests and for measuring the service's own overhead with ``scripts/load_test.py --fake``;
 not a model), and :func:`serve_in_thread`, a real uvicorn server on loopback in a background thread.
 
-A query "refers to" one colour: channel ``(round(10 * duration_s) - 10) % 3`` (0 red, 1 green, 2 blue:
-1.0 s red, 1.1 s green, 1.2 s blue). In each
+A spoken query "refers to" one colour: channel ``(round(10 * duration_s) - 10) % 3`` (0 red, 1 green,
+2 blue: 1.0 s red, 1.1 s green, 1.2 s blue); a written one (a fake engine in text mode,
+``FakeEngine(query_kind="text")``) to the first colour word in it, or to nothing. In each
 frame the referred object is the bounding box of the pixels that are saturated in that channel
 (> 200) and dark in the other two (< 80); it keeps its track ID while it stays visible, and a new
 one comes from the stream's ID counter when it reappears. ``delay_s`` makes each step that slow.
@@ -24,10 +25,12 @@ import cv2
 import numpy as np
 import soundfile as sf
 
+from echotrack import text
 from echotrack.config import EchoTrackConfig, load_config
 from echotrack.tracking import ReferredTrack
 
 RED, GREEN, BLUE = (255, 0, 0), (0, 255, 0), (0, 0, 255)
+COLOUR_WORDS = ("red", "green", "blue")  # channel 0, 1, 2
 
 
 class EngineError(ValueError):
@@ -38,7 +41,7 @@ class EngineError(ValueError):
 class EncodedQuery:
     features: np.ndarray  # [1, M, d]
     padding_mask: np.ndarray  # [1, M] bool, True at padding
-    duration_s: float
+    duration_s: float | None  # None for a written query
 
 
 @dataclass
@@ -51,6 +54,12 @@ class FrameResult:
 def query_channel(duration_s: float) -> int:
     """The colour channel a fake query of this duration refers to."""
     return (int(round(10 * duration_s)) - 10) % 3
+
+
+def text_channel(sentence: str) -> int:
+    """The colour channel a fake written query refers to: its first colour word's, else -1 (none)."""
+    words = [w.strip(".,;!?") for w in sentence.lower().split()]
+    return next((COLOUR_WORDS.index(w) for w in words if w in COLOUR_WORDS), -1)
 
 
 class FakeStreamSession:
@@ -86,7 +95,10 @@ class FakeStreamSession:
         height, width = rgb.shape[:2]
         results: dict[str, list[ReferredTrack]] = {}
         for key, query in self._queries.items():
-            c = query_channel(query.duration_s)
+            c = int(query.features[0, 0, 0])  # the channel, as the fake encoders wrote it
+            if c < 0:
+                results[key] = []
+                continue
             others = [i for i in range(3) if i != c]
             mask = (rgb[..., c] > 200) & (rgb[..., others[0]] < 80) & (rgb[..., others[1]] < 80)  # [h, w]
             if not mask.any():
@@ -108,20 +120,40 @@ class FakeStreamSession:
 
 
 class FakeEngine:
-    """Same interface as ``service.engine.Engine``."""
+    """Same interface as ``service.engine.Engine``; ``query_kind="text"`` makes a text-mode model."""
 
-    def __init__(self, config: EchoTrackConfig | None = None, delay_s: float = 0.0) -> None:
-        self.config = config if config is not None else load_config("tiny")
+    def __init__(self, config: EchoTrackConfig | None = None, delay_s: float = 0.0,
+                 query_kind: str | None = None) -> None:
+        config = config if config is not None else load_config("tiny")
+        if query_kind is not None:
+            config = config.replace(**{"query_encoder.kind": query_kind})
+        self.config = config
+        self.query_kind = config.query_encoder.kind
+        self.tokenizer = ({"kind": text.TOKENIZER_KIND, "max_tokens": config.query_encoder.max_text_tokens}
+                          if self.query_kind == "text" else None)
         self.manifest = {"format": "fake", "config": self.config.to_dict(), "graphs": {}}
         self.delay_s = delay_s
 
     def encode_query(self, waveform_16k: np.ndarray) -> EncodedQuery:
+        if self.query_kind != "hubert":
+            raise EngineError("this model was trained on written queries (query_encoder.kind 'text')")
         duration_s = float(np.asarray(waveform_16k).shape[-1]) / 16000
         lo, hi = self.config.input.min_audio_s, self.config.input.max_audio_s
         if not lo <= duration_s <= hi:
             raise EngineError(f"query audio is {duration_s:.3f} s long, expected {lo}-{hi} s")
         channel = query_channel(duration_s)
         return EncodedQuery(np.full((1, 4, 8), channel, np.float32), np.zeros((1, 4), bool), duration_s)
+
+    def encode_text(self, sentence: str) -> EncodedQuery:
+        if self.query_kind != "text":
+            raise EngineError("this model was trained on spoken queries (query_encoder.kind 'hubert')")
+        try:
+            sentence = text.check_sentence(sentence)
+        except text.TextError as exc:
+            raise EngineError(str(exc)) from None
+        num_tokens = len(text.encode(sentence, self.tokenizer["max_tokens"]))
+        return EncodedQuery(np.full((1, num_tokens, 8), text_channel(sentence), np.float32),
+                            np.zeros((1, num_tokens), bool), None)
 
     def new_stream(self) -> FakeStreamSession:
         return FakeStreamSession(self.delay_s)

@@ -18,7 +18,8 @@ def model_info(engine: Annotated[Any, Depends(get_engine)]) -> ModelInfo:
     manifest = {k: v for k, v in dict(engine.manifest).items() if k != "config"}
     return ModelInfo(
         config_name=cfg.name,
-        query_kind=cfg.query_encoder.kind,
+        query_kind=engine.query_kind,
+        max_text_tokens=engine.tokenizer["max_tokens"] if engine.tokenizer else None,
         image_hw=[cfg.input.image_height, cfg.input.image_width],
         sample_rate_hz=cfg.input.sample_rate_hz,
         tracker=dict(vars(cfg.tracker)),

@@ -5,14 +5,16 @@ Protocol (client -> server):
 - binary message: one encoded frame (JPEG or PNG). Frames are numbered 0, 1, ... in arrival order.
 - text message: a JSON control object
   ``{"type": "add_query", "query_id": ...}``, ``{"type": "remove_query", "query_id": ...}``,
-  ``{"type": "query", "audio_b64": ...}`` (the spoken query itself, base64 of the audio file; it is
-  stored like ``POST /v1/queries``, so the stream needs nothing from any other worker),
+  ``{"type": "query", "audio_b64": ...}`` (the spoken query itself, base64 of the audio file) or, for a
+  model trained in text mode, ``{"type": "query", "text": ...}`` (the written query; exactly one of the
+  two fields): stored like ``POST /v1/queries``, so the stream needs nothing from any other worker;
   ``{"type": "reset"}`` (forget the tracks, keep the queries) and ``{"type": "end"}``.
 
-Server -> client: ``ready`` (after the ``query_id`` parameters are resolved), ``query_added``,
-``query_removed``, ``tracks`` (one per processed frame: ``frame``, ``results`` by query id, ``latency_ms``,
-``timings_ms``, ``dropped``), ``error`` (``frame`` or null, ``code``, ``message``; the stream goes on)
-and ``end`` (totals; then the server closes with 1000).
+Server -> client: ``ready`` (after the ``query_id`` parameters are resolved), ``query_added``
+(``query_id``, ``duration_s``: null for a written query), ``query_removed``, ``tracks`` (one per processed
+frame: ``frame``, ``results`` by query id, ``latency_ms``, ``timings_ms``, ``dropped``), ``error``
+(``frame`` or null, ``code``, ``message``; the stream goes on) and ``end`` (totals; then the server closes
+with 1000). A query of the kind the model was not trained on gets ``error`` ``wrong_query_kind``.
 
 Backpressure: a reader task receives messages as fast as they come; it keeps only the newest pending
 frame and a frame it overwrites is reported in the next ``dropped`` list, so memory never grows
@@ -37,7 +39,7 @@ from fastapi import APIRouter, WebSocket
 from starlette.websockets import WebSocketDisconnect
 
 from echotrack.preprocess import ImageError, decode_image
-from service.deps import api_key_ok, audio_service_error, tracks_json
+from service.deps import api_key_ok, query_service_error, text_bytes, tracks_json
 from service.limits import ServiceError, check_frame_bytes
 from service.store import UnknownQueryError
 
@@ -211,7 +213,7 @@ class StreamHandler:
                 await self._error(None, "unknown_query", str(exc))
                 return
             except ValueError as exc:
-                err = audio_service_error(exc, f"query {query_id}")
+                err = query_service_error(exc, f"query {query_id}")
                 await self._error(None, err.code, err.message)
                 return
             await self._add(query_id, query)
@@ -223,21 +225,39 @@ class StreamHandler:
             self.session.remove_query(query_id)
             await self._send({"type": "query_removed", "query_id": query_id})
         elif kind == "query":
-            try:
-                data = base64.b64decode(message.get("audio_b64") or "", validate=True)
-            except (binascii.Error, TypeError, ValueError):
-                await self._error(None, "bad_message", "query needs 'audio_b64': the audio file, base64-encoded")
+            parsed = self._query_payload(message)
+            if isinstance(parsed, str):
+                await self._error(None, "bad_message", parsed)
                 return
+            field, data, query_kind = parsed
             try:
-                query_id, query = await anyio.to_thread.run_sync(self.store.put, data)
+                query_id, query = await anyio.to_thread.run_sync(self.store.put, data, query_kind)
             except ValueError as exc:
-                err = audio_service_error(exc, "audio_b64")
+                err = query_service_error(exc, field)
                 await self._error(None, err.code, err.message)
                 return
             await self._add(query_id, query)
         elif kind == "reset":
             self.session.reset()
             await self._send({"type": "reset"})
+
+    @staticmethod
+    def _query_payload(message: dict) -> tuple[str, bytes, str] | str:
+        """``(field, bytes, store kind)`` of an in-band ``query`` message, or what is wrong with it."""
+        if ("audio_b64" in message) == ("text" in message):
+            return ("query needs exactly one of 'audio_b64' (the audio file, base64-encoded) and 'text' "
+                    "(the written query)")
+        if "text" in message:
+            if not isinstance(message["text"], str):
+                return "query 'text' must be a string (the written query)"
+            try:
+                return "text", text_bytes(message["text"]), "text"
+            except ValueError as exc:
+                return f"query 'text': {exc}"
+        try:
+            return "audio_b64", base64.b64decode(message["audio_b64"] or "", validate=True), "audio"
+        except (binascii.Error, TypeError, ValueError):
+            return "query needs 'audio_b64': the audio file, base64-encoded"
 
     async def _add(self, query_id: str, query: Any) -> None:
         if query_id not in self.session.query_keys:
@@ -246,8 +266,8 @@ class StreamHandler:
                                   f"a stream takes at most {self.settings.max_queries_per_stream} queries")
                 return
             self.session.add_query(query_id, query)
-        await self._send({"type": "query_added", "query_id": query_id,
-                          "duration_s": round(float(query.duration_s), 4)})
+        duration_s = None if query.duration_s is None else round(float(query.duration_s), 4)
+        await self._send({"type": "query_added", "query_id": query_id, "duration_s": duration_s})
 
     def _decode_and_step(self, data: bytes):
         check_frame_bytes(data, self.settings.max_frame_bytes, self.settings.max_frame_pixels)

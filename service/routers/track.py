@@ -1,4 +1,5 @@
-"""``POST /v1/track``: a whole video and a spoken query in, per-frame referred tracks out (JSON, or
+"""``POST /v1/track``: a whole video and a query in (spoken, or written for a text-mode model, or the id of
+either), per-frame referred tracks out (JSON, or
 MOT text ``frame,id,x,y,w,h,1,1,1`` with 1-based frames). The upload is spooled to a temporary file
 and decoded frame by frame with OpenCV: the video is never held in memory whole."""
 
@@ -17,7 +18,14 @@ from fastapi.responses import PlainTextResponse
 
 from service.deps import get_engine, get_metrics, get_settings, get_store, require_api_key, tracks_json
 from service.limits import ServiceError
-from service.routers.queries import ERRORS, create_query, read_upload
+from service.routers.queries import (
+    AUDIO_DESCRIPTION,
+    ERRORS,
+    TEXT_DESCRIPTION,
+    create_query_from_form,
+    form_text,
+    is_upload,
+)
 from service.schemas import VideoTracks
 from service.store import UnknownQueryError
 
@@ -75,23 +83,27 @@ async def post_track(
     request: Request,
     engine: Annotated[Any, Depends(get_engine)],
     video: Annotated[UploadFile | None, File(description="the video (any container OpenCV reads: MP4, AVI)")] = None,
-    audio: Annotated[UploadFile | None, File(description="the spoken query; or give query_id")] = None,
-    query_id: Annotated[str | None, Form(description="an id from POST /v1/queries, instead of audio")] = None,
+    audio: Annotated[UploadFile | None, File(description=AUDIO_DESCRIPTION + "; or give text or query_id")] = None,
+    text: Annotated[str | None, Form(description=TEXT_DESCRIPTION + "; or give query_id")] = None,
+    query_id: Annotated[str | None, Form(description="an id from POST /v1/queries, instead of audio or text")] = None,
     format: Annotated[Literal["json", "mot"], Query(description="json (default) or mot")] = "json",
 ):
     settings, metrics, store = get_settings(request), get_metrics(request), get_store(request)
-    if audio is not None and not isinstance(audio, str):
-        created = await create_query(store, await read_upload(audio, "audio"), metrics)
-        query_id, duration_s = created.query_id, created.duration_s
+    text = await form_text(request, text)
+    if is_upload(audio) or text is not None:
+        if query_id:
+            raise ServiceError(422, "query_ambiguous", "give the query as 'audio', 'text' or 'query_id', not several")
+        created = await create_query_from_form(store, metrics, engine, audio, text)
+        query_id = created.query_id
         query = await anyio.to_thread.run_sync(store.get, query_id)
     elif query_id:
         try:
             query = await anyio.to_thread.run_sync(store.get, query_id)
         except UnknownQueryError as exc:
             raise ServiceError(404, "unknown_query", str(exc)) from None
-        duration_s = float(query.duration_s)
-    else:
-        raise ServiceError(422, "audio_missing", "give the spoken query as multipart file 'audio' or field 'query_id'")
+    else:  # raises the model's "<audio|text>_missing"
+        await create_query_from_form(store, metrics, engine, None, None, alternative=" or field 'query_id'")
+    duration_s = None if query.duration_s is None else round(float(query.duration_s), 4)
     if video is None or isinstance(video, str):
         raise ServiceError(422, "video_missing", "multipart field 'video' (a file) is required")
     if not request.app.state.slots.try_acquire():

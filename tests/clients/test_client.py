@@ -1,5 +1,5 @@
 """The client library (sync and async) and the command-line client against a real uvicorn server on
-loopback, serving the fake engine (service/testing.py)."""
+loopback, serving the fake engine (service/testing.py), spoken and (text-mode model) written queries."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from clients.client import AsyncEchoTrackClient, EchoTrackClient, ServiceError
 from clients.render import draw_tracks, track_colour
 from service.app import create_app
 from service.settings import Settings
-from service.testing import RED, FakeEngine, frame_bytes, serve_in_thread, wav_bytes
+from service.testing import GREEN, RED, FakeEngine, frame_bytes, serve_in_thread, wav_bytes
 
 
 @pytest.fixture(scope="module")
@@ -101,6 +101,57 @@ def test_cli_writes_json_mot_and_mp4(server, tmp_path, capsys):
     assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == 4
     capture.release()
     assert cli.main(["--server", server, "--api-key", "k", "--frames", str(tmp_path / "frames")]) == 2
+
+
+@pytest.fixture(scope="module")
+def text_server():
+    """A server on a fake text-mode model: written queries refer to the colour they name."""
+    with serve_in_thread(create_app(Settings(), engine=FakeEngine(query_kind="text"))) as url:
+        yield url
+
+
+def test_text_queries_sync_async_and_cli(text_server, tmp_path, capsys):
+    with EchoTrackClient(text_server) as client:
+        assert client.model()["query_kind"] == "text"
+        query = client.create_text_query("the red car")
+        assert query.duration_s is None and len(query.query_id) == 64
+        with client.stream([query.query_id]) as stream:
+            stream.send_frame(frame_bytes({RED: (2, 3, 12, 13)}))
+            assert stream.receive()["results"][query.query_id][0]["box_xyxy"] == [2, 3, 12, 13]
+            list(stream.end())
+        with client.stream(text="the red car") as stream:  # in-band: the same content-hash id
+            assert stream.query_ids == [query.query_id]
+        with pytest.raises(ServiceError) as err:
+            client.create_text_query(" ")
+        assert err.value.status == 422 and err.value.code == "text_empty"
+        with pytest.raises(ServiceError) as err:
+            client.create_query(wav_bytes(1.0))
+        assert err.value.code == "wrong_query_kind"
+        with pytest.raises(ServiceError) as err:  # the in-band query's error, raised while opening
+            client.stream(audio=wav_bytes(1.0))
+        assert err.value.code == "wrong_query_kind"
+
+    async def main() -> tuple[str, dict]:
+        async with AsyncEchoTrackClient(text_server) as client:
+            created = await client.create_text_query("a green van")
+            stream = await client.stream(text="a green van")
+            async with stream:
+                assert stream.query_ids == [created.query_id]
+                await stream.send_frame(frame_bytes({GREEN: (0, 0, 8, 8)}))
+                return created.query_id, await stream.receive()
+
+    query_id, message = asyncio.run(main())
+    assert message["results"][query_id][0]["box_xyxy"] == [0, 0, 8, 8]
+
+    (tmp_path / "frames").mkdir()
+    for t in range(2):
+        cv2.imwrite(str(tmp_path / "frames" / f"{t:06d}.png"), cv2.cvtColor(_red_frame(t), cv2.COLOR_RGB2BGR))
+    assert cli.main(["--server", text_server, "--text", "the red car", "--frames", str(tmp_path / "frames"),
+                     "--mot", str(tmp_path / "t.txt")]) == 0
+    assert (tmp_path / "t.txt").read_text().splitlines()[0] == "1,1,0.00,10.00,20.00,20.00,1,1,1"
+    with pytest.raises(SystemExit):  # --audio and --text exclude each other
+        cli.build_parser().parse_args(["--audio", "q.wav", "--text", "red", "--frames", "f"])
+    capsys.readouterr()
 
 
 def test_draw_tracks_paints_the_box_in_the_track_colour():

@@ -1,5 +1,6 @@
 """ONNX export (export/onnx_export.py, manifest.py, quantize.py): every graph against the PyTorch model
-on random and on real Echo-Synth inputs, the checker, the manifest, int8 and the CLI wiring.
+on random and on real Echo-Synth inputs, the checker, the manifest, int8 and the CLI wiring; for a
+text-mode model the text encoder graph (``tiny_text_export``, tests/conftest.py) and the tokenizer check.
 
 One tiny model is exported once for the module (the dynamo exporter takes ~20 s on 2 cores).
 """
@@ -166,6 +167,7 @@ def test_graphs_pass_the_full_checker_and_the_manifest_describes_them(exported):
     assert (exported.dir / manifest["source_checkpoint"]["path"]).resolve() == exported.checkpoint.resolve()
     assert manifest["int8"] is False and manifest["exported_at"]
     assert set(manifest["graphs"]) == {"audio_encoder", "backbone", "fusion", "decoder"}
+    assert manifest["query"] == {"kind": "hubert", "graph": "audio_encoder", "tokenizer": None}
     for name, graph in manifest["graphs"].items():
         path = exported.dir / graph["file"]
         assert path.name == f"{name}.onnx" and graph["sha256"] == file_sha256(path)
@@ -227,3 +229,61 @@ def test_export_cli_loads_the_weights_and_names_the_checkpoint(exported, tmp_pat
     state = exported.model.state_dict()
     assert all(torch.equal(v, state[k]) for k, v in calls["model"].state_dict().items())
     assert "decoder.onnx" in capsys.readouterr().out
+
+
+# ---- text mode (EchoTrack_RMOT): the text encoder graph instead of the audio encoder -------------------
+def test_text_encoder_matches_pytorch_for_any_length(tiny_text_export):
+    """``text_encoder.onnx`` fed by the torch-free tokenizer (echotrack.text) equals the PyTorch encoder fed
+    by ``TextEncoder.tokenize``: short, long (truncated to max_text_tokens) and non-ASCII sentences."""
+    from echotrack import text
+
+    model, cfg = tiny_text_export.model, tiny_text_export.cfg
+    max_tokens = cfg.query_encoder.max_text_tokens
+    path = tiny_text_export.dir / "text_encoder.onnx"
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    for sentence in ["a", "the red cars turning left", "der grüne Wagen rechts 🚗", "x" * 100,
+                     *tiny_text_export.sentences[:2]]:
+        ids = np.asarray([text.encode(sentence, max_tokens)], np.int64)  # [1, M]
+        token_ids, token_mask = model.query_encoder.tokenize([sentence])
+        np.testing.assert_array_equal(ids, token_ids.numpy())  # one byte rule for both
+        assert ids.shape[1] == min(len(sentence.encode()) + 2, max_tokens)
+        got = session.run(None, {"token_ids": ids, "token_padding_mask": np.zeros(ids.shape, bool)})
+        with torch.inference_mode():
+            want = model.encode_query(token_ids, token_mask)
+        _assert_close(got, want)
+
+
+def test_text_model_manifest_records_the_query_kind_and_the_tokenizer(tiny_text_export):
+    out = tiny_text_export.dir
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["query"] == {"kind": "text", "graph": "text_encoder",
+                                 "tokenizer": {"kind": "byte", "max_tokens": 32}}
+    assert set(manifest["graphs"]) == {"text_encoder", "backbone", "fusion", "decoder"}
+    assert not (out / "audio_encoder.onnx").exists()
+    graph = manifest["graphs"]["text_encoder"]
+    onnx.checker.check_model(str(out / graph["file"]), full_check=True)
+    assert graph["sha256"] == file_sha256(out / graph["file"])
+    io = {v["name"]: (v["shape"], v["dtype"]) for v in graph["inputs"] + graph["outputs"]}
+    assert io == {"token_ids": ([1, "M"], "int64"), "token_padding_mask": ([1, "M"], "bool"),
+                  "audio_features": ([1, "M", 32], "float32"), "audio_padding_mask": ([1, "M"], "bool")}
+    fusion = {v["name"]: v["shape"] for v in manifest["graphs"]["fusion"]["inputs"]}
+    assert fusion["audio_features"] == [1, "M", 32]  # the text tokens are the fusion's query tokens
+
+
+def test_a_pretrained_hf_tokenizer_is_refused_naming_the_path(tmp_path):
+    import transformers
+
+    from export.onnx_export import query_spec
+
+    bert = transformers.BertModel(transformers.BertConfig(
+        vocab_size=300, hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64,
+        max_position_embeddings=32), add_pooling_layer=False)
+    bert.save_pretrained(tmp_path)
+    cfg = load_config("tiny").replace(**{"query_encoder.kind": "text", "query_encoder.pretrained_path": str(tmp_path)})
+    assert query_spec(build_echotrack(cfg), cfg)["tokenizer"] == {"kind": "byte", "max_tokens": 32}  # no files
+    (tmp_path / "vocab.txt").write_text("\n".join(["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", "red", "car"]))
+    model = build_echotrack(cfg)
+    assert isinstance(model.query_encoder.tokenizer, transformers.PreTrainedTokenizerBase)
+    with pytest.raises(ValueError, match="query_encoder.pretrained_path"):
+        export_model(model, cfg, tmp_path / "onnx")
+    assert not (tmp_path / "onnx").exists()  # refused before anything was written

@@ -1,5 +1,6 @@
-"""HTTP API of the service on the fake engine: queries, health, metrics, model, /v1/track, API key,
-replicas sharing a query store, and the Prometheus text format."""
+"""HTTP API of the service on the fake engine: queries (spoken, and written on a text-mode model),
+health, metrics, model, /v1/track, API key, replicas sharing a query store, and the Prometheus text
+format."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import pytest
 
 from service.app import create_app, resolve_model_dir
 from service.settings import Settings
-from service.testing import GREEN, RED, FakeEngine, frame_bytes, wav_bytes
+from service.testing import BLUE, GREEN, RED, FakeEngine, frame_bytes, wav_bytes
 
 HEIGHT, WIDTH = 64, 96
 
@@ -28,11 +29,41 @@ def test_query_id_is_content_hash_and_delete(client):
     audio = wav_bytes(1.0, rate=44100)
     r = client.post("/v1/queries", files={"audio": ("q.wav", audio, "audio/wav")})
     assert r.status_code == 201
-    assert r.json() == {"query_id": hashlib.sha256(audio).hexdigest(), "duration_s": pytest.approx(1.0, abs=1e-3)}
+    assert r.json() == {"query_id": hashlib.sha256(b"audio\0" + audio).hexdigest(),
+                        "duration_s": pytest.approx(1.0, abs=1e-3)}
     again = client.post("/v1/queries", files={"audio": ("other-name.wav", audio, "audio/wav")})
     assert again.json()["query_id"] == r.json()["query_id"]
     assert client.delete(f"/v1/queries/{r.json()['query_id']}").status_code == 204
     assert client.delete(f"/v1/queries/{r.json()['query_id']}").status_code == 404
+
+
+def test_text_queries_on_a_text_model(text_client, tmp_path):
+    """POST a written query (form field, urlencoded or multipart): a content-hash id with a kind prefix,
+    no duration; a stream with it tracks what the sentence names; /v1/model says the query kind."""
+    info = text_client.get("/v1/model").json()
+    assert info["query_kind"] == "text" and info["max_text_tokens"] == 32
+    sentence = "the red car on the left"
+    r = text_client.post("/v1/queries", data={"text": sentence})
+    assert r.status_code == 201, r.text
+    qid = r.json()["query_id"]
+    assert r.json() == {"query_id": hashlib.sha256(b"text\0" + sentence.encode()).hexdigest(), "duration_s": None}
+    assert qid != hashlib.sha256(b"audio\0" + sentence.encode()).hexdigest()  # the same bytes as audio differ
+    multipart = text_client.post("/v1/queries", files={"text": (None, sentence)})  # a multipart form field
+    assert multipart.status_code == 201 and multipart.json()["query_id"] == qid
+    with text_client.websocket_connect(f"/v1/stream?query_id={qid}") as ws:
+        assert ws.receive_json() == {"type": "query_added", "query_id": qid, "duration_s": None}
+        assert ws.receive_json()["query_ids"] == [qid]
+        ws.send_bytes(frame_bytes({RED: (10, 10, 20, 30), GREEN: (40, 10, 50, 30)}))
+        msg = ws.receive_json()
+        assert msg["type"] == "tracks" and [t["box_xyxy"] for t in msg["results"][qid]] == [[10, 10, 20, 30]]
+    rgb = np.full((HEIGHT, WIDTH, 3), 128, np.uint8)
+    rgb[20:40, 60:80] = GREEN
+    _video(tmp_path / "v.avi", [rgb] * 2)
+    r = text_client.post("/v1/track", files={"video": ("v.avi", (tmp_path / "v.avi").read_bytes(), "video/x-msvideo")},
+                         data={"text": "green cars"})
+    assert r.status_code == 200, r.text
+    assert r.json()["duration_s"] is None and all(len(f["tracks"]) == 1 for f in r.json()["frames"])
+    assert text_client.delete(f"/v1/queries/{qid}").status_code == 204
 
 
 def test_flac_and_ogg_queries(client):
@@ -130,6 +161,27 @@ def test_replicas_share_the_query_store(tmp_path, post_query):
             assert ws.receive_json()["code"] == "unknown_query"
 
 
+def test_replicas_share_text_queries(tmp_path, post_text_query):
+    from fastapi.testclient import TestClient
+
+    settings = Settings(query_store_dir=tmp_path / "store")
+    a = TestClient(create_app(settings, engine=FakeEngine(query_kind="text")))
+    b = TestClient(create_app(settings, engine=FakeEngine(query_kind="text")))
+    with a, b:
+        qid = post_text_query(a, "blue vans")
+        assert (tmp_path / "store" / f"{qid}.text").read_text() == "blue vans"
+        with b.websocket_connect(f"/v1/stream?query_id={qid}") as ws:
+            assert ws.receive_json() == {"type": "query_added", "query_id": qid, "duration_s": None}
+            ws.receive_json()  # ready
+            ws.send_bytes(frame_bytes({BLUE: (10, 10, 20, 30)}))
+            assert ws.receive_json()["results"][qid][0]["box_xyxy"] == [10, 10, 20, 30]
+        assert b.app.state.store.misses == 1  # re-encoded from the .text file
+        assert b.delete(f"/v1/queries/{qid}").status_code == 204
+        assert not (tmp_path / "store" / f"{qid}.text").exists()
+        with a.websocket_connect(f"/v1/stream?query_id={qid}") as ws:
+            assert ws.receive_json()["code"] == "unknown_query"
+
+
 def test_missing_model_dir_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="manifest.json"):
         resolve_model_dir(tmp_path)
@@ -140,6 +192,11 @@ def test_openapi_documents_the_api(client):
     assert {"/v1/queries", "/v1/queries/{query_id}", "/v1/track", "/healthz", "/readyz", "/metrics",
             "/v1/model"} <= set(paths)
     assert "201" in paths["/v1/queries"]["post"]["responses"]
+    schemas = client.get("/openapi.json").json()["components"]["schemas"]
+    body = paths["/v1/queries"]["post"]["requestBody"]["content"]["multipart/form-data"]["schema"]["$ref"]
+    fields = schemas[body.rsplit("/", 1)[1]]["properties"]
+    assert {"audio", "text"} <= set(fields) and "text mode" in fields["text"]["description"]
+    assert "null for a written one" in schemas["QueryCreated"]["properties"]["duration_s"]["description"]
 
 
 
@@ -158,4 +215,12 @@ if schemathesis is not None:
     @_schema.parametrize()
     @settings(max_examples=15, deadline=None, suppress_health_check=list(HealthCheck), database=None)
     def test_schemathesis_finds_no_server_error(case):
+        case.call_and_validate(checks=[not_a_server_error])
+
+    _text_schema = schemathesis.openapi.from_asgi(
+        "/openapi.json", create_app(Settings(), engine=FakeEngine(query_kind="text")))
+
+    @_text_schema.include(path_regex="^/v1/(queries|track)").parametrize()
+    @settings(max_examples=15, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+    def test_schemathesis_finds_no_server_error_on_a_text_model(case):
         case.call_and_validate(checks=[not_a_server_error])

@@ -95,6 +95,65 @@ def test_bad_base64_query_on_the_stream(client):
         _assert_stream_goes_on(ws)
 
 
+# ---- written queries, and the query kind the model was not trained on ----------------------------------
+def test_text_to_an_audio_model(client, post_query):
+    r = client.post("/v1/queries", data={"text": "the red car"})
+    assert r.status_code == 422 and r.json()["error"]["code"] == "wrong_query_kind"
+    assert "trained on spoken (audio) queries" in r.json()["error"]["message"]
+    with client.websocket_connect("/v1/stream") as ws:
+        _ready(ws)
+        ws.send_text(json.dumps({"type": "query", "text": "the red car"}))
+        assert ws.receive_json()["code"] == "wrong_query_kind"
+        _assert_stream_goes_on(ws)
+    _still_serves(client, post_query)
+
+
+def test_audio_to_a_text_model(text_client, post_text_query):
+    for data in (wav_bytes(1.0), b"not audio at all"):  # the kind is refused before any decoding
+        r = _post_audio(text_client, data)
+        assert r.status_code == 422 and r.json()["error"]["code"] == "wrong_query_kind"
+        assert "trained on written (text) queries" in r.json()["error"]["message"]
+    with text_client.websocket_connect("/v1/stream") as ws:
+        _ready(ws)
+        ws.send_text(json.dumps({"type": "query", "audio_b64": base64.b64encode(wav_bytes(1.0)).decode()}))
+        assert ws.receive_json()["code"] == "wrong_query_kind"
+    r = text_client.post("/v1/queries", files={"other": ("q.wav", b"x", "audio/wav")})
+    assert r.status_code == 422 and r.json()["error"]["code"] == "text_missing"
+    assert "form field 'text'" in r.json()["error"]["message"]
+    post_text_query(text_client, "the red car")  # still serves
+
+
+@pytest.mark.parametrize("text", ["", "   ", "\n\t"])
+def test_empty_text(text_client, post_text_query, text):
+    r = text_client.post("/v1/queries", data={"text": text})
+    assert r.status_code == 422 and r.json()["error"]["code"] == "text_empty"
+    assert "text" in r.json()["error"]["message"] and "empty" in r.json()["error"]["message"]
+    with text_client.websocket_connect("/v1/stream") as ws:
+        _ready(ws)
+        ws.send_text(json.dumps({"type": "query", "text": text}))
+        assert ws.receive_json()["code"] == "text_empty"
+    post_text_query(text_client, "the red car")
+
+
+def test_audio_and_text_together_or_malformed_text(text_client, post_text_query):
+    r = text_client.post("/v1/queries", files={"audio": ("q.wav", wav_bytes(1.0), "audio/wav")},
+                         data={"text": "the red car"})
+    assert r.status_code == 422 and r.json()["error"]["code"] == "query_ambiguous"
+    with text_client.websocket_connect("/v1/stream") as ws:
+        _ready(ws)
+        for message in ({"type": "query", "text": "red", "audio_b64": ""}, {"type": "query"},
+                        {"type": "query", "text": 3}):
+            ws.send_text(json.dumps(message))
+            assert ws.receive_json()["code"] == "bad_message"
+        ws.send_text('{"type": "query", "text": "red \\ud800"}')  # a lone surrogate: not UTF-8 encodable
+        reply = ws.receive_json()
+        assert reply["code"] == "bad_message" and "Unicode" in reply["message"]
+        ws.send_text(json.dumps({"type": "query", "text": "red cars"}))
+        assert ws.receive_json()["type"] == "query_added"
+        _assert_stream_goes_on(ws)
+    post_text_query(text_client, "the red car")
+
+
 # ---- frames --------------------------------------------------------------------------------------
 def test_corrupt_image(client):
     with client.websocket_connect("/v1/stream") as ws:

@@ -1,13 +1,15 @@
 """The torch-free engine (service/engine.py) against the PyTorch tracker (model/inference.py).
 
 ARCHITECTURE.md invariants: 1. ``service.engine`` imports no torch (checked in a fresh interpreter);
-2. for the same weights and frames the engine gives the same tracks as ``TorchTracker``. The untrained
-tiny model scores every query near its prior, so the thresholds are set from its own scores on the
-first frame (births, misses and ends all happen) and the comparison is not vacuous.
+2. for the same weights and frames the engine gives the same tracks as ``TorchTracker``, for spoken
+queries and, on a text-mode model (``tiny_text_export``, tests/conftest.py), for written ones. The
+untrained tiny model scores every query near its prior, so the thresholds are set from its own scores on
+the first frame (births, misses and ends all happen) and the comparison is not vacuous.
 """
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import sys
@@ -22,34 +24,19 @@ from echotrack.audio import load_audio
 from echotrack.cli import build_parser
 from echotrack.config import load_config
 from echotrack.preprocess import read_image
-from echotrack.tracking import sigmoid
 from export.onnx_export import export_model
 from model.data.datasets import detect_layout, list_sequences
 from model.data.synth import generate
-from model.echotrack import TrackQueries, build_echotrack
+from model.echotrack import build_echotrack
 from model.evaluation import run_eval
 from model.inference import TorchTracker
-from service.engine import Engine, EngineError
+from service.engine import Engine, EngineError, EngineTracker
 
 NUM_FRAMES = 4
 
 
-def _thresholds(model, cfg, rgb, wave) -> dict[str, float]:
-    """Tracker thresholds at quantiles of the model's own first-frame scores."""
-    tracker = TorchTracker(model, cfg)
-    with torch.inference_mode():
-        audio, mask = model.encode_query(torch.from_numpy(wave)[None], None)
-        out = model(model.encode_frame(tracker.preprocess(rgb)), audio, mask, TrackQueries.empty(1, 32))
-    scores = sigmoid(out.pred_logits[-1, 0].numpy()).max(-1)  # [Q]
-    refer = sigmoid(out.refer_logits[-1, 0].numpy())  # [Q]
-    return {"tracker.det_threshold": float(np.quantile(scores, 0.5)),
-            "tracker.keep_threshold": float(np.quantile(scores, 0.3)),
-            "tracker.refer_threshold": float(np.quantile(refer, 0.4)),
-            "tracker.miss_tolerance_frames": 2}
-
-
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
+def setup(tmp_path_factory, own_score_thresholds):
     root = tmp_path_factory.mktemp("engine")
     data = root / "synth"
     generate(data, num_videos=1, num_frames=NUM_FRAMES, seed=3, voices=["en-US"], speeds=[1.0], snr_db=[None],
@@ -61,7 +48,7 @@ def setup(tmp_path_factory):
     torch.manual_seed(0)
     base = load_config("tiny")
     model = build_echotrack(base).eval()
-    cfg = base.replace(**_thresholds(model, base, frames[0], waves[0]))
+    cfg = base.replace(**own_score_thresholds(model, base, frames[0], (torch.from_numpy(waves[0])[None], None)))
     checkpoint = root / "model.pt"
     torch.save({"config": cfg.to_dict(), "model": model.state_dict()}, checkpoint)
     export_model(model, cfg, root / "onnx", source_checkpoint=checkpoint)
@@ -69,16 +56,12 @@ def setup(tmp_path_factory):
                            data=data, frames=frames, waves=waves, checkpoint=checkpoint)
 
 
-def test_engine_tracks_equal_the_pytorch_tracker(setup):
-    torch_tracker = TorchTracker(setup.model, setup.cfg)
-    stream = setup.engine.new_stream()
-    keys = ["a", "b"]
-    for key, wave in zip(keys, setup.waves):
-        torch_tracker.add_query(key, wave)
-        stream.add_query(key, setup.engine.encode_query(wave))
-    height, width = setup.frames[0].shape[:2]
+def _assert_same_tracks(torch_tracker: TorchTracker, stream, frames: list[np.ndarray], keys: list[str]) -> None:
+    """Frame by frame: the engine stream's tracks equal the PyTorch tracker's (IDs, boxes within 0.5 px,
+    scores within 1e-4, the number of carried track queries), and tracks exist and keep their IDs."""
+    height, width = frames[0].shape[:2]
     seen: dict[int, int] = {}
-    for index, rgb in enumerate(setup.frames):
+    for index, rgb in enumerate(frames):
         want = torch_tracker.step(rgb)
         got = stream.step(rgb)
         assert got.frame_index == index and set(got.timings_ms) == {"preprocess", "backbone", "fusion", "decoder",
@@ -95,6 +78,77 @@ def test_engine_tracks_equal_the_pytorch_tracker(setup):
             state = stream._queries[key]
             assert state.tracks["track_hs"].shape[1] == len(torch_tracker.queries[key].tracks)
     assert len(seen) >= 3 and max(seen.values()) >= 2  # tracks exist and some keep their ID over frames
+
+
+def test_engine_tracks_equal_the_pytorch_tracker(setup):
+    torch_tracker = TorchTracker(setup.model, setup.cfg)
+    stream = setup.engine.new_stream()
+    keys = ["a", "b"]
+    for key, wave in zip(keys, setup.waves):
+        torch_tracker.add_query(key, wave)
+        stream.add_query(key, setup.engine.encode_query(wave))
+    _assert_same_tracks(torch_tracker, stream, setup.frames, keys)
+
+
+@pytest.fixture(scope="module")
+def text_engine(tiny_text_export):
+    return Engine(tiny_text_export.dir, threads=2)
+
+
+def test_text_queries_track_like_the_pytorch_tracker(tiny_text_export, text_engine):
+    """EngineTracker.add_text_query (what ``echotrack eval --backend onnx`` calls for a text model) against
+    TorchTracker.add_text_query, two sentences on one stream."""
+    assert text_engine.query_kind == "text" and text_engine.tokenizer == {"kind": "byte", "max_tokens": 32}
+    torch_tracker = TorchTracker(tiny_text_export.model, tiny_text_export.cfg)
+    engine_tracker = EngineTracker(text_engine)
+    keys = ["a", "b"]
+    for key, sentence in zip(keys, tiny_text_export.sentences):
+        torch_tracker.add_text_query(key, sentence)
+        engine_tracker.add_text_query(key, sentence)
+    _assert_same_tracks(torch_tracker, engine_tracker.stream, tiny_text_export.frames, keys)
+
+
+def test_encode_text_checks_the_sentence_and_the_query_kind(tiny_text_export, text_engine, setup):
+    query = text_engine.encode_text("the red cars turning left")
+    assert query.duration_s is None and query.features.shape == (1, len("the red cars turning left") + 2, 32)
+    assert not query.padding_mask.any()
+    assert text_engine.encode_text("x" * 100).features.shape[1] == 32  # truncated to max_tokens
+    for empty in ("", "  \n"):
+        with pytest.raises(EngineError, match="empty"):
+            text_engine.encode_text(empty)
+    with pytest.raises(EngineError, match="written queries"):
+        text_engine.encode_query(setup.waves[0])
+    with pytest.raises(EngineError, match="written queries"):
+        EngineTracker(text_engine).add_query("q", setup.waves[0])
+    with pytest.raises(EngineError, match="spoken queries"):
+        setup.engine.encode_text("the red cars")
+    with pytest.raises(EngineError, match="spoken queries"):
+        EngineTracker(setup.engine).add_text_query("q", "the red cars")
+
+
+def test_the_manifest_query_entry_is_checked(setup, tiny_text_export, tmp_path):
+    old = tmp_path / "old"  # written before the entry existed: a spoken-query model
+    shutil.copytree(setup.dir, old)
+    manifest = json.loads((old / "manifest.json").read_text())
+    del manifest["query"]
+    (old / "manifest.json").write_text(json.dumps(manifest))
+    assert Engine(old, threads=1).query_kind == "hubert"
+    manifest["query"] = {"kind": "text", "graph": "text_encoder", "tokenizer": {"kind": "byte", "max_tokens": 32}}
+    (old / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(EngineError, match="text_encoder"):  # the graph is missing
+        Engine(old, threads=1)
+    text = tmp_path / "text"
+    shutil.copytree(tiny_text_export.dir, text)
+    manifest = json.loads((text / "manifest.json").read_text())
+    manifest["query"]["tokenizer"] = {"kind": "wordpiece", "max_tokens": 32}
+    (text / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(EngineError, match="tokenizer"):
+        Engine(text, threads=1)
+    manifest["query"] = {"kind": "hubert", "graph": "audio_encoder", "tokenizer": None}
+    manifest["graphs"]["audio_encoder"] = manifest["graphs"]["text_encoder"]
+    (text / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(EngineError, match="query_encoder.kind 'text'"):
+        Engine(text, threads=1)
 
 
 def test_queries_share_the_backbone_and_change_between_frames(setup):
@@ -183,13 +237,17 @@ def test_encode_query_checks_the_audio(setup):
     assert query.duration_s == pytest.approx(len(setup.waves[0]) / 16000)
 
 
-def test_the_engine_runs_without_importing_torch(setup):
+def test_the_engine_runs_without_importing_torch(setup, tiny_text_export):
     code = (
         "import sys, numpy as np\n"
         "from service.engine import Engine\n"
         f"engine = Engine({str(setup.dir)!r}, threads=1)\n"
         "stream = engine.new_stream()\n"
         "stream.add_query('q', engine.encode_query(np.zeros(8000, np.float32)))\n"
+        "stream.step(np.zeros((64, 96, 3), np.uint8))\n"
+        f"text_engine = Engine({str(tiny_text_export.dir)!r}, threads=1)\n"
+        "stream = text_engine.new_stream()\n"
+        "stream.add_query('t', text_engine.encode_text('the red cars'))\n"
         "stream.step(np.zeros((64, 96, 3), np.uint8))\n"
         "assert 'torch' not in sys.modules, 'service.engine imported torch'\n"
     )
@@ -206,3 +264,15 @@ def test_eval_with_the_onnx_backend_scores_like_the_torch_backend(setup, tmp_pat
         assert onnx_report["combined"][metric] == pytest.approx(torch_report["combined"][metric], abs=1e-6)
     args = build_parser().parse_args(["eval", "--data", "d", "--backend", "onnx", "--model", "m"])
     assert (args.backend, args.model) == ("onnx", "m")
+
+
+def test_eval_with_the_onnx_backend_on_a_text_model_scores_like_the_torch_backend(tiny_text_export, tmp_path):
+    """``echotrack eval --backend onnx`` on a text-mode model: every expression's sentence is a query."""
+    onnx_report = run_eval(tiny_text_export.data, "test", backend="onnx", model_dir=tiny_text_export.dir,
+                           out=tmp_path / "onnx", progress=False)
+    torch_report = run_eval(tiny_text_export.data, "test", weights=tiny_text_export.checkpoint,
+                            out=tmp_path / "torch", progress=False)
+    predictions = sorted((tmp_path / "onnx").rglob("*.txt"))
+    assert predictions and any(p.read_text() for p in predictions)  # some tracks were written
+    for metric in ("HOTA", "MOTA", "IDF1"):
+        assert onnx_report["combined"][metric] == pytest.approx(torch_report["combined"][metric], abs=1e-6)

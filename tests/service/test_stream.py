@@ -1,5 +1,6 @@
 """The WebSocket stream on the fake engine: tracking through frames, controls, per-stream state,
-the spoken query as a message, and backpressure (drops reported, newest frame processed)."""
+the spoken (or, on a text-mode model, written) query as a message, and backpressure (drops reported,
+newest frame processed); end to end on real exported tiny models."""
 
 from __future__ import annotations
 
@@ -62,6 +63,21 @@ def test_controls_and_query_in_band(client, post_query):
         assert ws.receive_json() == {"type": "query_removed", "query_id": blue}
         ws.send_bytes(frame_bytes({RED: (1, 1, 5, 5), BLUE: (10, 10, 20, 20)}))
         assert set(ws.receive_json()["results"]) == {red}
+
+
+def test_text_query_in_band_on_a_text_model(text_client, post_text_query):
+    """A stream on a text-mode model carries its written query itself; it gets the POSTed query's id."""
+    red = post_text_query(text_client, "the red cars")
+    with text_client.websocket_connect("/v1/stream") as ws:
+        assert ws.receive_json()["query_ids"] == []
+        ws.send_text(json.dumps({"type": "query", "text": "the red cars"}))
+        assert ws.receive_json() == {"type": "query_added", "query_id": red, "duration_s": None}
+        ws.send_text(json.dumps({"type": "query", "text": "a green van"}))
+        green = ws.receive_json()["query_id"]
+        ws.send_bytes(frame_bytes({RED: (0, 0, 4, 4), GREEN: (10, 10, 20, 20)}))
+        results = ws.receive_json()["results"]
+        assert results[red][0]["box_xyxy"] == [0, 0, 4, 4] and results[green][0]["box_xyxy"] == [10, 10, 20, 20]
+        assert results[red][0]["track_id"] != results[green][0]["track_id"]
 
 
 def test_streams_are_independent(client, post_query):
@@ -203,3 +219,40 @@ def test_demo_writes_mp4_and_json(tiny_export, tmp_path):
     capture = cv2.VideoCapture(str(result.video_path))
     assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == 4
     capture.release()
+
+
+@pytest.mark.slow
+def test_end_to_end_text_query_on_an_exported_text_model(tiny_text_export):
+    """The real Engine on the tiny text-mode export (tests/conftest.py): POST a sentence, stream the
+    Echo-Synth frames with it, get the tracks the engine computes for it; audio is refused."""
+    import cv2
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.engine import Engine
+    from service.settings import Settings
+
+    sentence = tiny_text_export.sentences[0]
+    reference = Engine(tiny_text_export.dir, threads=1).new_stream()
+    with TestClient(create_app(Settings(model_dir=tiny_text_export.dir, threads=1))) as client:
+        info = client.get("/v1/model").json()
+        assert info["query_kind"] == "text" and info["manifest"]["query"]["tokenizer"]["kind"] == "byte"
+        r = client.post("/v1/queries", data={"text": sentence})
+        assert r.status_code == 201 and r.json()["duration_s"] is None, r.text
+        qid = r.json()["query_id"]
+        reference.add_query(qid, client.app.state.engine.encode_text(sentence))
+        r = client.post("/v1/queries", files={"audio": ("q.wav", wav_bytes(1.0), "audio/wav")})
+        assert r.status_code == 422 and r.json()["error"]["code"] == "wrong_query_kind"
+        with client.websocket_connect(f"/v1/stream?query_id={qid}") as ws:
+            _receive_until(ws, "ready")
+            num_tracks = 0
+            for t, rgb in enumerate(tiny_text_export.frames):
+                ws.send_bytes(cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))[1].tobytes())  # lossless
+                msg = ws.receive_json()
+                assert msg["type"] == "tracks" and msg["frame"] == t, msg
+                want = reference.step(rgb).results[qid]
+                assert [tr["track_id"] for tr in msg["results"][qid]] == [r.track_id for r in want]
+                num_tracks += len(want)
+            assert num_tracks >= 1  # the stream returned tracks
+            ws.send_text(json.dumps({"type": "end"}))
+            assert _receive_until(ws, "end")[-1]["processed"] == len(tiny_text_export.frames)
