@@ -81,6 +81,7 @@ def warmup_speech_encoder(
     progress: bool = True,
     log: Callable[[int, float, float], None] | None = None,
     log_every: int = 20,
+    speed_range: tuple[float, float] | None = None,
 ) -> dict[str, float]:
     """Train ``encoder`` for ``steps`` AdamW steps of the bag-of-words loss (module docstring).
 
@@ -89,6 +90,8 @@ def warmup_speech_encoder(
         head, vocab: the head to train and its vocabulary (``echotrack train`` keeps training both as
             an auxiliary loss); None builds them from the transcripts.
         log: called as ``log(step, loss, lr)`` every ``log_every`` steps.
+        speed_range: ``(lo, hi)``: every utterance of a batch is speed-perturbed by a factor drawn uniformly
+            from it (:func:`speed_perturb`); None feeds the utterances as they are.
 
     Returns:
         ``{"loss": mean loss of the last 10% of steps, "exact_word_sets": share of utterances whose
@@ -119,7 +122,11 @@ def warmup_speech_encoder(
     bar = tqdm(range(steps), desc="speech warm-up", disable=not progress, dynamic_ncols=True)
     for step in bar:
         batch = torch.randint(len(utterances), (min(batch_size, len(utterances)),), generator=generator)
-        waves, mask = waveform_batch([utterances[i][0] for i in batch.tolist()])
+        chosen = [utterances[i][0] for i in batch.tolist()]
+        if speed_range is not None:
+            factors = torch.empty(len(chosen)).uniform_(*speed_range, generator=generator).tolist()
+            chosen = [speed_perturb(w, f) for w, f in zip(chosen, factors, strict=True)]
+        waves, mask = waveform_batch(chosen)
         audio, audio_mask = encoder(waves, mask)
         loss = words_loss(head, audio, audio_mask, targets[batch])
         optimizer.zero_grad(set_to_none=True)
@@ -144,3 +151,28 @@ def warmup_speech_encoder(
     encoder.train(was_training)
     return {"loss": float(np.mean(recent)), "exact_word_sets": exact / len(utterances),
             "vocabulary": float(len(vocab)), "seconds": time.perf_counter() - started}
+
+
+def speed_perturb(waveform: np.ndarray, factor: float) -> np.ndarray:
+    """Resample ``waveform`` to ``1 / factor`` of its length (tempo and pitch times ``factor``), linear
+    interpolation: the augmentation of the warm-up, so the encoder meets voices and speeds it was not fed."""
+    n = max(int(round(len(waveform) / factor)), 2)
+    return np.interp(np.linspace(0, len(waveform) - 1, n), np.arange(len(waveform)), waveform).astype(np.float32)
+
+
+def word_auc(encoder: AudioEncoder, head: BagOfWordsHead, vocab: Sequence[str],
+             utterances: Sequence[tuple[np.ndarray, str]]) -> dict[str, float]:
+    """ROC AUC of each word's predicted presence over ``utterances`` (words present in some but not all);
+    0.5 is chance. How well the encoder hears each word, e.g. on a test set's unseen voices."""
+    targets = word_targets([s for _, s in utterances], vocab).numpy()  # [N, V]
+    was_training = encoder.training
+    encoder.eval()
+    with torch.no_grad():
+        scores = np.stack([head(*encoder(*waveform_batch([w])))[0].numpy() for w, _ in utterances])  # [N, V]
+    encoder.train(was_training)
+    result = {}
+    for v, word in enumerate(vocab):
+        pos, neg = scores[targets[:, v] > 0.5, v], scores[targets[:, v] < 0.5, v]
+        if len(pos) and len(neg):
+            result[word] = float((pos[:, None] > neg[None, :]).mean() + 0.5 * (pos[:, None] == neg[None, :]).mean())
+    return result

@@ -110,3 +110,33 @@ def test_parse_override():
     assert train_mod._parse_override("fusion.use_frequency=false") == ("fusion.use_frequency", False)
     with pytest.raises(SystemExit, match="FIELD=VALUE"):
         train_mod._parse_override("fusion.kind")
+
+
+def test_speed_perturb_changes_length_and_keeps_the_signal():
+    from model.speech_warmup import speed_perturb
+
+    t = np.arange(16000) / 16000
+    wave = np.sin(2 * np.pi * 200 * t).astype(np.float32)
+    fast = speed_perturb(wave, 2.0)
+    assert len(fast) == 8000 and fast.dtype == np.float32
+    source_positions = np.arange(100) * (15999 / 7999)  # output sample k reads the input near 2k
+    np.testing.assert_allclose(fast[:100], np.sin(2 * np.pi * 200 * source_positions / 16000), atol=2e-2)
+    assert len(speed_perturb(wave, 0.5)) == 32000
+
+
+def test_word_auc_is_one_for_a_perfect_listener_and_half_for_a_deaf_one():
+    from model.speech_warmup import BagOfWordsHead, word_auc
+
+    torch.manual_seed(0)
+    encoder = build_echotrack(load_config("tiny")).query_encoder
+    t = np.arange(8000) / 16000
+    utterances = [(np.sin(2 * np.pi * 300 * t).astype(np.float32), "red car"),
+                  (np.sign(np.sin(2 * np.pi * 40 * t)).astype(np.float32), "blue car")]
+    vocab = vocabulary([s for _, s in utterances])
+    head = BagOfWordsHead(encoder.d_model, len(vocab))
+    torch.nn.init.zeros_(head.linear.weight)
+    deaf = word_auc(encoder, head, vocab, utterances)
+    assert deaf == {"blue": 0.5, "red": 0.5}  # "car" is in every utterance: no AUC
+    warmup_speech_encoder(encoder, utterances, steps=60, lr=3e-3, head=head, vocab=vocab, batch_size=2,
+                          progress=False)
+    assert word_auc(encoder, head, vocab, utterances) == {"blue": 1.0, "red": 1.0}

@@ -1,0 +1,86 @@
+"""Continue the speech warm-up of a training run between epochs (a second speech stage).
+
+Loads ``RUN/checkpoint.pt``, trains its audio encoder and bag-of-words head for ``--steps`` more steps of
+``model.speech_warmup`` (with speed perturbation), writes them back into the checkpoint (everything else,
+optimiser and position included, is unchanged, so ``echotrack train --resume`` goes on from there) and
+appends a ``speech_warmup_done`` row to ``metrics.csv``. With ``--eval-data`` it prints the per-word ROC AUC
+of the content words on that split's utterances before and after (e.g. the test set's unseen voices).
+
+    python scripts/speech_stage.py --run runs/edge --data data/echosynth-train --steps 3000 \\
+        --eval-data data/echosynth-test
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from echotrack.config import EchoTrackConfig
+from model.data.datasets import build_clip_dataset
+from model.echotrack import build_echotrack
+from model.speech_warmup import warmup_speech_encoder, word_auc
+from model.train import CHECKPOINT, CONFIG, METRICS, SpeechAux, _MetricsLog, _save
+
+FUNCTION_WORDS = {"the", "a", "that", "are", "is", "of", "on", "in", "to", "which", "who", "side", "road"}
+
+
+def _content_auc(encoder, speech: SpeechAux, utterances) -> tuple[float, dict[str, float]]:
+    auc = {w: a for w, a in word_auc(encoder, speech.head, speech.vocab, utterances).items()
+           if w not in FUNCTION_WORDS}
+    return float(np.mean(list(auc.values()))), auc
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--run", type=Path, required=True)
+    p.add_argument("--data", required=True, help="the run's training set")
+    p.add_argument("--steps", type=int, required=True)
+    p.add_argument("--lr", type=float, default=None, help="default: the config's train.speech_warmup_lr")
+    p.add_argument("--speeds", type=float, nargs=2, default=(0.6, 1.5), metavar=("LO", "HI"))
+    p.add_argument("--eval-data", default=None, help="report word AUC on this set's split 'test'")
+    p.add_argument("--threads", type=int, default=None)
+    args = p.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    cfg = EchoTrackConfig.from_json(args.run / CONFIG)
+    state = torch.load(args.run / CHECKPOINT, map_location="cpu", weights_only=False)
+    if not state.get("speech"):
+        raise SystemExit(f"{args.run}: the run has no speech word head (train.speech_warmup_steps / speech_aux_weight)")
+    model = build_echotrack(cfg)
+    model.load_state_dict(state["model"])
+    speech = SpeechAux(cfg.transformer.d_model, state["speech"]["vocab"])
+    speech.load_state_dict(state["speech"])
+    train_set = build_clip_dataset(cfg, args.data, "train")
+    eval_utts = build_clip_dataset(cfg, args.eval_data, "test").utterances() if args.eval_data else None
+    report: dict = {}
+    if eval_utts:
+        report["auc_before"], _ = _content_auc(model.query_encoder, speech, eval_utts)
+        print(f"content-word AUC on {args.eval_data} before: {report['auc_before']:.3f}")
+    result = warmup_speech_encoder(
+        model.query_encoder, train_set.utterances(), args.steps, args.lr or cfg.train.speech_warmup_lr,
+        head=speech.head, vocab=speech.vocab, batch_size=cfg.train.speech_warmup_batch,
+        seed=cfg.train.seed + state["global_step"], speed_range=tuple(args.speeds),
+    )
+    report.update(result)
+    if eval_utts:
+        report["auc_after"], report["auc_words"] = _content_auc(model.query_encoder, speech, eval_utts)
+        print(f"content-word AUC after: {report['auc_after']:.3f}  {report['auc_words']}")
+    state["model"] = model.state_dict()
+    state["speech"] = speech.state_dict()
+    _save(args.run / CHECKPOINT, state)
+    _MetricsLog(args.run / METRICS).write({
+        "kind": "speech_warmup_done", "epoch": state["epoch"], "step": state["global_step"],
+        "lr": args.lr or cfg.train.speech_warmup_lr, "seconds": round(result["seconds"], 1), "loss": result["loss"]})
+    stages = args.run / "speech_stages.json"
+    history = json.loads(stages.read_text()) if stages.exists() else []
+    history.append({"epoch": state["epoch"], "step_in_epoch": state["step_in_epoch"], "steps": args.steps, **report})
+    stages.write_text(json.dumps(history, indent=2) + "\n")
+    print(f"speech stage: loss {result['loss']:.4f} in {result['seconds']:.0f} s; checkpoint updated")
+
+
+if __name__ == "__main__":
+    main()
