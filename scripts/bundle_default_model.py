@@ -38,7 +38,13 @@ def main() -> None:
     state = torch.load(args.run / "model.pt", map_location="cpu", weights_only=False)
     half = {k: (v.half() if v.is_floating_point() else v) for k, v in state["model"].items()}
     args.out.mkdir(parents=True, exist_ok=True)
-    torch.save({"model": half, "config": state["config"], "epoch": state["epoch"]}, args.out / "model.pt")
+    bundle = {"model": half, "config": state["config"], "epoch": state["epoch"]}
+    checkpoint = args.run / "checkpoint.pt"
+    if checkpoint.exists():  # the speech word head travels along, so `train --init-from` can continue from here
+        speech = torch.load(checkpoint, map_location="cpu", weights_only=False).get("speech")
+        if speech:
+            bundle["speech"] = speech
+    torch.save(bundle, args.out / "model.pt")
     (args.out / "config.json").write_text(json.dumps(state["config"], indent=2) + "\n")
 
     with (args.run / "metrics.csv").open() as f:
