@@ -6,7 +6,6 @@ import torch
 
 from echotrack.config import load_config
 from model import train as train_mod
-from model.data.synth import generate
 from model.echotrack import build_echotrack
 from model.speech_warmup import vocabulary, warmup_speech_encoder, word_targets, words
 from model.train import TrainOptions, train
@@ -52,14 +51,6 @@ def test_speech_settings_need_a_trainable_hubert():
         load_config("tiny").replace(**{"query_encoder.freeze": True, "train.speech_warmup_steps": 5})
     with pytest.raises(ValueError, match="train.speech_aux_weight"):
         load_config("tiny").replace(**{"train.speech_aux_weight": -1.0})
-
-
-@pytest.fixture(scope="module")
-def synth_data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("synth")
-    generate(root, num_videos=2, num_frames=3, seed=5, voices=["en-US"], speeds=[1.0], snr_db=[None],
-             size_hw=(64, 96), progress=False)
-    return root
 
 
 def _speech_cfg():

@@ -9,16 +9,7 @@ import torch
 
 from echotrack.config import load_config
 from model import train as train_mod
-from model.data.synth import generate
 from model.train import TrainOptions, load_trained, train
-
-
-@pytest.fixture(scope="module")
-def synth_data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("synth")
-    generate(root, num_videos=2, num_frames=4, seed=3, voices=["en-US"], speeds=[1.0], snr_db=[None],
-             size_hw=(64, 96), progress=False)
-    return root
 
 
 def _cfg():
