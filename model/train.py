@@ -315,12 +315,20 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
     return out
 
 
-def _load_speech_init(model: EchoTrack, speech: SpeechAux | None, source: Path) -> None:
-    """The audio encoder (``query_encoder.*``) and word head of another run's checkpoint."""
+def _read_source(source: Path, flag: str) -> tuple[Path, dict]:
+    """``(path, state)`` of a run directory's ``checkpoint.pt`` or of a checkpoint / weights file."""
     path = source / CHECKPOINT if source.is_dir() else source
     if not path.exists():
-        raise FileNotFoundError(f"--speech-init: no checkpoint at {path}")
+        raise FileNotFoundError(f"{flag}: no checkpoint at {path}")
     state = torch.load(path, map_location="cpu", weights_only=False)
+    if "model" not in state:
+        raise ValueError(f"{flag}: {path} is not a checkpoint.pt / model.pt (no 'model' entry)")
+    return path, state
+
+
+def _load_speech_init(model: EchoTrack, speech: SpeechAux | None, source: Path) -> None:
+    """The audio encoder (``query_encoder.*``) and word head of another run's checkpoint."""
+    path, state = _read_source(source, "--speech-init")
     prefix = "query_encoder."
     encoder_state = {k[len(prefix):]: v for k, v in state["model"].items() if k.startswith(prefix)}
     try:
@@ -337,12 +345,7 @@ def _load_init(model: EchoTrack, speech: SpeechAux | None, source: Path, skip: t
                verbose: bool) -> None:
     """Every weight of another run whose name and shape match, except the ``skip`` prefixes (fine-tuning
     protocol of ``scripts/ablation.py``: a shared trained model, the ablated parts freshly initialised)."""
-    path = source / CHECKPOINT if source.is_dir() else source
-    if not path.exists():
-        raise FileNotFoundError(f"--init-from: no checkpoint at {path}")
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    if "model" not in state:
-        raise ValueError(f"--init-from: {path} is not a checkpoint.pt / model.pt (no 'model' entry)")
+    path, state = _read_source(source, "--init-from")
     own = model.state_dict()
     loaded = {k: v for k, v in state["model"].items()
               if k in own and v.shape == own[k].shape and not k.startswith(tuple(skip))}
@@ -415,8 +418,6 @@ def load_trained(run_or_weights: str | Path, map_location: str = "cpu") -> tuple
 
 def _parse_override(item: str) -> tuple[str, object]:
     """``FIELD=VALUE`` -> (FIELD, VALUE parsed as JSON, or the raw string)."""
-    import json
-
     key, sep, raw = item.partition("=")
     if not sep or not key:
         raise SystemExit(f"--set: expected FIELD=VALUE, got {item!r}")
