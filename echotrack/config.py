@@ -245,9 +245,12 @@ class TrackerConfig:
     keep_threshold: float = 0.6  # a live track below this score counts a miss
     miss_tolerance_frames: int = 5  # a track ends after this many consecutive misses
     max_tracks: int = 100  # cap on live track queries carried to the next frame
+    refer_momentum: float = 0.0  # > 0: a track's refer score is a moving average (echotrack/tracking.py)
 
     def validate(self, prefix: str = "tracker") -> None:
         _unit_interval(prefix, self, "det_threshold", "refer_threshold", "keep_threshold")
+        if not isinstance(self.refer_momentum, (int, float)) or not 0.0 <= self.refer_momentum < 1.0:
+            _fail(f"{prefix}.refer_momentum", f"must be in [0, 1), got {self.refer_momentum!r}")
         _positive(prefix, self, "miss_tolerance_frames", "max_tracks")
 
 

@@ -10,6 +10,10 @@ Rules (paper Sec. 5.2; MOTR's runtime tracker, as in the reference code):
   ``miss_tolerance_frames`` consecutive misses it ends; a score at or above it resets the count;
 - a track is *reported* for a frame when its class score is ``> det_threshold`` and its refer score
   ``> refer_threshold`` (the paper's 0.7 / 0.5): the referred objects of that frame.
+- optionally (``refer_momentum > 0``; 0, the paper's rule, by default) the refer score that decides is
+  the track's exponential moving average ``s_t = m s_(t-1) + (1 - m) r_t``, started at the birth
+  frame's ``r``: one frame's doubt about a tracked object no longer flips it out of the referred set,
+  while a change that lasts (a car that starts turning) still does, after about ``1 / (1 - m)`` frames.
 
 Track queries of every live track (referred or not) are carried to the next frame, so an object
 keeps its ID when the sentence starts or stops applying to it (a car that starts turning left).
@@ -37,6 +41,7 @@ class Track:
     state: TrackState
     misses: int = 0
     age_frames: int = 0
+    refer_score: float = 0.0  # the refer score that decides (smoothed when refer_momentum > 0)
 
 
 @dataclass
@@ -46,7 +51,7 @@ class ReferredTrack:
     track_id: int
     box_cxcywh: np.ndarray  # normalised to the frame, shape [4]
     score: float  # class score
-    refer_score: float
+    refer_score: float  # the score that decided (the track's moving average when refer_momentum > 0)
 
 
 @dataclass
@@ -74,6 +79,8 @@ class TrackLifecycle:
         keep_threshold: a live track below this class score counts a miss. Lower keeps tracks through
             occlusions longer, at the cost of ghost tracks. MOTR: 0.6.
         miss_tolerance_frames: consecutive misses after which a track ends. MOTR: 5.
+        refer_momentum: ``m`` of the track's refer-score moving average, in ``[0, 1)``; 0 (the paper)
+            decides on each frame's own refer score.
         max_tracks: most live tracks carried; the weakest births are refused beyond it (bounds the
             decoder's dynamic query count and so its memory).
         id_counter: source of new IDs; inject one to share a counter, default counts from 1.
@@ -87,11 +94,14 @@ class TrackLifecycle:
         miss_tolerance_frames: int = 5,
         max_tracks: int = 100,
         id_counter: Iterator[int] | None = None,
+        refer_momentum: float = 0.0,
     ) -> None:
         if not 0.0 <= keep_threshold <= det_threshold <= 1.0:
             raise ValueError(
                 f"need 0 <= keep_threshold ({keep_threshold}) <= det_threshold ({det_threshold}) <= 1"
             )
+        if not 0.0 <= refer_momentum < 1.0:
+            raise ValueError(f"refer_momentum must be in [0, 1), got {refer_momentum}")
         if miss_tolerance_frames < 1:
             raise ValueError(f"miss_tolerance_frames must be >= 1, got {miss_tolerance_frames}")
         self.det_threshold = det_threshold
@@ -99,6 +109,7 @@ class TrackLifecycle:
         self.keep_threshold = keep_threshold
         self.miss_tolerance_frames = miss_tolerance_frames
         self.max_tracks = max_tracks
+        self.refer_momentum = refer_momentum
         self._id_counter = id_counter if id_counter is not None else itertools.count(1)
         self.tracks: list[Track] = []  # one per carried track query, in query order
 
@@ -112,6 +123,7 @@ class TrackLifecycle:
             miss_tolerance_frames=tracker_cfg.miss_tolerance_frames,
             max_tracks=tracker_cfg.max_tracks,
             id_counter=id_counter,
+            refer_momentum=getattr(tracker_cfg, "refer_momentum", 0.0),
         )
 
     @property
@@ -176,10 +188,13 @@ class TrackLifecycle:
             kept_tracks.append(track)
             step.born.append(track.track_id)
 
+        m = self.refer_momentum
         for i, track in zip(keep, kept_tracks):
-            if scores[i] > self.det_threshold and refer_scores[i] > self.refer_threshold:
+            r = float(refer_scores[i])
+            track.refer_score = r if track.age_frames == 0 else m * track.refer_score + (1 - m) * r  # 0: born
+            if scores[i] > self.det_threshold and track.refer_score > self.refer_threshold:
                 step.referred.append(
-                    ReferredTrack(track.track_id, boxes_cxcywh[i].copy(), float(scores[i]), float(refer_scores[i]))
+                    ReferredTrack(track.track_id, boxes_cxcywh[i].copy(), float(scores[i]), track.refer_score)
                 )
         self.tracks = kept_tracks
         step.keep_query_idx = np.asarray(keep, dtype=np.int64)

@@ -213,6 +213,7 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
         _load_speech_init(model, speech, Path(options.speech_init))
     if options.init_from is not None and not options.resume:
         _load_init(model, speech, Path(options.init_from), options.init_skip, verbose=options.progress or rank == 0)
+    partial: dict = {}
     if options.resume:
         state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         model.load_state_dict(state["model"])
@@ -223,6 +224,7 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
         noise_rng.set_state(state["noise_rng"][rank] if rank < len(state["noise_rng"]) else state["noise_rng"][0])
         torch.set_rng_state(state["torch_rng"])
         start_epoch, start_step, global_step = state["epoch"], state["step_in_epoch"], state["global_step"]
+        partial = state.get("epoch_partial") or {}  # the interrupted epoch's time and loss sums so far
     log = _MetricsLog(out / METRICS) if rank == 0 else None
     warmup = (not options.resume and options.speech_init is None and options.init_from is None
               and cfg.train.speech_warmup_steps > 0)
@@ -234,7 +236,7 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
         for p in speech.head.state_dict().values() if speech is not None else ():
             dist.broadcast(p, src=0)
 
-    def checkpoint(epoch: int, step_in_epoch: int) -> None:
+    def checkpoint(epoch: int, step_in_epoch: int, epoch_partial: dict | None = None) -> None:
         if world_size > 1:
             noise_states = [torch.zeros_like(noise_rng.get_state()) for _ in range(world_size)]
             dist.all_gather(noise_states, noise_rng.get_state())
@@ -248,6 +250,7 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
             "epoch": epoch, "step_in_epoch": step_in_epoch, "global_step": global_step,
             "world_size": world_size, "config": cfg.to_dict(),
             "speech": speech.state_dict() if speech is not None else None,
+            "epoch_partial": epoch_partial,
         })
 
     def on_signal(signum, frame):  # noqa: ARG001
@@ -258,6 +261,7 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
     previous = signal.signal(signal.SIGTERM, on_signal)
     trained = list(model.parameters()) + (list(speech.head.parameters()) if speech is not None else [])
     epoch, step = start_epoch, start_step
+    started, sums = None, {}
     try:
         for epoch in range(start_epoch, epochs):
             order = _epoch_order(len(dataset), epoch, cfg.train.seed, options.clips_per_epoch)
@@ -265,8 +269,9 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
             first = start_step if epoch == start_epoch else 0
             bar = tqdm(total=len(shard), initial=first, desc=f"epoch {epoch + 1}/{epochs}",
                        disable=not options.progress or rank != 0, dynamic_ncols=True)
-            sums: dict[str, float] = {}
-            started = time.perf_counter()
+            resumed = partial if epoch == start_epoch and partial else {}
+            sums: dict[str, float] = dict(resumed.get("sums", {}))
+            started = time.perf_counter() - resumed.get("seconds", 0.0)  # wall time of the whole epoch
             for step in range(first, len(shard)):
                 rng_at_step = (noise_rng.get_state(), torch.get_rng_state())  # restored on interrupt
                 losses = train_step(model, criterion, dataset[shard[step]], cfg, noise_rng, speech)
@@ -289,7 +294,7 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
             bar.close()
             epoch_lr = optimizer.param_groups[0]["lr"]
             scheduler.step()
-            n = max(len(shard) - first, 1)
+            n = max(len(shard) if resumed else len(shard) - first, 1)  # older checkpoints: since resume
             if log is not None:
                 log.write({"kind": "epoch", "epoch": epoch + 1, "step": global_step, "lr": epoch_lr,
                            "seconds": round(time.perf_counter() - started, 1),
@@ -304,7 +309,8 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
         if "rng_at_step" in locals():
             noise_rng.set_state(rng_at_step[0])
             torch.set_rng_state(rng_at_step[1])
-        checkpoint(epoch, step)
+        in_epoch = {"seconds": time.perf_counter() - started, "sums": sums} if started is not None else None
+        checkpoint(epoch, step, in_epoch)
         if rank == 0:
             print(f"\ninterrupted: checkpoint saved to {ckpt_path}; continue with --resume")
         raise SystemExit(130) from None

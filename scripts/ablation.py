@@ -18,7 +18,8 @@ each fusion and refer head learn to select the referred objects. A variant whose
 be rerun after an interrupt. Writes ``ablation.json`` and ``ablation.md`` (the README table) into ``--out``.
 
     python scripts/ablation.py --data data/echosynth-train --test data/echosynth-test \
-        --init-from runs/edge --clips 600 --out runs/ablation
+        --init-from runs/edge --clips 600 --out runs/ablation \
+        --set tracker.det_threshold=0.4 --set tracker.refer_threshold=0.3
 """
 
 from __future__ import annotations
@@ -65,6 +66,9 @@ def main() -> None:
     p.add_argument("--clips", type=int, default=600, help="training clips per variant (one epoch)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--only", nargs="*", default=None, help="variants to run (default: all)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="config override shared by all four variants, e.g. tracker.refer_threshold=0.3 "
+                        "(the thresholds chosen for the shared run; repeatable)")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args()
     exe = str(Path(sys.executable).with_name("echotrack"))
@@ -75,7 +79,8 @@ def main() -> None:
         if args.only is not None and name not in args.only:
             continue
         if not (run / "model.pt").exists():
-            sets = [a for k, v in overrides.items() for a in ("--set", f"{k}={json.dumps(v)}")]
+            shared = [a for kv in args.set for a in ("--set", kv)]
+            sets = shared + [a for k, v in overrides.items() for a in ("--set", f"{k}={json.dumps(v)}")]
             _run([exe, "train", "--config", args.config, *sets, "--data", args.data, "--out", str(run),
                   "--epochs", "1", "--clips-per-epoch", str(args.clips), "--init-from", args.init_from,
                   *(a for prefix in FRESH for a in ("--init-skip", prefix)),
@@ -88,7 +93,7 @@ def main() -> None:
         results[name] = {
             **{k: report["combined"][k] for k in METRICS},
             "loss": float(epoch["loss"]), "loss_refer": float(epoch["loss_refer"]),
-            "num_sequences": report["num_sequences"], "overrides": overrides,
+            "num_sequences": report["num_sequences"], "overrides": overrides, "shared": args.set,
         }
     (args.out / "ablation.json").write_text(json.dumps(results, indent=2) + "\n")
     lines = ["| variant | fusion | refer head | " + " | ".join(METRICS) + " | train loss | refer loss |",

@@ -51,7 +51,13 @@ def main() -> None:
         rows_csv = list(csv.DictReader(f))
     epochs = [r for r in rows_csv if r["kind"] == "epoch"]
     warmups = [r for r in rows_csv if r["kind"] == "speech_warmup_done"]
-    hours = sum(float(r["seconds"] or 0) for r in epochs + warmups) / 3600
+    stages_path = args.run / "speech_stages.json"  # scripts/speech_stage.py, between epochs
+    stages = json.loads(stages_path.read_text()) if stages_path.exists() else []
+    hours = (sum(float(r["seconds"] or 0) for r in epochs + warmups) + sum(st["seconds"] for st in stages)) / 3600
+    stage_line = "".join(
+        f"\n- speech stage after {st['step_in_epoch']} clips of epoch {st['epoch'] + 1} (`scripts/speech_stage.py`): "
+        f"{st['steps']} steps, {st['seconds'] / 60:.1f} min, content-word AUC on the test voices "
+        f"{st['auc_before']:.3f} -> {st['auc_after']:.3f}" for st in stages)
     warmup_line = ""
     if warmups:
         summary_path = args.run / "speech_warmup.json"  # written since the run format has it; else the csv row
@@ -83,7 +89,7 @@ Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `e
 - config: `edge` (`config.json` beside this card); {params / 1e6:.2f} M values in the state dict,
   stored as float16 and loaded into float32
 - trained for {len(epochs)} epochs ({state['epoch']} in the checkpoint), {hours:.2f} h of wall time on a
-  2-core CPU (shared with other work while it ran){warmup_line}
+  2-core CPU (shared with other work while it ran){warmup_line}{stage_line}
 
 ## Status
 

@@ -58,3 +58,21 @@ def test_helpers_against_closed_forms():
     np.testing.assert_allclose(sigmoid(x), [0.0, 1 / (1 + np.e), 0.5, 1 / (1 + np.exp(-2)), 1.0])
     xyxy = box_cxcywh_to_xyxy_px(np.array([[0.5, 0.5, 0.2, 0.4]]), (100, 50))
     np.testing.assert_allclose(xyxy, [[40, 15, 60, 35]])
+
+
+def test_refer_momentum_smooths_the_deciding_score():
+    """m = 0.5: birth takes the frame's score, then s_t = 0.5 s_(t-1) + 0.5 r_t decides and is reported."""
+    lc = TrackLifecycle(refer_momentum=0.5)
+    step = lc.step(np.array([0.9]), np.array([0.9]), _boxes(1))
+    assert [round(r.refer_score, 3) for r in step.referred] == [0.9]
+    # one doubtful frame (0.2): the average 0.55 keeps the track referred; the paper's rule would drop it
+    step = lc.step(np.array([0.9, 0.0]), np.array([0.2, 0.0]), _boxes(2))
+    assert [round(r.refer_score, 3) for r in step.referred] == [0.55]
+    # a change that lasts takes the track out: 0.375, then 0.2875
+    step = lc.step(np.array([0.9, 0.0]), np.array([0.2, 0.0]), _boxes(2))
+    assert step.referred == [] and round(lc.tracks[0].refer_score, 4) == 0.375
+    paper = TrackLifecycle()
+    paper.step(np.array([0.9]), np.array([0.9]), _boxes(1))
+    assert paper.step(np.array([0.9, 0.0]), np.array([0.2, 0.0]), _boxes(2)).referred == []
+    with pytest.raises(ValueError, match="refer_momentum"):
+        TrackLifecycle(refer_momentum=1.0)

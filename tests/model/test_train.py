@@ -1,3 +1,4 @@
+import csv
 import os
 import socket
 import subprocess
@@ -19,6 +20,11 @@ def _cfg():
 
 def _weights(run: Path) -> dict:
     return torch.load(run / "model.pt", weights_only=False)["model"]
+
+
+def _epoch_row(run: Path, epoch: int) -> dict:
+    with (run / "metrics.csv").open() as f:
+        return next(r for r in csv.DictReader(f) if r["kind"] == "epoch" and r["epoch"] == str(epoch))
 
 
 def test_resume_after_interrupt_continues_exactly(synth_data, tmp_path, monkeypatch):
@@ -49,6 +55,10 @@ def test_resume_after_interrupt_continues_exactly(synth_data, tmp_path, monkeypa
     assert (straight / "config.json").read_text() == (resumed / "config.json").read_text()
     rows = (resumed / "metrics.csv").read_text().splitlines()
     assert rows[0].startswith("kind,epoch,step,lr") and any(r.startswith("epoch,2,") for r in rows)
+    # the interrupted epoch's row covers the whole epoch: its mean loss counts the clip done before the
+    # interrupt (carried in the checkpoint), so it equals the uninterrupted run's
+    assert float(_epoch_row(resumed, 2)["loss"]) == pytest.approx(float(_epoch_row(straight, 2)["loss"]), rel=1e-6)
+    assert float(_epoch_row(resumed, 2)["seconds"]) > 0
     model, cfg = load_trained(resumed)
     assert cfg == _cfg() and not model.training
 
