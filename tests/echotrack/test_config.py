@@ -37,6 +37,7 @@ def test_paper_preset_matches_the_paper():
         ({"heads.refer_head": "mlp"}, "heads.refer_head"),
         ({"input.image_height": 100}, "input.image_height"),
         ({"tracker.keep_threshold": 0.9}, "tracker.keep_threshold"),
+        ({"tracker.refer_momentum": 1.0}, "tracker.refer_momentum"),
         ({"transformer.num_feature_levels": 5}, "transformer.num_feature_levels"),
         ({"query_encoder.kind": "wav2vec"}, "query_encoder.kind"),
         ({"loss.l1_weight": -1}, "loss.l1_weight"),
