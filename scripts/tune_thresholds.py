@@ -42,11 +42,19 @@ def main() -> None:
     p.add_argument("--momentum", type=float, nargs="+", default=[0.0],
                    help="tracker.refer_momentum values to try (0: the paper's per-frame refer decision)")
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--write", action="store_true", help="store the best pair in the run")
+    p.add_argument("--merge", type=Path, default=None,
+                   help="an earlier thresholds.json on the same --data: its grid joins this one's in the choice "
+                        "(tune in stages without re-running points)")
+    p.add_argument("--write", action="store_true", help="store the best setting in the run")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     model, cfg = load_trained(args.run)
     grid = []
+    if args.merge is not None:
+        earlier = json.loads(args.merge.read_text())
+        if earlier["data"] != args.data:
+            raise SystemExit(f"--merge: {args.merge} was tuned on {earlier['data']}, not on {args.data}")
+        grid = [{"momentum": 0.0, **row} for row in earlier["grid"]]
     for det, refer, momentum in itertools.product(args.det, args.refer, args.momentum):
         trial = cfg.replace(**_tracker_fields(det, refer, momentum))
         with tempfile.TemporaryDirectory() as tmp:

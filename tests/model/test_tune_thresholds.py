@@ -1,0 +1,45 @@
+"""scripts/tune_thresholds.py on a tiny untrained run: the grid, --merge and --write."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+from echotrack.config import load_config
+from model.echotrack import build_echotrack
+from model.train import load_trained
+
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "tune_thresholds.py"
+
+
+def _tune(*args: str) -> str:
+    out = subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=300,
+                         cwd=SCRIPT.parents[1])
+    assert out.returncode == 0, out.stderr
+    return out.stdout
+
+
+def test_grid_merge_and_write(synth_data, tmp_path):
+    cfg = load_config("tiny")
+    run = tmp_path / "run"
+    run.mkdir()
+    torch.save({"model": build_echotrack(cfg).state_dict(), "config": cfg.to_dict(), "epoch": 0}, run / "model.pt")
+    cfg.to_json(run / "config.json")
+    # an untrained model's scores sit near the 0.01 prior: a 0.99 threshold reports nothing (HOTA 0), a
+    # 0.001 threshold reports every query, some of which overlap the objects
+    _tune("--run", str(run), "--data", str(synth_data), "--det", "0.99", "--refer", "0.5", "--threads", "1")
+    first = json.loads((run / "thresholds.json").read_text())
+    assert len(first["grid"]) == 1 and first["grid"][0]["HOTA"] == 0.0
+    (run / "stage1.json").write_text(json.dumps(first))
+    printed = _tune("--run", str(run), "--data", str(synth_data), "--det", "0.001", "--refer", "0.001",
+                    "--momentum", "0.5", "--merge", str(run / "stage1.json"), "--write", "--threads", "1")
+    tuned = json.loads((run / "thresholds.json").read_text())
+    assert len(tuned["grid"]) == 2  # the merged stage and this one
+    best = tuned["best"]
+    assert best["HOTA"] > 0 and (best["det"], best["refer"], best["momentum"]) == (0.001, 0.001, 0.5)
+    assert "thresholds written" in printed
+    _, written = load_trained(run)
+    assert (written.tracker.det_threshold, written.tracker.refer_threshold) == (0.001, 0.001)
+    assert written.tracker.refer_momentum == 0.5 and written.tracker.keep_threshold == 0.0
