@@ -29,6 +29,11 @@ def main() -> None:
     p.add_argument("--eval", type=Path, required=True, help="metrics.json written by echotrack eval")
     p.add_argument("--data-command", required=True, help="the echotrack synth command of the training set")
     p.add_argument("--test-command", required=True, help="the echotrack synth command of the test set")
+    p.add_argument("--history", type=Path, nargs="*", default=[],
+                   help="earlier runs this one continued (--init-from), oldest first: their epochs and time count")
+    p.add_argument("--val-command", default=None,
+                   help="the echotrack synth command of the validation set the thresholds were chosen on")
+    p.add_argument("--tune-command", default=None, help="the scripts/tune_thresholds.py command(s)")
     p.add_argument("--train-command", required=True)
     p.add_argument("--eval-command", required=True)
     p.add_argument("--eval-note", default="", help="what the evaluated model was, if not the bundled export")
@@ -47,12 +52,15 @@ def main() -> None:
     torch.save(bundle, args.out / "model.pt")
     (args.out / "config.json").write_text(json.dumps(state["config"], indent=2) + "\n")
 
-    with (args.run / "metrics.csv").open() as f:
-        rows_csv = list(csv.DictReader(f))
-    epochs = [r for r in rows_csv if r["kind"] == "epoch"]
-    warmups = [r for r in rows_csv if r["kind"] == "speech_warmup_done"]
-    stages_path = args.run / "speech_stages.json"  # scripts/speech_stage.py, between epochs
-    stages = json.loads(stages_path.read_text()) if stages_path.exists() else []
+    # Every run of the model's history, oldest first (--init-from chains), counts towards its epochs and time.
+    epochs, warmups, stages = [], [], []
+    for number, run in enumerate([*args.history, args.run], start=1):
+        with (run / "metrics.csv").open() as f:
+            rows_csv = list(csv.DictReader(f))
+        epochs += [{**r, "run": number} for r in rows_csv if r["kind"] == "epoch"]
+        warmups += [r for r in rows_csv if r["kind"] == "speech_warmup_done"]
+        stages_path = run / "speech_stages.json"  # scripts/speech_stage.py, between epochs
+        stages += json.loads(stages_path.read_text()) if stages_path.exists() else []
     hours = (sum(float(r["seconds"] or 0) for r in epochs + warmups) + sum(st["seconds"] for st in stages)) / 3600
     stage_line = "".join(
         f"\n- speech stage after {st['step_in_epoch']} clips of epoch {st['epoch'] + 1} (`scripts/speech_stage.py`): "
@@ -60,9 +68,9 @@ def main() -> None:
         f"{st['auc_before']:.3f} -> {st['auc_after']:.3f}" for st in stages)
     warmup_line = ""
     if warmups:
-        summary_path = args.run / "speech_warmup.json"  # written since the run format has it; else the csv row
-        vocab = (f" over {int(json.loads(summary_path.read_text())['vocabulary'])} words"
-                 if summary_path.exists() else "")
+        summaries = [r / "speech_warmup.json" for r in [*args.history, args.run] if (r / "speech_warmup.json").exists()]
+        vocab = (f" over {int(json.loads(summaries[0].read_text())['vocabulary'])} words"
+                 if summaries else "")  # speech_warmup.json: newer runs; else only the csv row
         warmup_line = (f"\n- speech warm-up (`model/speech_warmup.py`): {int(float(warmups[0]['step']))} steps, "
                        f"{float(warmups[0]['seconds']) / 60:.1f} min, final bag-of-words loss "
                        f"{float(warmups[0]['loss']):.3f}{vocab}, then kept as an auxiliary loss")
@@ -72,7 +80,7 @@ def main() -> None:
         for value, m in groups.items():
             rows.append((f"{key}={value}", m.get("num_sequences", 0), m))
     loss_rows = "\n".join(
-        f"| {r['epoch']} | {float(r['loss']):.3f} | {float(r['loss_refer'] or 'nan'):.3f} | "
+        f"| {r['run']} | {r['epoch']} | {float(r['loss']):.3f} | {float(r['loss_refer'] or 'nan'):.3f} | "
         f"{float(r.get('loss_words') or 'nan'):.3f} | {float(r['seconds'] or 0) / 60:.1f} |" for r in epochs
     )
     params = sum(v.numel() for v in state["model"].values())
@@ -81,6 +89,9 @@ def main() -> None:
               f"(HOTA {report['HOTA']:.2f}).")
     if not met:
         status += " It is a checkpoint of a run still in progress (DEVELOPERS.md: continue it, refresh this bundle)."
+    tracker = state["config"]["tracker"]
+    reproduce_extra = f"{args.val_command}\n" if args.val_command else ""
+    tune_line = f"{args.tune_command}\n" if args.tune_command else ""
     card = f"""# Default model: EchoTrack `edge`, trained on Echo-Synth
 
 Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `echotrack eval`'s
@@ -88,7 +99,7 @@ Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `e
 
 - config: `edge` (`config.json` beside this card); {params / 1e6:.2f} M values in the state dict,
   stored as float16 and loaded into float32
-- trained for {len(epochs)} epochs ({state['epoch']} in the checkpoint), {hours:.2f} h of wall time on a
+- trained for {len(epochs)} epochs in {len(args.history) + 1} run(s), {hours:.2f} h of wall time on a
   2-core CPU (shared with other work while it ran){warmup_line}{stage_line}
 
 ## Status
@@ -100,20 +111,20 @@ Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `e
 ```bash
 {args.data_command}
 {args.test_command}
-{args.train_command}
-{args.eval_command}
+{reproduce_extra}{args.train_command}
+{tune_line}{args.eval_command}
 ```
 
 ## Training loss per epoch
 
-| epoch | mean loss | refer (last layer) | words | minutes |
-|---|---|---|---|---|
+| run | epoch | mean loss | refer (last layer) | words | minutes |
+|---|---|---|---|---|---|
 {loss_rows}
 
 ## Test metrics (Echo-Synth test set: unseen seed, voices, speeds and noise)
 
-Thresholds as in the paper: class score > {state['config']['tracker']['det_threshold']}, refer score >
-{state['config']['tracker']['refer_threshold']}. {args.eval_note}
+Tracker: class score > {tracker['det_threshold']}, refer score > {tracker['refer_threshold']}, refer-score
+moving average {tracker.get('refer_momentum', 0.0)} (the paper: 0.7 / 0.5 / none). {args.eval_note}
 
 {_table(rows)}
 """
