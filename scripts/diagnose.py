@@ -1,0 +1,93 @@
+"""Which half of referring tracking a trained model gets wrong: finding the objects, or choosing the referred.
+
+HOTA mixes the two. This script separates them on single frames of a split (no track queries, so no
+tracker effect): for every ground-truth object it takes the detect query that overlaps it best (IoU > 0.5,
+highest class score) and reports
+
+- **detection**: the share of objects some query localises, and how confident the class head is on them
+  against the best query that matches no object (a detector is usable when the first is high and the
+  two confidences are well apart);
+- **referring**: the refer scores of the matched queries of referred and of other objects, and the ROC AUC
+  between them (0.5: the sentence makes no difference; 1: the refer head ranks every referred object
+  above every other one).
+
+    python scripts/diagnose.py --run runs/edge-2 --data data/echosynth-test --clips 150
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from model.box_ops import box_cxcywh_to_xyxy, box_iou
+from model.data.datasets import build_clip_dataset
+from model.echotrack import TrackQueries
+from model.train import load_trained, query_inputs
+
+
+def roc_auc(pos: np.ndarray, neg: np.ndarray) -> float:
+    """P(score of a positive > score of a negative), ties counting half (the Mann-Whitney form)."""
+    if len(pos) == 0 or len(neg) == 0:
+        return float("nan")
+    return float((pos[:, None] > neg[None, :]).mean() + 0.5 * (pos[:, None] == neg[None, :]).mean())
+
+
+@torch.no_grad()
+def diagnose(run: str, data: str, split: str = "test", clips: int = 150, seed: int = 0) -> dict[str, float]:
+    model, cfg = load_trained(run)
+    dataset = build_clip_dataset(cfg.replace(**{"train.clip_frames": 1}), data, split)
+    order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))[:clips].tolist()
+    class_on_objects, refer_pos, refer_neg, best_unmatched = [], [], [], []
+    for i in order:
+        item = dataset[i]
+        targets = item["targets"][0]
+        if len(targets["labels"]) == 0:
+            continue
+        audio, mask = model.encode_query(*query_inputs(model, item))
+        out = model(model.encode_frame(item["images"][:1]), audio, mask, TrackQueries.empty(1, model.d_model))
+        scores = out.pred_logits[-1, 0].sigmoid().max(-1).values  # [Q]
+        refer = out.refer_logits[-1, 0].sigmoid()  # [Q]
+        iou = box_iou(box_cxcywh_to_xyxy(out.pred_boxes[-1, 0]), box_cxcywh_to_xyxy(targets["boxes_cxcywh"]))[0]
+        matched = set()
+        for g in range(iou.shape[1]):  # iou: [Q, G]
+            candidates = (iou[:, g] > 0.5).nonzero().flatten()
+            if len(candidates) == 0:
+                class_on_objects.append(0.0)
+                continue
+            q = int(candidates[scores[candidates].argmax()])
+            matched.add(q)
+            class_on_objects.append(float(scores[q]))
+            (refer_pos if bool(targets["referred"][g]) else refer_neg).append(float(refer[q]))
+        unmatched = [float(scores[q]) for q in range(len(scores)) if q not in matched]
+        best_unmatched.append(max(unmatched, default=0.0))
+    cls = np.asarray(class_on_objects)
+    pos, neg = np.asarray(refer_pos), np.asarray(refer_neg)
+    return {
+        "objects": len(cls), "localised": float(np.mean(cls > 0)), "class_median": float(np.median(cls)),
+        "class_over_0.5": float(np.mean(cls > 0.5)), "best_unmatched_class_median": float(np.median(best_unmatched)),
+        "referred": len(pos), "others": len(neg), "refer_median_referred": float(np.median(pos)) if len(pos) else 0.0,
+        "refer_median_others": float(np.median(neg)) if len(neg) else 0.0, "refer_auc": roc_auc(pos, neg),
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--run", required=True, help="run directory or model.pt (e.g. echotrack/models/default/model.pt)")
+    p.add_argument("--data", required=True)
+    p.add_argument("--split", default="test")
+    p.add_argument("--clips", type=int, default=150, help="frames sampled (one expression each)")
+    p.add_argument("--threads", type=int, default=2)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    r = diagnose(args.run, args.data, args.split, args.clips)
+    print(f"detection: {r['objects']} objects, {r['localised']:.0%} localised (IoU > 0.5); class score on them: "
+          f"median {r['class_median']:.2f}, > 0.5 for {r['class_over_0.5']:.0%}; best query on no object: median "
+          f"{r['best_unmatched_class_median']:.2f}")
+    print(f"referring: refer score median {r['refer_median_referred']:.2f} on {r['referred']} referred objects, "
+          f"{r['refer_median_others']:.2f} on {r['others']} others; ROC AUC {r['refer_auc']:.3f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,35 @@
+"""scripts/diagnose.py: the ROC AUC against closed forms, and a run on a tiny untrained model."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from echotrack.config import load_config
+from model.echotrack import build_echotrack
+
+_spec = importlib.util.spec_from_file_location(
+    "diagnose", Path(__file__).resolve().parents[2] / "scripts" / "diagnose.py")
+diagnose_mod = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(diagnose_mod)
+
+
+def test_roc_auc_closed_forms():
+    assert diagnose_mod.roc_auc(np.array([0.9, 0.8]), np.array([0.1, 0.2])) == 1.0
+    assert diagnose_mod.roc_auc(np.array([0.1]), np.array([0.9])) == 0.0
+    assert diagnose_mod.roc_auc(np.array([0.5]), np.array([0.5])) == 0.5  # a tie counts half
+    assert diagnose_mod.roc_auc(np.array([0.6, 0.2]), np.array([0.4])) == 0.5
+    assert np.isnan(diagnose_mod.roc_auc(np.array([]), np.array([0.4])))
+
+
+def test_diagnose_an_untrained_model(synth_data, tmp_path):
+    cfg = load_config("tiny")
+    torch.save({"model": build_echotrack(cfg).state_dict(), "config": cfg.to_dict(), "epoch": 0},
+               tmp_path / "model.pt")
+    r = diagnose_mod.diagnose(str(tmp_path / "model.pt"), str(synth_data), clips=4)
+    assert r["objects"] > 0 and 0.0 <= r["localised"] <= 1.0
+    # untrained: the class head sits at its 0.01 focal prior, on objects and elsewhere alike
+    assert r["class_median"] < 0.05 and r["best_unmatched_class_median"] < 0.05
+    assert r["referred"] + r["others"] <= r["objects"]
+    assert r["refer_auc"] != r["refer_auc"] or 0.0 <= r["refer_auc"] <= 1.0  # nan when nothing matched
