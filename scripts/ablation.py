@@ -11,11 +11,14 @@ Training four detectors from scratch is beyond a CPU budget, so the protocol is 
 budget: every variant starts from the same trained run (``--init-from``) with the parts under study --
 the fusion (``fusion.*``) and the refer heads (``refer_embed.*``) -- freshly initialised in all four,
 ``both`` included, then trains ``--clips`` clips with ``echotrack train`` (same data order and schedule)
-and is scored with ``echotrack eval`` on the same test split. The backbone, the audio encoder, the
-Deformable-DETR transformer and the class / box heads start trained, so the differences measure how well
-each fusion and refer head learn to select the referred objects. A variant whose run directory holds
-``model.pt`` is not retrained and one with ``eval/metrics.json`` is not re-evaluated, so the script can
-be rerun after an interrupt. Writes ``ablation.json`` and ``ablation.md`` (the README table) into ``--out``.
+and is scored with ``echotrack eval`` on the same test split, at the same tracker thresholds (``--set``),
+and with the threshold-free refer ROC AUC of ``scripts/diagnose.py`` (a refer head whose scores sit
+below the shared threshold after a short fine-tune scores a low HOTA whatever its ranking). The backbone,
+the audio encoder, the Deformable-DETR transformer and the class / box heads start trained, so the
+differences measure how well each fusion and refer head learn to select the referred objects. A variant
+whose run directory holds ``model.pt`` is not retrained, one with ``eval/metrics.json`` is not
+re-evaluated and one with ``diagnose.json`` is not re-diagnosed, so the script can be rerun after an
+interrupt. Writes ``ablation.json`` and ``ablation.md`` (the README table) into ``--out``.
 
     python scripts/ablation.py --data data/echosynth-train --test data/echosynth-test \
         --init-from runs/edge --clips 600 --out runs/ablation \
@@ -30,6 +33,9 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+
+import torch
+from diagnose import diagnose  # scripts/diagnose.py, beside this script
 
 VARIANTS = {
     "baseline": {"fusion.kind": "xattn", "fusion.use_frequency": False, "fusion.use_g_a2v": False,
@@ -64,6 +70,8 @@ def main() -> None:
     p.add_argument("--test", required=True, help="test set (split 'test')")
     p.add_argument("--init-from", required=True, help="the trained run every variant starts from")
     p.add_argument("--clips", type=int, default=600, help="training clips per variant (one epoch)")
+    p.add_argument("--diagnose-clips", type=int, default=150,
+                   help="test frames for the threshold-free refer ROC AUC of scripts/diagnose.py")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--only", nargs="*", default=None, help="variants to run (default: all)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
@@ -71,6 +79,7 @@ def main() -> None:
                         "(the thresholds chosen for the shared run; repeatable)")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args()
+    torch.set_num_threads(args.threads)
     exe = str(Path(sys.executable).with_name("echotrack"))
     args.out.mkdir(parents=True, exist_ok=True)
     results = {}
@@ -88,21 +97,26 @@ def main() -> None:
         if not (run / "eval" / "metrics.json").exists():
             _run([exe, "eval", "--data", args.test, "--split", "test", "--weights", str(run),
                   "--out", str(run / "eval"), "--threads", str(args.threads), "--no-progress"])
+        diag_path = run / "diagnose.json"
+        if not diag_path.exists():  # threshold-free: how well the refer head ranks referred objects
+            diag_path.write_text(json.dumps(diagnose(str(run), args.test, clips=args.diagnose_clips), indent=2))
+        diag = json.loads(diag_path.read_text())
         report = json.loads((run / "eval" / "metrics.json").read_text())
         epoch = _last_epoch(run)
         results[name] = {
             **{k: report["combined"][k] for k in METRICS},
+            "refer_auc": diag["refer_auc"], "localised": diag["localised"],
             "loss": float(epoch["loss"]), "loss_refer": float(epoch["loss_refer"]),
             "num_sequences": report["num_sequences"], "overrides": overrides, "shared": args.set,
         }
     (args.out / "ablation.json").write_text(json.dumps(results, indent=2) + "\n")
-    lines = ["| variant | fusion | refer head | " + " | ".join(METRICS) + " | train loss | refer loss |",
-             "|---|---|---|" + "---|" * (len(METRICS) + 2)]
+    lines = ["| variant | fusion | refer head | " + " | ".join(METRICS) + " | refer AUC | train loss | refer loss |",
+             "|---|---|---|" + "---|" * (len(METRICS) + 3)]
     for name, r in results.items():
         fusion = "vanilla x-attn" if r["overrides"].get("fusion.kind") == "xattn" else "Bi-FCFM"
         head = "linear" if r["overrides"].get("heads.refer_head") == "linear" else "ACTL"
         lines.append(f"| {name} | {fusion} | {head} | " + " | ".join(f"{r[k]:.2f}" for k in METRICS)
-                     + f" | {r['loss']:.3f} | {r['loss_refer']:.3f} |")
+                     + f" | {r['refer_auc']:.3f} | {r['loss']:.3f} | {r['loss_refer']:.3f} |")
     table = "\n".join(lines) + "\n"
     (args.out / "ablation.md").write_text(table)
     print(table)
