@@ -174,5 +174,12 @@ def word_auc(encoder: AudioEncoder, head: BagOfWordsHead, vocab: Sequence[str],
     for v, word in enumerate(vocab):
         pos, neg = scores[targets[:, v] > 0.5, v], scores[targets[:, v] < 0.5, v]
         if len(pos) and len(neg):
-            result[word] = float((pos[:, None] > neg[None, :]).mean() + 0.5 * (pos[:, None] == neg[None, :]).mean())
+            result[word] = roc_auc(pos, neg)
     return result
+
+
+def roc_auc(pos: np.ndarray, neg: np.ndarray) -> float:
+    """P(score of a positive > score of a negative), ties counting half (Mann-Whitney); NaN if either is empty."""
+    if len(pos) == 0 or len(neg) == 0:
+        return float("nan")
+    return float((pos[:, None] > neg[None, :]).mean() + 0.5 * (pos[:, None] == neg[None, :]).mean())

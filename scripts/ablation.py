@@ -21,7 +21,7 @@ re-evaluated and one with ``diagnose.json`` is not re-diagnosed, so the script c
 interrupt. Writes ``ablation.json`` and ``ablation.md`` (the README table) into ``--out``.
 
     python scripts/ablation.py --data data/echosynth-train --test data/echosynth-test \
-        --init-from runs/edge --clips 600 --out runs/ablation \
+        --init-from runs/edge-2 --clips 500 --out runs/ablation \
         --set tracker.det_threshold=0.4 --set tracker.refer_threshold=0.3
 """
 

@@ -24,14 +24,8 @@ import torch
 from model.box_ops import box_cxcywh_to_xyxy, box_iou
 from model.data.datasets import build_clip_dataset
 from model.echotrack import TrackQueries
+from model.speech_warmup import roc_auc
 from model.train import load_trained, query_inputs
-
-
-def roc_auc(pos: np.ndarray, neg: np.ndarray) -> float:
-    """P(score of a positive > score of a negative), ties counting half (the Mann-Whitney form)."""
-    if len(pos) == 0 or len(neg) == 0:
-        return float("nan")
-    return float((pos[:, None] > neg[None, :]).mean() + 0.5 * (pos[:, None] == neg[None, :]).mean())
 
 
 @torch.no_grad()
