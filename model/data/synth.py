@@ -450,6 +450,21 @@ _LONG_MOTION = {
 }
 
 
+def sentence_attributes(sentence: str) -> frozenset[str]:
+    """Which attributes besides the class an Echo-Synth sentence names: ``colour``, ``position``, ``motion``.
+
+    Read from the same phrase tables that build the sentences, so that diagnostics can break results down
+    by what a sentence asks for (``scripts/diagnose.py``).
+    """
+    text = " " + " ".join(re.findall(r"[a-z]+", sentence.lower())) + " "
+    phrases = {
+        "colour": COLOURS,
+        "position": (*_SHORT_POSITION.values(), *_LONG_POSITION.values()),
+        "motion": (*(w for pair in _SHORT_MOTION.values() for w in pair if w), *_LONG_MOTION.values()),
+    }
+    return frozenset(k for k, options in phrases.items() if any(f" {o} " in text for o in options))
+
+
 @dataclass(frozen=True)
 class _Query:
     noun: str  # a class or "vehicle"

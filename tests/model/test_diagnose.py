@@ -33,3 +33,15 @@ def test_diagnose_an_untrained_model(synth_data, tmp_path):
     assert r["class_median"] < 0.05 and r["best_unmatched_class_median"] < 0.05
     assert r["referred"] + r["others"] <= r["objects"]
     assert r["refer_auc"] != r["refer_auc"] or 0.0 <= r["refer_auc"] <= 1.0  # nan when nothing matched
+    assert set(r["refer_auc_within_frames_by_attribute"]) == {"class only", "colour", "position", "motion"}
+
+
+def test_within_frame_auc_counts_only_pairs_in_the_same_frame():
+    a = frozenset()
+    # frame 1 ranks its pair right, frame 2 wrong; across frames 0.9 > 0.2 would also count as right
+    frames = [(a, [0.9], [0.8]), (a, [0.1], [0.2]), (a, [0.5], []), (a, [], [0.3])]
+    assert diagnose_mod.within_frame_auc(frames) == (0.5, 2)
+    # pairs weight the frames: 2x1 right, 1x1 wrong
+    assert diagnose_mod.within_frame_auc([(a, [0.9, 0.7], [0.1]), (a, [0.1], [0.2])]) == (2 / 3, 3)
+    auc, pairs = diagnose_mod.within_frame_auc([(a, [0.5], [])])
+    assert pairs == 0 and auc != auc

@@ -202,3 +202,15 @@ def test_add_noise_reaches_the_requested_snr(kind: str, snr_db: float):
     measured = 10 * np.log10(np.mean(clean.astype(np.float64) ** 2) / np.mean(noise**2))
     assert abs(measured - snr_db) < 0.1
     assert np.array_equal(add_noise(clean, None, rng), clean)
+
+
+def test_sentence_attributes_read_back_what_built_the_sentence():
+    """Every query of every attribute combination, at both lengths: the attributes found are those it names."""
+    for noun in (*synth.CLASSES, "vehicle"):
+        for colour in (None, *synth.COLOURS):
+            for position in (None, *synth.POSITIONS):
+                for motion in (None, *synth.MOTIONS):
+                    q = synth._Query(noun, colour, position, motion)
+                    named = {k for k, v in (("colour", colour), ("position", position), ("motion", motion)) if v}
+                    for length in ("short", "long"):
+                        assert synth.sentence_attributes(q.sentence(length)) == named, q.sentence(length)
