@@ -13,7 +13,7 @@ highest class score) and reports
   object seen together, which is the choice the tracker has to make), in total and by what the sentence
   names besides the class (colour, position, motion; ``class only`` when nothing else).
 
-    python scripts/diagnose.py --run runs/edge-2 --data data/echosynth-test --clips 150
+    python scripts/diagnose.py --run runs/edge-3 --data data/echosynth-test --clips 300
 """
 
 from __future__ import annotations
