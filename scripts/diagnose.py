@@ -32,11 +32,11 @@ from model.train import load_trained, query_inputs
 
 
 @torch.no_grad()
-def diagnose(run: str, data: str, split: str = "test", clips: int = 150, seed: int = 0) -> dict[str, float]:
+def diagnose(run: str, data: str, split: str = "test", clips: int = 150, seed: int = 0) -> dict:
     model, cfg = load_trained(run)
     dataset = build_clip_dataset(cfg.replace(**{"train.clip_frames": 1}), data, split)
     order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))[:clips].tolist()
-    class_on_objects, refer_pos, refer_neg, best_unmatched = [], [], [], []
+    class_on_objects, best_unmatched = [], []
     frames: list[tuple[frozenset[str], list[float], list[float]]] = []  # (attributes, referred, others)
     for i in order:
         item = dataset[i]
@@ -58,13 +58,13 @@ def diagnose(run: str, data: str, split: str = "test", clips: int = 150, seed: i
             q = int(candidates[scores[candidates].argmax()])
             matched.add(q)
             class_on_objects.append(float(scores[q]))
-            (refer_pos if bool(targets["referred"][g]) else refer_neg).append(float(refer[q]))
             (frame_pos if bool(targets["referred"][g]) else frame_neg).append(float(refer[q]))
         frames.append((sentence_attributes(item["sentence_text"]), frame_pos, frame_neg))
         unmatched = [float(scores[q]) for q in range(len(scores)) if q not in matched]
         best_unmatched.append(max(unmatched, default=0.0))
     cls = np.asarray(class_on_objects)
-    pos, neg = np.asarray(refer_pos), np.asarray(refer_neg)
+    pos = np.asarray([s for _, p, _ in frames for s in p])  # refer scores of all matched referred objects
+    neg = np.asarray([s for _, _, n in frames for s in n])
     return {
         "objects": len(cls), "localised": float(np.mean(cls > 0)), "class_median": float(np.median(cls)),
         "class_over_0.5": float(np.mean(cls > 0.5)), "best_unmatched_class_median": float(np.median(best_unmatched)),
