@@ -64,38 +64,39 @@ def _check_spatial_shapes(spatial_shapes: SpatialShapes, num_tokens: int, name: 
         raise ValueError(f"{name} has {num_tokens} tokens but spatial_shapes {spatial_shapes} sum to {total}")
 
 
-def ms_deform_attn_core(value: torch.Tensor, spatial_shapes: SpatialShapes, sampling_locations: torch.Tensor,
+def ms_deform_attn_core(value: torch.Tensor, spatial_shapes: SpatialShapes, sampling_grids: torch.Tensor,
                         attention_weights: torch.Tensor) -> torch.Tensor:
     """Multi-scale deformable attention without projections (Zhu et al. Eq. 3, inner sums).
 
+    Every argument is already in the layout ``F.grid_sample`` reads, heads before queries, so that each
+    level's slice is contiguous and no per-level transpose or coordinate arithmetic is left in the loop
+    (in ONNX Runtime those copies and broadcasts cost more than the sampling itself).
+
     Args:
-        value: [B, S, nH, dh], the levels flattened row-major and concatenated (``S = sum H_l * W_l``).
+        value: [B, nH, dh, S], the levels flattened row-major and concatenated (``S = sum H_l * W_l``).
         spatial_shapes: ``[(H_l, W_l)]`` for the ``nL`` levels, in the order of ``value``.
-        sampling_locations: [B, Q, nH, nL, nP, 2] normalised ``(x, y)``; ``(0, 0)`` is the top-left
-            corner of the map and ``(1, 1)`` the bottom-right one; outside samples read zeros.
-        attention_weights: [B, Q, nH, nL, nP], normalised over ``(nL, nP)`` by the caller.
+        sampling_grids: [B, nH, nL, Q, nP, 2] ``(x, y)`` in grid_sample's coordinates: ``(-1, -1)`` is the
+            top-left corner of the map, ``(1, 1)`` the bottom-right one (``align_corners=False``); outside
+            samples read zeros.
+        attention_weights: [B, nH, nL, Q, nP], normalised over ``(nL, nP)`` by the caller.
 
     Returns:
         [B, Q, nH * dh], heads concatenated.
     """
-    B, _, nH, dh = value.shape
-    value_list = value.split([h * w for h, w in spatial_shapes], dim=1)  # nL x [B, H_l*W_l, nH, dh]
-    sampling_grids = 2 * sampling_locations - 1  # grid_sample's [-1, 1] coordinates
-    # [B, Q, nH, nL, nP] -> [B, nH, Q, nL, nP] -> [B*nH, 1, Q, nL, nP]
-    weights = attention_weights.transpose(1, 2).flatten(0, 1).unsqueeze(1)
+    B, nH, dh, _ = value.shape
+    Q = sampling_grids.shape[3]
+    value_list = value.split([h * w for h, w in spatial_shapes], dim=-1)  # nL x [B, nH, dh, H_l*W_l]
     output = None
     for level, (h, w) in enumerate(spatial_shapes):
-        # [B, H*W, nH, dh] -> [B, H*W, nH*dh] -> [B, nH*dh, H*W] -> [B*nH, dh, H, W]
-        value_l = value_list[level].flatten(2).transpose(1, 2).reshape(B * nH, dh, h, w)
-        # [B, Q, nH, nP, 2] -> [B, nH, Q, nP, 2] -> [B*nH, Q, nP, 2]
-        grid_l = sampling_grids[:, :, :, level].transpose(1, 2).flatten(0, 1)
+        value_l = value_list[level].reshape(B * nH, dh, h, w)
+        grid_l = sampling_grids[:, :, level].flatten(0, 1)  # [B*nH, Q, nP, 2]
         sampled = F.grid_sample(value_l, grid_l, mode="bilinear", padding_mode="zeros",
                                 align_corners=False)  # [B*nH, dh, Q, nP]
+        weights_l = attention_weights[:, :, level].flatten(0, 1).unsqueeze(1)  # [B*nH, 1, Q, nP]
         # Accumulate level by level (no [.., nL*nP] stack: that copy dominated the ONNX graph's time).
-        contribution = (sampled * weights[..., level, :]).sum(-1)  # [B*nH, dh, Q]
+        contribution = (sampled * weights_l).sum(-1)  # [B*nH, dh, Q]
         output = contribution if output is None else output + contribution
-    output = output.reshape(B, nH * dh, -1)  # [B, nH*dh, Q]
-    return output.transpose(1, 2).contiguous()  # [B, Q, nH*dh]
+    return output.reshape(B, nH * dh, Q).transpose(1, 2)  # [B, Q, nH*dh]
 
 
 class MSDeformAttn(nn.Module):
@@ -140,6 +141,24 @@ class MSDeformAttn(nn.Module):
         nn.init.xavier_uniform_(self.output_proj.weight)
         nn.init.constant_(self.output_proj.bias, 0.0)
 
+    def _sampling_grids(self, query: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor | None
+                        ) -> torch.Tensor:
+        """``g = sampling_offsets(query) * scale + shift`` in the sampling layout [B, nH, nL, Q, nP, 2].
+
+        ``scale`` [nL, 2] is folded into the projection's weight and bias, and ``shift`` [B or 1, Q, nL, 2]
+        (or None for 0) is added in the projection's own [B, Q, nH*nL*nP*2] layout, so that in ONNX the encoder's (whose
+        shift is a constant) becomes one Gemm with no per-sample division or 6-d broadcast left.
+        """
+        B, Q, _ = query.shape
+        nH, nL, nP = self.n_heads, self.n_levels, self.n_points
+        per_output = scale[None, :, None, :].expand(nH, nL, nP, 2).reshape(-1)  # the rows' (h, l, p, xy) order
+        offsets = F.linear(query, self.sampling_offsets.weight * per_output[:, None],
+                           self.sampling_offsets.bias * per_output)  # [B, Q, nH*nL*nP*2]
+        if shift is not None:
+            offsets = offsets + shift[:, :, None, :, None, :].expand(-1, -1, nH, -1, nP, -1).reshape(
+                shift.shape[0], Q, -1)
+        return offsets.view(B, Q, nH, nL, nP, 2).permute(0, 2, 3, 1, 4, 5)
+
     def forward(self, query: torch.Tensor, reference_points: torch.Tensor, input_flatten: torch.Tensor,
                 spatial_shapes: SpatialShapes, input_padding_mask: torch.Tensor | None = None
                 ) -> torch.Tensor:
@@ -170,22 +189,25 @@ class MSDeformAttn(nn.Module):
         value = self.value_proj(input_flatten)  # [B, S, d]
         if input_padding_mask is not None:
             value = value.masked_fill(input_padding_mask[..., None], 0.0)
-        value = value.view(B, S, nH, self.d_model // nH)  # [B, S, nH, dh]
-        offsets = self.sampling_offsets(query).view(B, Q, nH, nL, nP, 2)  # [B, Q, nH, nL, nP, 2]
+        value = value.view(B, S, nH, self.d_model // nH).permute(0, 2, 3, 1)  # [B, nH, dh, S]
         weights = self.attention_weights(query).view(B, Q, nH, nL * nP).softmax(-1)  # [B, Q, nH, nL*nP]
-        weights = weights.view(B, Q, nH, nL, nP)  # [B, Q, nH, nL, nP]
+        weights = weights.view(B, Q, nH, nL, nP).permute(0, 2, 3, 1, 4)  # [B, nH, nL, Q, nP]
 
-        ref = reference_points[:, :, None, :, None, :]  # [B, Q, 1, nL, 1, 2 or 4]
+        # grid_sample reads g = 2 * loc - 1, affine in the offsets in both cases.
         if reference_points.shape[-1] == 2:
-            normalizer = torch.tensor([[w, h] for h, w in spatial_shapes], dtype=offsets.dtype,
-                                      device=offsets.device)  # [nL, 2] as (x, y)
-            locations = ref + offsets / normalizer[None, None, None, :, None, :]
+            # loc = ref + offset / (W_l, H_l)  ->  g = offset * 2 / (W_l, H_l) + (2 ref - 1)
+            scale = torch.tensor([[2.0 / w, 2.0 / h] for h, w in spatial_shapes], dtype=query.dtype,
+                                 device=query.device)  # [nL, 2] as (x, y)
+            grids = self._sampling_grids(query, scale, 2 * reference_points - 1)
         elif reference_points.shape[-1] == 4:
-            locations = ref[..., :2] + offsets / nP * ref[..., 2:] * 0.5
+            # loc = ref_xy + offset / nP * ref_wh * 0.5  ->  g = (offset / nP) * ref_wh + (2 ref_xy - 1)
+            scale = torch.full((nL, 2), 1.0 / nP, dtype=query.dtype, device=query.device)
+            ref = reference_points.permute(0, 2, 1, 3)[:, None, :, :, None, :]  # [B, 1, nL, Q, 1, 4]
+            grids = self._sampling_grids(query, scale, None) * ref[..., 2:] + (2 * ref[..., :2] - 1)
         else:
             raise ValueError(f"reference_points must end in 2 or 4 coordinates, "
                              f"got {reference_points.shape[-1]}")
-        output = ms_deform_attn_core(value, spatial_shapes, locations, weights)  # [B, Q, d]
+        output = ms_deform_attn_core(value, spatial_shapes, grids, weights)  # [B, Q, d]
         return self.output_proj(output)
 
 

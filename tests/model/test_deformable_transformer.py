@@ -64,10 +64,44 @@ def test_core_matches_brute_force_bilinear(shapes):
     locations = torch.rand(B, Q, nH, len(shapes), nP, 2, generator=g, dtype=torch.float64) * 1.3 - 0.15
     weights = torch.rand(B, Q, nH, len(shapes), nP, generator=g, dtype=torch.float64)
 
-    got = ms_deform_attn_core(value, shapes, locations, weights)
+    # the core reads the sampling layout: heads before queries, grid_sample's [-1, 1] coordinates
+    got = ms_deform_attn_core(value.permute(0, 2, 3, 1), shapes, (2 * locations - 1).permute(0, 2, 3, 1, 4, 5),
+                              weights.permute(0, 2, 3, 1, 4))
     expected = _brute_force_core(value.numpy(), shapes, locations.numpy(), weights.numpy())
     assert got.shape == (B, Q, nH * dh)
     np.testing.assert_allclose(got.numpy(), expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("coords", [2, 4])
+def test_msdeformattn_is_eq3_with_random_offsets(coords):
+    """The module (offset scale folded into the projection, sampling layout) equals Zhu et al.'s Eq. 3
+    written out: locations ``ref + offset / (W_l, H_l)`` (or ``ref_xy + offset / nP * ref_wh / 2``),
+    softmax weights, bilinear sampling by hand."""
+    g = torch.Generator().manual_seed(1)
+    shapes, nH, nP = SHAPES_4, HEADS, POINTS
+    attn = MSDeformAttn(D, len(shapes), nH, nP).double()
+    with torch.no_grad():
+        attn.sampling_offsets.weight.normal_(std=0.5, generator=g)
+        attn.attention_weights.weight.normal_(generator=g)
+    B, Q, S = 2, 6, _num_tokens(shapes)
+    query = torch.randn(B, Q, D, generator=g, dtype=torch.float64)
+    x = torch.randn(B, S, D, generator=g, dtype=torch.float64)
+    ref = torch.rand(B, Q, len(shapes), coords, generator=g, dtype=torch.float64)
+    got = attn(query, ref, x, shapes)
+
+    with torch.no_grad():
+        offsets = attn.sampling_offsets(query).view(B, Q, nH, len(shapes), nP, 2)
+        weights = attn.attention_weights(query).view(B, Q, nH, -1).softmax(-1).view(B, Q, nH, len(shapes), nP)
+        r = ref[:, :, None, :, None, :]
+        if coords == 2:
+            size = torch.tensor([[w, h] for h, w in shapes], dtype=torch.float64)[None, None, None, :, None]
+            locations = r + offsets / size
+        else:
+            locations = r[..., :2] + offsets / nP * r[..., 2:] * 0.5
+        value = attn.value_proj(x).view(B, S, nH, D // nH)
+        sampled = _brute_force_core(value.numpy(), shapes, locations.numpy(), weights.numpy())
+        expected = attn.output_proj(torch.from_numpy(sampled))
+    torch.testing.assert_close(got, expected, atol=1e-9, rtol=1e-9)
 
 
 def test_msdeformattn_zero_offsets_read_the_reference_pixel():
