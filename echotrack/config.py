@@ -275,6 +275,10 @@ class TrainConfig:
     speech_warmup_lr: float = 1e-3
     speech_warmup_batch: int = 8
     speech_aux_weight: float = 0.0  # > 0 keeps the bag-of-words loss on every clip's query
+    # Speed perturbation of each training clip's spoken query (Ko et al. 2015, Kaldi's 0.9 / 1.0 / 1.1):
+    # a factor drawn uniformly from [low, high] in steps of 0.05 plays the waveform that much faster
+    # (shorter, higher-pitched), so one voice stands for several. None: the audio as recorded.
+    audio_speed_perturb: list[float] | None = None
 
     def validate(self, prefix: str = "train") -> None:
         _positive(prefix, self, "epochs", "clip_frames", "batch_size", "lr_drop_epoch", "speech_warmup_batch")
@@ -289,6 +293,11 @@ class TrainConfig:
         if self.clip_frames < 1:
             _fail(f"{prefix}.clip_frames", "must be >= 1")
         _unit_interval(prefix, self, "track_drop_prob", "track_fp_prob")
+        if self.audio_speed_perturb is not None:
+            r = self.audio_speed_perturb
+            if (not isinstance(r, (list, tuple)) or len(r) != 2 or not all(isinstance(x, (int, float)) for x in r)
+                    or not 0.5 <= r[0] <= r[1] <= 2.0):
+                _fail(f"{prefix}.audio_speed_perturb", f"must be [low, high] with 0.5 <= low <= high <= 2, got {r!r}")
 
 
 @dataclass

@@ -30,6 +30,7 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
+from echotrack.audio import resample
 from echotrack.config import EchoTrackConfig, load_config
 from model.clip import clip_loss
 from model.echotrack import EchoTrack, build_echotrack
@@ -123,9 +124,24 @@ class SpeechAux:
         return lambda audio, mask: weight * words_loss(self.head, audio, mask, targets)
 
 
+def speed_perturb(wave: torch.Tensor, rate: int, low: float, high: float, generator: torch.Generator
+                  ) -> torch.Tensor:
+    """``wave`` [S] at ``rate`` Hz played ``r`` times faster, ``r`` uniform on the 0.05 grid of ``[low, high]``
+    (``train.audio_speed_perturb``): resampled as if it had been recorded at ``rate * r`` Hz -> [ceil(S / r)]."""
+    steps = round((high - low) / 0.05)
+    r = low + 0.05 * int(torch.randint(0, steps + 1, (1,), generator=generator))
+    recorded_at = round(rate * r)
+    if recorded_at == rate:
+        return wave
+    return torch.from_numpy(resample(wave.numpy(), recorded_at, rate))
+
+
 def train_step(model: EchoTrack, criterion: ClipCriterion, item: dict, cfg: EchoTrackConfig,
                generator: torch.Generator, speech: SpeechAux | None = None) -> dict[str, torch.Tensor]:
     targets = [to_frame_targets(t) for t in item["targets"]]
+    if cfg.train.audio_speed_perturb is not None and "waveform_16k" in item:
+        item = {**item, "waveform_16k": speed_perturb(item["waveform_16k"], cfg.input.sample_rate_hz,
+                                                      *cfg.train.audio_speed_perturb, generator)}
     query_loss = None
     if speech is not None and cfg.train.speech_aux_weight > 0:
         query_loss = speech.loss(item["sentence_text"], cfg.train.speech_aux_weight)

@@ -1,4 +1,5 @@
 import csv
+import math
 import os
 import socket
 import subprocess
@@ -15,7 +16,8 @@ from model.train import TrainOptions, load_trained, train
 
 def _cfg():
     return load_config("tiny").replace(**{"train.epochs": 2, "train.lr_drop_epoch": 1,
-                                          "train.track_fp_prob": 0.5, "train.track_drop_prob": 0.3})
+                                          "train.track_fp_prob": 0.5, "train.track_drop_prob": 0.3,
+                                          "train.audio_speed_perturb": [0.8, 1.2]})
 
 
 def _weights(run: Path) -> dict:
@@ -61,6 +63,32 @@ def test_resume_after_interrupt_continues_exactly(synth_data, tmp_path, monkeypa
     assert float(_epoch_row(resumed, 2)["seconds"]) > 0
     model, cfg = load_trained(resumed)
     assert cfg == _cfg() and not model.training
+
+
+@pytest.mark.parametrize("factor", [0.8, 1.25])
+def test_speed_perturbation_plays_the_query_faster_or_slower(factor):
+    rate, seconds = 16000, 1.0
+    t = torch.arange(int(rate * seconds)) / rate
+    tone = torch.sin(2 * torch.pi * 400.0 * t)
+    out = train_mod.speed_perturb(tone, rate, factor, factor, torch.Generator().manual_seed(0))
+    assert out.shape == (math.ceil(len(tone) / factor),)
+    spectrum = torch.fft.rfft(out[1000:-1000] * torch.hann_window(len(out) - 2000))
+    peak_hz = float(spectrum.abs().argmax()) * rate / (len(out) - 2000)
+    assert peak_hz == pytest.approx(400.0 * factor, abs=3.0)  # a tape played faster: higher and shorter
+
+
+def test_speed_perturbation_draws_from_the_grid_and_keeps_unit_speed():
+    g = torch.Generator().manual_seed(0)
+    wave = torch.randn(8000)
+    lengths = {len(train_mod.speed_perturb(wave, 16000, 0.9, 1.1, g)) for _ in range(60)}
+    assert lengths == {math.ceil(8000 / r) for r in (0.9, 0.95, 1.0, 1.05, 1.1)}
+    assert train_mod.speed_perturb(wave, 16000, 1.0, 1.0, g) is wave
+
+
+@pytest.mark.parametrize("bad", [[1.2, 0.8], [0.3, 1.0], [1.0], "fast"])
+def test_speed_perturbation_range_is_validated(bad):
+    with pytest.raises(ValueError, match="train.audio_speed_perturb"):
+        load_config("tiny").replace(**{"train.audio_speed_perturb": bad})
 
 
 def test_resume_without_checkpoint_is_a_clear_error(tmp_path, synth_data):
