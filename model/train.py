@@ -337,7 +337,7 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
     return out
 
 
-def _read_source(source: Path, flag: str) -> tuple[Path, dict]:
+def read_source(source: Path, flag: str) -> tuple[Path, dict]:
     """``(path, state)`` of a run directory's ``checkpoint.pt`` or of a checkpoint / weights file."""
     path = source / CHECKPOINT if source.is_dir() else source
     if not path.exists():
@@ -350,7 +350,7 @@ def _read_source(source: Path, flag: str) -> tuple[Path, dict]:
 
 def _load_speech_init(model: EchoTrack, speech: SpeechAux | None, source: Path) -> None:
     """The audio encoder (``query_encoder.*``) and word head of another run's checkpoint."""
-    path, state = _read_source(source, "--speech-init")
+    path, state = read_source(source, "--speech-init")
     prefix = "query_encoder."
     encoder_state = {k[len(prefix):]: v for k, v in state["model"].items() if k.startswith(prefix)}
     try:
@@ -367,7 +367,7 @@ def _load_init(model: EchoTrack, speech: SpeechAux | None, source: Path, skip: t
                verbose: bool) -> None:
     """Every weight of another run whose name and shape match, except the ``skip`` prefixes (fine-tuning
     protocol of ``scripts/ablation.py``: a shared trained model, the ablated parts freshly initialised)."""
-    path, state = _read_source(source, "--init-from")
+    path, state = read_source(source, "--init-from")
     own = model.state_dict()
     loaded = {k: v for k, v in state["model"].items()
               if k in own and v.shape == own[k].shape and not k.startswith(tuple(skip))}

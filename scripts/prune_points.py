@@ -22,7 +22,7 @@ import torch
 from echotrack.config import EchoTrackConfig
 from model.data.datasets import build_clip_dataset
 from model.echotrack import EchoTrack, TrackQueries, build_echotrack
-from model.train import WEIGHTS, load_trained, query_inputs
+from model.train import WEIGHTS, load_trained, query_inputs, read_source
 
 
 @torch.no_grad()
@@ -89,7 +89,7 @@ def prune_encoder_points(model: EchoTrack, cfg: EchoTrackConfig, dataset, points
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--run", required=True, help="a run directory or model.pt")
+    p.add_argument("--run", required=True, help="a run directory (its checkpoint.pt) or a checkpoint / model.pt")
     p.add_argument("--data", required=True, help="an Echo-Synth (or Echo-KITTI layout) dataset")
     p.add_argument("--split", default="train")
     p.add_argument("--points", type=int, required=True, help="encoder points to keep per head and level")
@@ -97,7 +97,12 @@ def main() -> None:
     p.add_argument("--out", type=Path, required=True, help="directory for the pruned model.pt")
     args = p.parse_args()
     torch.manual_seed(0)
-    model, cfg = load_trained(args.run)
+    # a run directory's checkpoint.pt, as --init-from reads it: it also holds the speech word head, which
+    # the run's model.pt does not (a fine-tuning run without it starts the auxiliary head from scratch)
+    source_path, source = read_source(Path(args.run), "--run")
+    if not source.get("speech"):
+        print(f"note: {source_path} holds no speech word head; fine-tuning will start one from scratch")
+    model, cfg = load_trained(source_path)
     dataset = build_clip_dataset(cfg.replace(**{"train.clip_frames": 1}), args.data, args.split)
     try:
         state, pruned_cfg, shares = prune_encoder_points(model, cfg, dataset, args.points, args.frames)
@@ -106,9 +111,8 @@ def main() -> None:
     for i, share in enumerate(shares):
         print(f"encoder layer {i}: the kept points carried {share:.1%} of the attention")
     args.out.mkdir(parents=True, exist_ok=True)
-    weights = Path(args.run) / WEIGHTS if Path(args.run).is_dir() else Path(args.run)
-    source = torch.load(weights, map_location="cpu", weights_only=False)  # keeps the speech head and history
-    torch.save({**source, "model": state, "config": pruned_cfg.to_dict()}, args.out / WEIGHTS)
+    torch.save({"model": state, "config": pruned_cfg.to_dict(), "epoch": source.get("epoch"),
+                "speech": source.get("speech")}, args.out / WEIGHTS)
     print(f"wrote {args.out / WEIGHTS} (transformer.enc_points {cfg.transformer.enc_points} -> {args.points})")
 
 

@@ -60,3 +60,19 @@ def test_pruning_to_as_many_points_is_refused(synth_data):
     dataset = build_clip_dataset(cfg.replace(**{"train.clip_frames": 1}), str(synth_data), "train")
     with pytest.raises(ValueError, match="between 1 and 1"):
         prune.prune_encoder_points(build_echotrack(cfg), cfg, dataset, points=2, frames=1)
+
+
+def test_the_script_keeps_the_speech_head_of_a_run(synth_data, tmp_path, monkeypatch):
+    cfg = load_config("tiny").replace(**{"transformer.enc_points": 3})
+    run = tmp_path / "run"
+    run.mkdir()
+    speech = {"vocab": ["red", "car"], "head": {"weight": torch.ones(2, 32)}}
+    torch.save({"model": build_echotrack(cfg).state_dict(), "config": cfg.to_dict(), "epoch": 4,
+                "speech": speech}, run / "checkpoint.pt")
+    monkeypatch.setattr("sys.argv", ["prune_points.py", "--run", str(run), "--data", str(synth_data),
+                                     "--points", "1", "--frames", "2", "--out", str(tmp_path / "out")])
+    prune.main()
+    saved = torch.load(tmp_path / "out" / "model.pt", weights_only=False)
+    assert saved["config"]["transformer"]["enc_points"] == 1 and saved["epoch"] == 4
+    assert saved["speech"]["vocab"] == ["red", "car"]
+    build_echotrack(load_config("tiny").replace(**{"transformer.enc_points": 1})).load_state_dict(saved["model"])
