@@ -146,8 +146,8 @@ class MSDeformAttn(nn.Module):
         """``g = sampling_offsets(query) * scale + shift`` in the sampling layout [B, nH, nL, Q, nP, 2].
 
         ``scale`` [nL, 2] is folded into the projection's weight and bias, and ``shift`` [B or 1, Q, nL, 2]
-        (or None for 0) is added in the projection's own [B, Q, nH*nL*nP*2] layout, so that in ONNX the encoder's (whose
-        shift is a constant) becomes one Gemm with no per-sample division or 6-d broadcast left.
+        (or None for 0) is added in the projection's own [B, Q, nH*nL*nP*2] layout, so that in ONNX the
+        encoder's (whose shift is a constant) becomes one Gemm with no per-sample division or 6-d broadcast.
         """
         B, Q, _ = query.shape
         nH, nL, nP = self.n_heads, self.n_levels, self.n_points
