@@ -200,8 +200,13 @@ def test_int8_export_quantizes_matmuls_and_loads_in_the_engine(exported, tmp_pat
     fp32 = exported.manifest["graphs"]
     assert manifest["graphs"]["backbone"]["sha256"] == fp32["backbone"]["sha256"]  # convolutions stay fp32
     for name in ("audio_encoder", "fusion", "decoder"):
-        ops = {n.op_type for n in onnx.load(str(tmp_path / f"{name}.onnx")).graph.node}
+        graph = onnx.load(str(tmp_path / f"{name}.onnx")).graph
+        ops = {n.op_type for n in graph.node}
         assert "DynamicQuantizeLinear" in ops and ops & {"MatMulInteger", "ConvInteger"} == {"MatMulInteger"}
+        constants = {i.name: i for i in graph.initializer}
+        matmuls = [n for n in graph.node if n.op_type == "MatMulInteger"]  # inputs: A, B, A's and B's zero points
+        assert matmuls and all(list(constants[n.input[3]].dims) == [constants[n.input[1]].dims[-1]]
+                               for n in matmuls)  # B (the weight) quantized per output channel
         assert manifest["graphs"][name]["sha256"] != fp32[name]["sha256"]
     engine = Engine(tmp_path, threads=1)
     stream = engine.new_stream()
