@@ -68,33 +68,35 @@ def ms_deform_attn_core(value: torch.Tensor, spatial_shapes: SpatialShapes, samp
                         attention_weights: torch.Tensor) -> torch.Tensor:
     """Multi-scale deformable attention without projections (Zhu et al. Eq. 3, inner sums).
 
-    Every argument is already in the layout ``F.grid_sample`` reads, heads before queries, so that each
-    level's slice is contiguous and no per-level transpose or coordinate arithmetic is left in the loop
-    (in ONNX Runtime those copies and broadcasts cost more than the sampling itself).
+    Every argument is already in the layout ``F.grid_sample`` reads, heads and points before queries, so
+    that each level's slice is contiguous and no per-level transpose or coordinate arithmetic is left in
+    the loop (in ONNX Runtime those copies and broadcasts cost more than the sampling itself). Points come
+    before queries so that the weighted sum over them runs along an outer axis, vectorised over the
+    queries (summing a last axis of 2 or 4 is what ORT's ``ReduceSum`` does worst).
 
     Args:
         value: [B, nH, dh, S], the levels flattened row-major and concatenated (``S = sum H_l * W_l``).
         spatial_shapes: ``[(H_l, W_l)]`` for the ``nL`` levels, in the order of ``value``.
-        sampling_grids: [B, nH, nL, Q, nP, 2] ``(x, y)`` in grid_sample's coordinates: ``(-1, -1)`` is the
+        sampling_grids: [B, nH, nL, nP, Q, 2] ``(x, y)`` in grid_sample's coordinates: ``(-1, -1)`` is the
             top-left corner of the map, ``(1, 1)`` the bottom-right one (``align_corners=False``); outside
             samples read zeros.
-        attention_weights: [B, nH, nL, Q, nP], normalised over ``(nL, nP)`` by the caller.
+        attention_weights: [B, nH, nL, nP, Q], normalised over ``(nL, nP)`` by the caller.
 
     Returns:
         [B, Q, nH * dh], heads concatenated.
     """
     B, nH, dh, _ = value.shape
-    Q = sampling_grids.shape[3]
+    Q = sampling_grids.shape[4]
     value_list = value.split([h * w for h, w in spatial_shapes], dim=-1)  # nL x [B, nH, dh, H_l*W_l]
     output = None
     for level, (h, w) in enumerate(spatial_shapes):
         value_l = value_list[level].reshape(B * nH, dh, h, w)
-        grid_l = sampling_grids[:, :, level].flatten(0, 1)  # [B*nH, Q, nP, 2]
+        grid_l = sampling_grids[:, :, level].flatten(0, 1)  # [B*nH, nP, Q, 2]
         sampled = F.grid_sample(value_l, grid_l, mode="bilinear", padding_mode="zeros",
-                                align_corners=False)  # [B*nH, dh, Q, nP]
-        weights_l = attention_weights[:, :, level].flatten(0, 1).unsqueeze(1)  # [B*nH, 1, Q, nP]
+                                align_corners=False)  # [B*nH, dh, nP, Q]
+        weights_l = attention_weights[:, :, level].flatten(0, 1).unsqueeze(1)  # [B*nH, 1, nP, Q]
         # Accumulate level by level (no [.., nL*nP] stack: that copy dominated the ONNX graph's time).
-        contribution = (sampled * weights_l).sum(-1)  # [B*nH, dh, Q]
+        contribution = (sampled * weights_l).sum(2)  # [B*nH, dh, Q]
         output = contribution if output is None else output + contribution
     return output.reshape(B, nH * dh, Q).transpose(1, 2)  # [B, Q, nH*dh]
 
@@ -143,7 +145,7 @@ class MSDeformAttn(nn.Module):
 
     def _sampling_grids(self, query: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor | None
                         ) -> torch.Tensor:
-        """``g = sampling_offsets(query) * scale + shift`` in the sampling layout [B, nH, nL, Q, nP, 2].
+        """``g = sampling_offsets(query) * scale + shift`` in the sampling layout [B, nH, nL, nP, Q, 2].
 
         ``scale`` [nL, 2] is folded into the projection's weight and bias, and ``shift`` [B or 1, Q, nL, 2]
         (or None for 0) is added in the projection's own [B, Q, nH*nL*nP*2] layout, so that in ONNX the
@@ -157,7 +159,7 @@ class MSDeformAttn(nn.Module):
         if shift is not None:
             offsets = offsets + shift[:, :, None, :, None, :].expand(-1, -1, nH, -1, nP, -1).reshape(
                 shift.shape[0], Q, -1)
-        return offsets.view(B, Q, nH, nL, nP, 2).permute(0, 2, 3, 1, 4, 5)
+        return offsets.view(B, Q, nH, nL, nP, 2).permute(0, 2, 3, 4, 1, 5)
 
     def forward(self, query: torch.Tensor, reference_points: torch.Tensor, input_flatten: torch.Tensor,
                 spatial_shapes: SpatialShapes, input_padding_mask: torch.Tensor | None = None
@@ -191,7 +193,7 @@ class MSDeformAttn(nn.Module):
             value = value.masked_fill(input_padding_mask[..., None], 0.0)
         value = value.view(B, S, nH, self.d_model // nH).permute(0, 2, 3, 1)  # [B, nH, dh, S]
         weights = self.attention_weights(query).view(B, Q, nH, nL * nP).softmax(-1)  # [B, Q, nH, nL*nP]
-        weights = weights.view(B, Q, nH, nL, nP).permute(0, 2, 3, 1, 4)  # [B, nH, nL, Q, nP]
+        weights = weights.view(B, Q, nH, nL, nP).permute(0, 2, 3, 4, 1)  # [B, nH, nL, nP, Q]
 
         # grid_sample reads g = 2 * loc - 1, affine in the offsets in both cases.
         if reference_points.shape[-1] == 2:
@@ -202,7 +204,7 @@ class MSDeformAttn(nn.Module):
         elif reference_points.shape[-1] == 4:
             # loc = ref_xy + offset / nP * ref_wh * 0.5  ->  g = (offset / nP) * ref_wh + (2 ref_xy - 1)
             scale = torch.full((nL, 2), 1.0 / nP, dtype=query.dtype, device=query.device)
-            ref = reference_points.permute(0, 2, 1, 3)[:, None, :, :, None, :]  # [B, 1, nL, Q, 1, 4]
+            ref = reference_points.permute(0, 2, 1, 3)[:, None, :, None, :, :]  # [B, 1, nL, 1, Q, 4]
             grids = self._sampling_grids(query, scale, None) * ref[..., 2:] + (2 * ref[..., :2] - 1)
         else:
             raise ValueError(f"reference_points must end in 2 or 4 coordinates, "

@@ -64,9 +64,9 @@ def test_core_matches_brute_force_bilinear(shapes):
     locations = torch.rand(B, Q, nH, len(shapes), nP, 2, generator=g, dtype=torch.float64) * 1.3 - 0.15
     weights = torch.rand(B, Q, nH, len(shapes), nP, generator=g, dtype=torch.float64)
 
-    # the core reads the sampling layout: heads before queries, grid_sample's [-1, 1] coordinates
-    got = ms_deform_attn_core(value.permute(0, 2, 3, 1), shapes, (2 * locations - 1).permute(0, 2, 3, 1, 4, 5),
-                              weights.permute(0, 2, 3, 1, 4))
+    # the core reads the sampling layout: heads and points before queries, grid_sample's [-1, 1] coordinates
+    got = ms_deform_attn_core(value.permute(0, 2, 3, 1), shapes, (2 * locations - 1).permute(0, 2, 3, 4, 1, 5),
+                              weights.permute(0, 2, 3, 4, 1))
     expected = _brute_force_core(value.numpy(), shapes, locations.numpy(), weights.numpy())
     assert got.shape == (B, Q, nH * dh)
     np.testing.assert_allclose(got.numpy(), expected, atol=1e-5)
