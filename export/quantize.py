@@ -4,8 +4,9 @@ Only ``MatMul`` / ``Gemm`` weights are quantized (signed int8 with one scale per
 activations are quantized per run from their observed range), which is where the transformer-shaped
 graphs -- audio encoder, fusion, decoder -- spend their time. Per-channel scales cost nothing measurable
 against per-tensor ones and halve the error: on the demo clip's real decoder inputs, the class logits'
-max error relative to their range is 0.044 against 0.077 per tensor. The backbone's convolutions stay fp32: dynamic ``ConvInteger``
-is not known to beat ORT's fp32 convolutions on CPU; quantize them only once measured faster.
+max error relative to their range is 0.044 against 0.077 per tensor. The backbone's convolutions stay
+fp32: dynamic ``ConvInteger`` is not known to beat ORT's fp32 convolutions on CPU; quantize them only
+once measured faster.
 The accuracy cost (HOTA) is measured by ``echotrack eval --backend onnx`` on the int8 export.
 """
 

@@ -27,7 +27,7 @@ import onnxruntime as ort
 from echotrack.audio import load_audio
 from echotrack.models import DEFAULT_DIR
 from service.demo import find_clip
-from service.engine import Engine
+from service.engine import Engine, session_options
 
 
 def record_feeds(model_dir: Path, graph: str, threads: int, frames: int) -> list[dict[str, np.ndarray]]:
@@ -53,11 +53,7 @@ def record_feeds(model_dir: Path, graph: str, threads: int, frames: int) -> list
 
 
 def _session(path: Path, threads: int, profile_dir: str | None = None) -> ort.InferenceSession:
-    options = ort.SessionOptions()  # as service.engine.Engine sets them
-    options.intra_op_num_threads = threads
-    options.inter_op_num_threads = 1
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    options = session_options(threads, path.stem)  # as the engine runs it
     if profile_dir is not None:
         options.enable_profiling = True
         options.profile_file_prefix = str(Path(profile_dir) / "profile")

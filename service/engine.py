@@ -122,6 +122,20 @@ def _query_graphs(query: Any, path: Path) -> tuple[str, ...]:
     return graph_names(query["kind"])
 
 
+def session_options(threads: int, graph: str) -> ort.SessionOptions:
+    """The ONNX Runtime options the engine runs graph ``graph`` with (``scripts/profile_graph.py`` too)."""
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.enable_cpu_mem_arena = graph in STATIC_SHAPE_GRAPHS
+    # The four sessions run one after another on the same cores: threads that spin-wait after a run
+    # would steal the cores from the next session (measured: fusion 19 ms instead of 4 ms).
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return options
+
+
 class Engine:
     """The ONNX Runtime sessions of one exported model, shared by all streams.
 
@@ -153,18 +167,10 @@ class Engine:
         self.sessions = {name: self._session(name) for name in graph_names(self.query_kind)}
 
     def _session(self, name: str) -> ort.InferenceSession:
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = self.threads
-        options.inter_op_num_threads = 1
-        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        options.enable_cpu_mem_arena = name in STATIC_SHAPE_GRAPHS
-        # The four sessions run one after another on the same cores: threads that spin-wait after a run
-        # would steal the cores from the next session (measured: fusion 19 ms instead of 4 ms).
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         file = self.model_dir / self.manifest["graphs"][name]["file"]
         try:
-            session = ort.InferenceSession(str(file), options, providers=["CPUExecutionProvider"])
+            session = ort.InferenceSession(str(file), session_options(self.threads, name),
+                                           providers=["CPUExecutionProvider"])
         except Exception as exc:  # ORT raises its own exception types for unreadable graphs
             raise EngineError(f"graph file {file} could not be loaded by ONNX Runtime: {exc}") from None
         inputs, outputs = GRAPHS[name]
