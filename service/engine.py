@@ -14,9 +14,12 @@ per query (``hs``, ``query_pos``, ``tgt`` ``[1, T, d]`` and ``boxes_cxcywh [1, T
 Threads and memory. Each ONNX Runtime session gets ``intra_op_num_threads=threads``, one inter-op
 thread and sequential execution, so a stream never uses more than ``threads`` cores. ``Engine`` is
 shared by streams on several threads (``InferenceSession.run`` is thread-safe; all per-stream state is
-in the ``StreamSession``, used by one thread at a time). Intra-op threads do not spin after a run
-(``session.intra_op.allow_spinning = 0``): the four sessions run one after another on the same cores,
-and spinning threads of one stole the cores from the next (edge model, 2 cores: 9.3 -> 16.7 FPS).
+in the ``StreamSession``, used by one thread at a time). Intra-op threads spin while a run lasts,
+between its operators, and stop when it returns (``session.force_spinning_stop = 1``): the four sessions
+run one after another on the same cores, and threads of one that kept spinning after its run stole the
+cores from the next (edge model, 2 cores: 9.3 FPS, against 16.7 with no spinning at all), while waking
+sleeping threads for each of the decoder's hundreds of small operators cost 15 % of the frame (demo
+clip, 2 threads, interleaved: 26.4 FPS without spinning, 30.3 spinning within runs).
 The CPU memory arena, which keeps the largest buffers it ever served, is kept for the per-frame graphs
 (backbone: fixed shapes; fusion and decoder: ``M`` bounded by ``input.max_audio_s`` or
 ``query_encoder.max_text_tokens``, and ``T`` by ``tracker.max_tracks``, so the arena is bounded too;
@@ -122,17 +125,23 @@ def _query_graphs(query: Any, path: Path) -> tuple[str, ...]:
     return graph_names(query["kind"])
 
 
-def session_options(threads: int, graph: str) -> ort.SessionOptions:
-    """The ONNX Runtime options the engine runs graph ``graph`` with (``scripts/profile_graph.py`` too)."""
+def session_options(threads: int, graph: str, spin: bool = True) -> ort.SessionOptions:
+    """The ONNX Runtime options the engine runs graph ``graph`` with (``scripts/profile_graph.py`` too).
+
+    ``spin=False`` keeps idle threads asleep even within a run: slower for one stream, but better when many
+    streams run at once on few cores (their spinning threads then compete with each other's work).
+    """
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.enable_cpu_mem_arena = graph in STATIC_SHAPE_GRAPHS
-    # The four sessions run one after another on the same cores: threads that spin-wait after a run
-    # would steal the cores from the next session (measured: fusion 19 ms instead of 4 ms).
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    # Spin-wait between a run's operators (waking sleeping threads for each small op is slow), but stop
+    # when the run returns: the four sessions run one after another on the same cores, and threads still
+    # spinning after their run would steal the cores from the next session (fusion 19 ms instead of 4 ms).
+    options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
+    options.add_session_config_entry("session.force_spinning_stop", "1")
     return options
 
 
@@ -143,12 +152,14 @@ class Engine:
         model_dir: a directory written by ``echotrack export``.
         threads: intra-op threads of each session (the cores one stream uses).
         verify: check the sha256 of every graph file against the manifest before loading.
+        spin: let intra-op threads spin between a run's operators (``session_options``); False for a
+            server of many concurrent streams on few cores.
 
     ``query_kind`` is ``"hubert"`` (spoken queries: :meth:`encode_query`) or ``"text"`` (written queries:
     :meth:`encode_text`), from the manifest; the other method raises ``EngineError``.
     """
 
-    def __init__(self, model_dir: str | Path, threads: int = 2, verify: bool = True) -> None:
+    def __init__(self, model_dir: str | Path, threads: int = 2, verify: bool = True, spin: bool = True) -> None:
         if not isinstance(threads, int) or threads < 1:
             raise EngineError(f"threads must be a positive integer, got {threads!r}")
         self.model_dir = Path(model_dir)
@@ -158,6 +169,7 @@ class Engine:
         except (KeyError, ValueError, TypeError) as exc:
             raise EngineError(f"{self.model_dir / MANIFEST}: bad config: {exc}") from None
         self.threads = threads
+        self.spin = spin
         query = manifest_query(self.manifest)
         self.query_kind: str = query["kind"]  # "hubert" or "text"
         self.tokenizer: dict[str, Any] | None = query.get("tokenizer")  # {"kind": "byte", "max_tokens": N}
@@ -169,7 +181,7 @@ class Engine:
     def _session(self, name: str) -> ort.InferenceSession:
         file = self.model_dir / self.manifest["graphs"][name]["file"]
         try:
-            session = ort.InferenceSession(str(file), session_options(self.threads, name),
+            session = ort.InferenceSession(str(file), session_options(self.threads, name, self.spin),
                                            providers=["CPUExecutionProvider"])
         except Exception as exc:  # ORT raises its own exception types for unreadable graphs
             raise EngineError(f"graph file {file} could not be loaded by ONNX Runtime: {exc}") from None

@@ -214,8 +214,22 @@ def synthesize(text: str, voice: str = "en-US", speed: float = 1.0) -> np.ndarra
 
 
 def voice_gender(voice: str) -> str:
-    """``"female"`` for an espeak ``+f*`` variant, otherwise ``"male"`` (espeak's default voices are male)."""
+    """``"female"`` or ``"male"``: the ``gender`` line of the voice's espeak variant file (``+Annie``,
+    ``+f3``, ...), or, for a variant without one or not installed, ``"female"`` for an ``+f*`` variant and
+    ``"male"`` otherwise (espeak's default voices are male)."""
     _, _, variant = voice.partition("+")
+    if variant:
+        try:
+            import espeakng_loader
+
+            variant_file = os.path.join(espeakng_loader.get_data_path(), "voices", "!v", variant)
+            with open(variant_file, encoding="utf-8", errors="replace") as f:
+                for line in f:
+                    words = line.split()
+                    if len(words) >= 2 and words[0].lower() == "gender" and words[1].lower() in ("female", "male"):
+                        return words[1].lower()
+        except (ImportError, OSError):
+            pass
     return "female" if variant.lower().startswith("f") else "male"
 
 

@@ -276,3 +276,29 @@ def test_eval_with_the_onnx_backend_on_a_text_model_scores_like_the_torch_backen
     assert predictions and any(p.read_text() for p in predictions)  # some tracks were written
     for metric in ("HOTA", "MOTA", "IDF1"):
         assert onnx_report["combined"][metric] == pytest.approx(torch_report["combined"][metric], abs=1e-6)
+
+
+def test_sessions_spin_only_while_a_run_lasts():
+    """Threads may spin between a run's operators but must stop when it returns (the next session of the
+    frame needs the cores); the thread cap holds; the memory arena only for the per-frame graphs."""
+    from service.engine import session_options
+
+    for graph in ("audio_encoder", "backbone", "fusion", "decoder"):
+        options = session_options(3, graph)
+        assert options.intra_op_num_threads == 3 and options.inter_op_num_threads == 1
+        assert options.get_session_config_entry("session.intra_op.allow_spinning") == "1"
+        assert options.get_session_config_entry("session.force_spinning_stop") == "1"
+        assert options.enable_cpu_mem_arena == (graph != "audio_encoder")
+    quiet = session_options(2, "decoder", spin=False)  # ECHOTRACK_SPIN=0: many concurrent streams
+    assert quiet.get_session_config_entry("session.intra_op.allow_spinning") == "0"
+
+
+def test_the_spin_setting_reaches_the_engine(monkeypatch, setup):
+    from service.app import load_engine
+    from service.settings import Settings
+
+    monkeypatch.setenv("ECHOTRACK_SPIN", "0")
+    settings = Settings(model_dir=setup.dir)
+    assert settings.spin is False
+    assert load_engine(settings).spin is False
+    assert Engine(setup.dir, threads=1).spin is True

@@ -185,6 +185,9 @@ def test_speed_and_gender_change_the_audio():
     assert len(female) != len(male) or not np.allclose(female, male)
     assert voice_gender("en-US+f3") == "female" and voice_gender("en-GB-x-rp+m3") == "male"
     assert voice_gender("en-US") == "male"
+    # named variants: the variant file's gender line
+    assert voice_gender("en-US+Annie") == "female" and voice_gender("en+Andy") == "male"
+    assert voice_gender("en+linda") == "female" and voice_gender("en-GB-x-rp+travis") == "male"
 
 
 def test_unknown_voice_is_named():
