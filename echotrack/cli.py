@@ -47,6 +47,9 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--snr-db", default="none,20,10", help="comma-separated SNRs in dB; 'none' = clean")
     p.add_argument("--size", default="192x320", help="frame size HxW (the edge model's input size)")
     p.add_argument("--test-fraction", type=float, default=0.25, help="share of videos in the test split")
+    p.add_argument("--renditions", type=int, default=1,
+                   help="speak each expression this many times (independent voice, speed, noise draws), "
+                        "each written as its own expression: more voices per sentence for training")
 
     def run(args: argparse.Namespace) -> int:
         if not _has_torch():

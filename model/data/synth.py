@@ -23,6 +23,11 @@ Layout written under ``out_dir`` (ARCHITECTURE.md, "Dataset layout")::
     audio-expression/<video>/<name>.wav   16 kHz mono PCM-16
     seqmap-train.txt, seqmap-test.txt     "name" then "<video>+<name>" rows
     split.json                            train/test videos, size, classes, colours, generator arguments
+
+With ``renditions=K > 1`` each expression is spoken K times, by independently drawn voices, speeds and
+noise, and written as K expressions of its video (``<name>``, ``<name>-r1``, ...; same labels and
+sentence): more voices per sentence for training, in the layout every loader reads. The first rendition
+is the one ``renditions=1`` writes, so the scenes, sentences and first audio do not depend on K.
 """
 
 from __future__ import annotations
@@ -642,6 +647,7 @@ def generate(
     size_hw: tuple[int, int] = (224, 384),
     test_fraction: float = 0.25,
     progress: bool = True,
+    renditions: int = 1,
 ) -> dict:
     """Write an Echo-Synth benchmark to ``out_dir`` (layout in the module docstring); returns a summary.
 
@@ -650,6 +656,8 @@ def generate(
     """
     size_hw = tuple(int(s) for s in size_hw)
     _validate(num_videos, num_frames, size_hw, voices, speeds, snr_db, test_fraction)
+    if not isinstance(renditions, int) or renditions < 1:
+        raise ValueError(f"renditions: expected a positive integer, got {renditions!r}")
     for voice in voices:  # fail before rendering anything
         synthesize("test", voice)
     started = time.perf_counter()
@@ -664,6 +672,7 @@ def generate(
     children = np.random.SeedSequence(seed).spawn(num_videos)
     for video, child in tqdm(list(zip(names, children)), desc="echo-synth", disable=not progress):
         rng = np.random.default_rng(child)
+        extra_rng = np.random.default_rng(child.spawn(1)[0])  # renditions 2..K: rng's draws stay as for K=1
         condition, _, frames, visible = _render_video(rng, num_frames, size_hw)
         image_dir = out / "KITTI" / "training" / "image_02" / video
         label_dir = out / "KITTI" / "labels_with_ids" / "image_02" / video
@@ -685,38 +694,41 @@ def generate(
         for index, (query, label) in enumerate(_choose_expressions(rng, visible, num_frames)):
             length = "short" if rng.random() < 0.5 else "long"
             sentence = query.sentence(length)
-            voice = voices[rng.integers(len(voices))]
-            speed = float(speeds[rng.integers(len(speeds))])
-            snr = snr_db[rng.integers(len(snr_db))]
-            waveform_16k = synthesize(sentence, voice, speed)
-            waveform_16k = add_noise(waveform_16k, snr, rng, kind=NOISE_KINDS[rng.integers(len(NOISE_KINDS))])
-            peak = float(np.max(np.abs(waveform_16k)))
-            if peak > 0.99:
-                waveform_16k = waveform_16k * (0.99 / peak)
-            name = f"{index:02d}-{_slug(query.sentence('short'))}"
-            sf.write(str(audio_dir / f"{name}.wav"), waveform_16k, SAMPLE_RATE_HZ, subtype="PCM_16")
-            record = {
-                "label": label,
-                "ignore": [],
-                "video_name": video,
-                "sentence": sentence,
-                "voice": voice,
-                "gender": voice_gender(voice),
-                "speed": speed,
-                "snr_db": snr,
-                "condition": condition,
-                "length": length,
-                "attributes": {
-                    "class": query.noun,
-                    "colour": query.colour,
-                    "position": query.position,
-                    "motion": query.motion,
-                },
-            }
-            (expression_dir / f"{name}.json").write_text(json.dumps(record, indent=1) + "\n")
-            rows["test" if video in test else "train"].append(f"{video}+{name}")
-            num_files += 2
-            num_expressions += 1
+            for rendition in range(renditions):
+                draw = rng if rendition == 0 else extra_rng
+                voice = voices[draw.integers(len(voices))]
+                speed = float(speeds[draw.integers(len(speeds))])
+                snr = snr_db[draw.integers(len(snr_db))]
+                waveform_16k = synthesize(sentence, voice, speed)
+                noise_kind = NOISE_KINDS[draw.integers(len(NOISE_KINDS))]
+                waveform_16k = add_noise(waveform_16k, snr, draw, kind=noise_kind)
+                peak = float(np.max(np.abs(waveform_16k)))
+                if peak > 0.99:
+                    waveform_16k = waveform_16k * (0.99 / peak)
+                name = f"{index:02d}-{_slug(query.sentence('short'))}" + (f"-r{rendition}" if rendition else "")
+                sf.write(str(audio_dir / f"{name}.wav"), waveform_16k, SAMPLE_RATE_HZ, subtype="PCM_16")
+                record = {
+                    "label": label,
+                    "ignore": [],
+                    "video_name": video,
+                    "sentence": sentence,
+                    "voice": voice,
+                    "gender": voice_gender(voice),
+                    "speed": speed,
+                    "snr_db": snr,
+                    "condition": condition,
+                    "length": length,
+                    "attributes": {
+                        "class": query.noun,
+                        "colour": query.colour,
+                        "position": query.position,
+                        "motion": query.motion,
+                    },
+                }
+                (expression_dir / f"{name}.json").write_text(json.dumps(record, indent=1) + "\n")
+                rows["test" if video in test else "train"].append(f"{video}+{name}")
+                num_files += 2
+                num_expressions += 1
     for split, split_rows in rows.items():
         (out / f"seqmap-{split}.txt").write_text("name\n" + "".join(f"{r}\n" for r in split_rows))
     generator = {
@@ -728,6 +740,7 @@ def generate(
         "snr_db": list(snr_db),
         "size_hw": list(size_hw),
         "test_fraction": test_fraction,
+        **({"renditions": renditions} if renditions > 1 else {}),  # K=1 datasets stay as they were
     }
     split_info = {
         "train": train,
@@ -773,6 +786,7 @@ def run_from_args(args: argparse.Namespace) -> None:
         snr_db=[_parse_snr(s) for s in args.snr_db.split(",") if s.strip()],
         size_hw=(int(match.group(1)), int(match.group(2))),
         test_fraction=args.test_fraction,
+        renditions=args.renditions,
     )
     print(
         f"Echo-Synth written to {summary['out_dir']}: {summary['videos']} videos "

@@ -112,6 +112,38 @@ def test_same_seed_same_bytes_other_seed_differs(tmp_path: Path, dataset: Path):
     assert _digests(tmp_path / "other") != reference
 
 
+def test_renditions_respeak_each_expression_and_keep_the_first(tmp_path: Path):
+    """K renditions: K expressions per sentence with the same labels, drawn voices; the first rendition and
+    everything else are the files K=1 writes; the real-data loader lists the extra sequences."""
+    from model.data.datasets import list_sequences
+
+    voices = ["en-US", "en+f4", "en-US+m3", "en-GB-x-rp+f5"]
+    args = dict(num_videos=3, num_frames=8, seed=0, progress=False, **(SMALL | {"voices": voices}))
+    synth.generate(tmp_path / "k1", **args)
+    summary = synth.generate(tmp_path / "k3", renditions=3, **args)
+    one, three = _digests(tmp_path / "k1"), _digests(tmp_path / "k3")
+    assert summary["expressions"] == 3 * sum(1 for k in one if k.startswith("expression/"))
+    for path, digest in one.items():
+        if not path.startswith(("seqmap", "split.json")):
+            assert three[path] == digest, path
+    first = sorted((tmp_path / "k3" / "expression").rglob("*.json"))
+    extra = [p for p in first if p.stem.endswith(("-r1", "-r2"))]
+    assert len(extra) == 2 * (len(first) // 3)
+    drawn = set()
+    for path in extra:
+        base = json.loads(path.with_name(path.stem[:-3] + ".json").read_text())
+        record = json.loads(path.read_text())
+        assert record["label"] == base["label"] and record["sentence"] == base["sentence"]
+        assert (tmp_path / "k3" / "audio-expression" / path.parent.name / f"{path.stem}.wav").is_file()
+        drawn.add(record["voice"])
+    assert len(drawn) > 1
+    sequences = list_sequences(tmp_path / "k3", "train") + list_sequences(tmp_path / "k3", "test")
+    assert len(sequences) == summary["expressions"]
+    assert json.loads((tmp_path / "k3" / "split.json").read_text())["generator"]["renditions"] == 3
+    with pytest.raises(ValueError, match="renditions"):
+        synth.generate(tmp_path / "bad", renditions=0, **args)
+
+
 def test_time_varying_reference_for_a_turning_object():
     """A car that turns only during frames 3..6 is referred by "cars turning left" only on those frames."""
     frames = 10
