@@ -74,6 +74,7 @@ class BenchOptions:
     tracks: tuple[int, ...] = (0, 10, 30, 60)
     audio_seconds: tuple[float, ...] = (1.0, 3.0, 10.0, 30.0)
     queries: tuple[int, ...] = (1, 2, 4)
+    spin: bool = True  # ONNX Runtime threads spin within a run (service.engine.session_options)
 
     def __post_init__(self) -> None:
         unknown = [b for b in self.backends if b not in BACKENDS]
@@ -296,7 +297,7 @@ def scale_resolution(bm: BenchModel, onnx_dir: Path, frames, query_16k, threads:
             model_dir = workdir / f"onnx-{height}x{width}"
             export_model(bm.model, cfg, model_dir)
             export_s = time.perf_counter() - t0
-        r = bench_engine(Engine(model_dir, threads=threads), frames, query_16k, query_16k,
+        r = bench_engine(Engine(model_dir, threads=threads, spin=options.spin), frames, query_16k, query_16k,
                          options.scaling_frames, 2, audio_reps=0)
         points.append({"image_hw": [height, width], "fps": r["fps"], "frame_p50_ms": r["frame"]["p50"],
                        "stages_p50_ms": {s: v["p50"] for s, v in r["stages"].items()}, "export_s": export_s})
@@ -384,7 +385,7 @@ def run_bench(bm: BenchModel, out_dir: str | Path, options: BenchOptions | None 
         "frames": options.frames, "warmup": options.warmup, "query_s": len(query) / i.sample_rate_hz,
         "machine": {"cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine(),
                     "torch": torch.__version__, "onnxruntime": ort.__version__},
-        "gemm_peak": {}, "runs": [], "export_s": {},
+        "ort_spin": options.spin, "gemm_peak": {}, "runs": [], "export_s": {},
     }
     with tempfile.TemporaryDirectory(prefix="echotrack-bench-") as tmp:
         exports: dict[str, Path] = {}
@@ -407,8 +408,9 @@ def run_bench(bm: BenchModel, out_dir: str | Path, options: BenchOptions | None 
                 if backend == "torch":
                     r = bench_torch(bm.model, bm.cfg, frames, query, query_3s, threads, options)
                 else:
-                    r = bench_engine(Engine(exports[backend], threads=threads), frames, query, query_3s,
-                                     options.frames, options.warmup, options.audio_reps)
+                    engine = Engine(exports[backend], threads=threads, spin=options.spin)
+                    r = bench_engine(engine, frames, query, query_3s, options.frames, options.warmup,
+                                     options.audio_reps)
                 report["runs"].append({"backend": backend, "threads": threads, **r})
             # measured before and after the runs: on a shared machine the better of the two is the peak
             after = gemm_peak(threads)
@@ -436,7 +438,7 @@ def run_bench(bm: BenchModel, out_dir: str | Path, options: BenchOptions | None 
                 log("scaling curves skipped: they run on ONNX Runtime (add the onnx backend)")
             else:
                 log(f"scaling curves ({scaling_backend}, {top} thread(s)) ...")
-                engine = Engine(exports[scaling_backend], threads=top)
+                engine = Engine(exports[scaling_backend], threads=top, spin=options.spin)
                 report["scaling"] = {
                     "backend": scaling_backend, "threads": top, "frames_per_point": options.scaling_frames,
                     "resolution": scale_resolution(bm, exports[scaling_backend], frames, query, top, options,
@@ -486,7 +488,8 @@ def format_markdown(report: dict[str, Any]) -> str:
     lines = [f"## echotrack bench: `{report['config']}` ({h}x{w}), {report['weights']}", "",
              f"{report['frames']} measured frames (+{report['warmup']} warm-up) of the demo clip; audio encode "
              f"on {QUERY_SECONDS:g} s of speech; {report['machine']['cpu_count']} CPUs, torch "
-             f"{report['machine']['torch']}, onnxruntime {report['machine']['onnxruntime']}.", "",
+             f"{report['machine']['torch']}, onnxruntime {report['machine']['onnxruntime']} (threads "
+             f"{'spinning within runs' if report.get('ort_spin', True) else 'not spinning'}).", "",
              "Latency in ms, p50 / p90 / p99; FPS = 1000 / p50 of the whole frame (mean in brackets).", "",
              "| backend | threads | " + " | ".join(STAGES) + " | frame | FPS |",
              "|---|---:|" + "---:|" * (len(STAGES) + 2)]
@@ -631,7 +634,7 @@ def bench_from_args(args: argparse.Namespace) -> dict[str, Any]:
     options = BenchOptions(
         backends=tuple(b.strip() for b in args.backends.split(",") if b.strip()),
         threads=_int_list(args.threads, "--threads"), frames=args.frames, warmup=args.warmup,
-        scaling=args.scaling,
+        scaling=args.scaling, spin=args.spin,
     )
     bm = load_bench_model(args.weights, args.config, args.model)
     report = run_bench(bm, args.out, options)

@@ -42,6 +42,8 @@ def test_cli_parses_bench():
                                       "--frames", "4", "--out", "x", "--no-scaling"])
     assert (args.config, args.backends, args.threads, args.frames, args.scaling) == ("tiny", "torch,onnx", "1", 4,
                                                                                      False)
+    assert args.spin is True
+    assert build_parser().parse_args(["bench", "--config", "tiny", "--no-spin"]).spin is False
 
 
 def test_run_bench_tiny(tmp_path):
@@ -50,7 +52,7 @@ def test_run_bench_tiny(tmp_path):
     bm = BenchModel(build_echotrack(cfg).eval(), cfg, "random init (tiny)")
     options = BenchOptions(backends=("torch", "onnx"), threads=(1,), frames=3, warmup=1, audio_reps=2,
                            scaling_frames=2, resolutions_hw=((64, 96),), tracks=(0, 5), audio_seconds=(1.0, 2.0),
-                           queries=(1, 2))
+                           queries=(1, 2), spin=False)
     report = run_bench(bm, tmp_path, options, log=lambda _: None)
 
     saved = json.loads((tmp_path / "bench.json").read_text())
@@ -79,6 +81,7 @@ def test_run_bench_tiny(tmp_path):
     assert all(p["backbone_runs_per_frame"] == 1 for p in scaling["queries"])  # shared by the queries
 
     markdown = (tmp_path / "bench.md").read_text()
+    assert saved["ort_spin"] is False and "not spinning" in markdown
     assert "| torch | 1 |" in markdown and "| onnx | 1 |" in markdown
     assert (tmp_path / "bench.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert report["fps"] == saved["fps"]
