@@ -210,7 +210,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--warmup", type=int, default=None, help="warm-up frames, not counted (default min(5, N/4))")
     p.add_argument("--out", default="echotrack-bench", help="directory for bench.json, bench.md, bench.png")
     p.add_argument("--spin", action=argparse.BooleanOptionalAction, default=True,
-                   help="ONNX Runtime threads spin within a run (--no-spin: as the server with ECHOTRACK_SPIN=0)")
+                   help="ONNX Runtime threads spin within a run (--no-spin: as the server does by default)")
     p.add_argument("--scaling", action=argparse.BooleanOptionalAction, default=True,
                    help="scaling curves: resolution, live tracks, audio length, queries (onnx)")
 

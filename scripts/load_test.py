@@ -171,7 +171,7 @@ def bare_engine_ms(model_dir: str, size_hw: tuple[int, int], audio: bytes, frame
 
 def _start_server(args: argparse.Namespace, port: int) -> subprocess.Popen:
     env = dict(os.environ, ECHOTRACK_MAX_STREAMS=str(max(args.streams_list) + 1),
-               ECHOTRACK_SPIN="0" if args.no_spin else "1")
+               ECHOTRACK_SPIN="1" if args.spin else "0")
     if args.fake:
         code = (f"import sys, uvicorn; sys.path.insert(0, {str(ROOT)!r}); from service.app import create_app; "
                 "from service.testing import FakeEngine; "
@@ -211,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--size", default="192x320", help="frame HxW")
     p.add_argument("--audio", default=None, help="spoken query file (default: a 1 s tone)")
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--no-spin", action="store_true", help="serve with ECHOTRACK_SPIN=0 (and time the bare engine so)")
+    p.add_argument("--spin", action="store_true", help="serve with ECHOTRACK_SPIN=1 (and time the bare engine so)")
     p.add_argument("--fake-delay-s", type=float, default=0.01, help="per-frame time of the fake engine")
     p.add_argument("--api-key", default=os.environ.get("ECHOTRACK_API_KEY"))
     p.add_argument("--out", default=None, help="write the reports as JSON here")
@@ -222,10 +222,10 @@ def main(argv: list[str] | None = None) -> int:
 
     audio = Path(args.audio).read_bytes() if args.audio else wav_bytes(1.0)
     proc, url, pid = None, args.url, args.pid
-    reports = {"spin": not args.no_spin}
+    reports = {"spin": args.spin}
     if args.model:
         reports["bare_engine_ms"] = bare_engine_ms(args.model, size_hw, audio, threads=args.threads,
-                                                   spin=not args.no_spin)
+                                                   spin=args.spin)
     try:
         if url is None:
             port = free_port()

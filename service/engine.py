@@ -18,8 +18,10 @@ in the ``StreamSession``, used by one thread at a time). Intra-op threads spin w
 between its operators, and stop when it returns (``session.force_spinning_stop = 1``): the four sessions
 run one after another on the same cores, and threads of one that kept spinning after its run stole the
 cores from the next (edge model, 2 cores: 9.3 FPS, against 16.7 with no spinning at all), while waking
-sleeping threads for each of the decoder's hundreds of small operators cost 15 % of the frame (demo
-clip, 2 threads, interleaved: 26.4 FPS without spinning, 30.3 spinning within runs).
+sleeping threads for each of the decoder's hundreds of small operators costs a few per cent of the frame
+(demo clip, 2 threads, 20 alternating rounds: 22.3 FPS median without spinning, 24.1 with, faster in 18 of
+20). With several streams at once spinning threads fight over the cores, so the server does not spin
+unless ``ECHOTRACK_SPIN=1`` (``Engine(spin=...)``).
 The CPU memory arena, which keeps the largest buffers it ever served, is kept for the per-frame graphs
 (backbone: fixed shapes; fusion and decoder: ``M`` bounded by ``input.max_audio_s`` or
 ``query_encoder.max_text_tokens``, and ``T`` by ``tracker.max_tracks``, so the arena is bounded too;
@@ -152,8 +154,9 @@ class Engine:
         model_dir: a directory written by ``echotrack export``.
         threads: intra-op threads of each session (the cores one stream uses).
         verify: check the sha256 of every graph file against the manifest before loading.
-        spin: let intra-op threads spin between a run's operators (``session_options``); False for a
-            server of many concurrent streams on few cores.
+        spin: let intra-op threads spin between a run's operators (``session_options``): True for one
+            stream at a time (the benchmark, ``demo``, ``eval``); the server passes its ``spin`` setting,
+            False by default, since concurrent streams' spinning threads compete for the cores.
 
     ``query_kind`` is ``"hubert"`` (spoken queries: :meth:`encode_query`) or ``"text"`` (written queries:
     :meth:`encode_text`), from the manifest; the other method raises ``EngineError``.

@@ -18,9 +18,9 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"  # loopback by default: expose deliberately (0.0.0.0 in the Docker image)
     port: int = Field(8000, ge=0, le=65535)
     threads: int = Field(2, ge=1)  # ONNX Runtime intra-op threads per session
-    # ORT threads spin between a run's operators: faster at one stream; ECHOTRACK_SPIN=0 serves many
-    # concurrent streams on few cores better (README, "Load test")
-    spin: bool = True
+    # ORT threads spin between a run's operators (ECHOTRACK_SPIN=1): a few % faster for a lone stream,
+    # but concurrent streams' spinning threads fight over the cores (4 streams: -30 %; DEVELOPERS.md)
+    spin: bool = False
     api_key: SecretStr | None = None  # when set, every endpoint but /healthz needs X-API-Key (or ?api_key=)
 
     max_upload_bytes: int = Field(50 * 1024 * 1024, ge=1)  # whole request body of POST endpoints

@@ -289,7 +289,7 @@ def test_sessions_spin_only_while_a_run_lasts():
         assert options.get_session_config_entry("session.intra_op.allow_spinning") == "1"
         assert options.get_session_config_entry("session.force_spinning_stop") == "1"
         assert options.enable_cpu_mem_arena == (graph != "audio_encoder")
-    quiet = session_options(2, "decoder", spin=False)  # ECHOTRACK_SPIN=0: many concurrent streams
+    quiet = session_options(2, "decoder", spin=False)  # the server's default: many concurrent streams
     assert quiet.get_session_config_entry("session.intra_op.allow_spinning") == "0"
 
 
@@ -297,8 +297,8 @@ def test_the_spin_setting_reaches_the_engine(monkeypatch, setup):
     from service.app import load_engine
     from service.settings import Settings
 
-    monkeypatch.setenv("ECHOTRACK_SPIN", "0")
-    settings = Settings(model_dir=setup.dir)
-    assert settings.spin is False
-    assert load_engine(settings).spin is False
-    assert Engine(setup.dir, threads=1).spin is True
+    assert Settings(model_dir=setup.dir).spin is False  # the server: many streams share the cores
+    assert load_engine(Settings(model_dir=setup.dir)).spin is False
+    monkeypatch.setenv("ECHOTRACK_SPIN", "1")
+    assert load_engine(Settings(model_dir=setup.dir)).spin is True
+    assert Engine(setup.dir, threads=1).spin is True  # one stream at a time: bench, demo, eval
