@@ -151,8 +151,9 @@ def _pct(values: np.ndarray, q: float) -> float:
 
 
 def bare_engine_ms(model_dir: str, size_hw: tuple[int, int], audio: bytes, frames: int = 50, threads: int = 2,
-                   spin: bool = True) -> float:
-    """Median per-frame time of ``Engine.step`` (decode included) on the load test's frame."""
+                   spin: bool = False) -> float:
+    """Median per-frame time of ``Engine.step`` (decode included) on the load test's frame, with the
+    server's spinning setting (``ECHOTRACK_SPIN``, off by default)."""
     from echotrack.audio import load_audio
     from echotrack.preprocess import decode_image
     from service.engine import Engine
