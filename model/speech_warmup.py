@@ -10,7 +10,11 @@ steps train the audio encoder on the training split's own utterances with a bag-
     p = sigmoid(W · Avg(A) + b),   L_words = BCE(p, y),   y_w = 1 iff word w occurs in the transcript,
 
 where ``A`` are the encoder's audio tokens (the same ``Avg`` as ``Q_a`` of Eq. 12) over the vocabulary of
-the training transcripts. Only transcripts are used (every audio layout ships its ``sentence``), no
+the training transcripts. With ``train.speech_pool = "max"`` the head scores every token and keeps the
+best one per word, ``p_w = sigmoid(max_t (W a_t + b)_w)`` (multiple-instance pooling, as in keyword
+spotting): a word must then be heard in *some* token, which is what the cross-attention of the fusion
+reads, instead of shifting the average of all of them; a short word ("red", "gray") in a long sentence
+barely moves the average. Only transcripts are used (every audio layout ships its ``sentence``), no
 attribute labels; the head is discarded afterwards. ``echotrack train`` logs the loss and, at the end,
 the share of utterances whose word set is recovered exactly.
 """
@@ -58,15 +62,30 @@ def words_loss(head: BagOfWordsHead, audio: Tensor, padding_mask: Tensor | None,
     return F.binary_cross_entropy_with_logits(head(audio, padding_mask), targets)
 
 
-class BagOfWordsHead(nn.Module):
-    """``Avg(A) -> word logits``: ``forward(audio [B, M, d], padding_mask [B, M]) -> [B, V]``."""
+POOLS = ("mean", "max")
 
-    def __init__(self, d_model: int, vocab_size: int) -> None:
+
+class BagOfWordsHead(nn.Module):
+    """Word logits of an utterance: ``forward(audio [B, M, d], padding_mask [B, M] (True = padded)) -> [B, V]``.
+
+    ``pool="mean"``: ``W · Avg(A) + b``; ``pool="max"``: ``max_t (W a_t + b)`` over the valid tokens (module
+    docstring). Both have the same parameters, so a head's state loads under either.
+    """
+
+    def __init__(self, d_model: int, vocab_size: int, pool: str = "mean") -> None:
         super().__init__()
+        if pool not in POOLS:
+            raise ValueError(f"speech head pool must be one of {POOLS}, got {pool!r}")
+        self.pool = pool
         self.linear = nn.Linear(d_model, vocab_size)
 
     def forward(self, audio: Tensor, padding_mask: Tensor | None) -> Tensor:
-        return self.linear(masked_mean(audio, padding_mask).squeeze(1))
+        if self.pool == "mean":
+            return self.linear(masked_mean(audio, padding_mask).squeeze(1))
+        logits = self.linear(audio)  # [B, M, V]
+        if padding_mask is not None:
+            logits = logits.masked_fill(padding_mask.unsqueeze(-1), torch.finfo(logits.dtype).min)
+        return logits.amax(dim=1)
 
 
 def warmup_speech_encoder(
@@ -82,6 +101,7 @@ def warmup_speech_encoder(
     log: Callable[[int, float, float], None] | None = None,
     log_every: int = 20,
     speed_range: tuple[float, float] | None = None,
+    pool: str = "mean",
 ) -> dict[str, float]:
     """Train ``encoder`` for ``steps`` AdamW steps of the bag-of-words loss (module docstring).
 
@@ -90,6 +110,7 @@ def warmup_speech_encoder(
         head, vocab: the head to train and its vocabulary (``echotrack train`` keeps training both as
             an auxiliary loss); None builds them from the transcripts.
         log: called as ``log(step, loss, lr)`` every ``log_every`` steps.
+        pool: pooling of the head built when ``head`` is None (:class:`BagOfWordsHead`).
         speed_range: ``(lo, hi)``: every utterance of a batch is speed-perturbed by a factor drawn uniformly
             from it (:func:`speed_perturb`); None feeds the utterances as they are.
 
@@ -108,7 +129,7 @@ def warmup_speech_encoder(
     if not vocab:
         raise ValueError("speech warm-up: the transcripts contain no words")
     targets = word_targets(sentences, vocab)  # [N, V]
-    head = head if head is not None else BagOfWordsHead(encoder.d_model, len(vocab))
+    head = head if head is not None else BagOfWordsHead(encoder.d_model, len(vocab), pool)
     if head.linear.out_features != len(vocab):
         raise ValueError(f"speech warm-up: head has {head.linear.out_features} outputs for {len(vocab)} words")
     params = [p for p in encoder.parameters() if p.requires_grad] + list(head.parameters())

@@ -103,11 +103,11 @@ def query_inputs(model: EchoTrack, item: dict) -> tuple[torch.Tensor, ...]:
 class SpeechAux:
     """The bag-of-words head and vocabulary of the speech warm-up / auxiliary loss (``model.speech_warmup``)."""
 
-    def __init__(self, d_model: int, vocab: list[str]) -> None:
+    def __init__(self, d_model: int, vocab: list[str], pool: str = "mean") -> None:
         from model.speech_warmup import BagOfWordsHead
 
         self.vocab = list(vocab)
-        self.head = BagOfWordsHead(d_model, len(self.vocab))
+        self.head = BagOfWordsHead(d_model, len(self.vocab), pool)
 
     def state_dict(self) -> dict:
         return {"vocab": self.vocab, "head": self.head.state_dict()}
@@ -218,7 +218,8 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
     if cfg.train.speech_warmup_steps or cfg.train.speech_aux_weight:
         from model.speech_warmup import vocabulary
 
-        speech = SpeechAux(cfg.transformer.d_model, vocabulary([seq.sentence for seq in dataset.sequences]))
+        speech = SpeechAux(cfg.transformer.d_model, vocabulary([seq.sentence for seq in dataset.sequences]),
+                           cfg.train.speech_pool)
         optimizer.add_param_group({"params": list(speech.head.parameters()), "lr": cfg.train.lr})
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.train.lr_drop_epoch, gamma=0.1)
     noise_rng = torch.Generator().manual_seed(cfg.train.seed + rank)

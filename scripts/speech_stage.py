@@ -42,17 +42,22 @@ def main() -> None:
     p.add_argument("--lr", type=float, default=None, help="default: the config's train.speech_warmup_lr")
     p.add_argument("--speeds", type=float, nargs=2, default=(0.6, 1.5), metavar=("LO", "HI"))
     p.add_argument("--eval-data", default=None, help="report word AUC on this set's split 'test'")
+    p.add_argument("--pool", choices=("mean", "max"), default=None,
+                   help="the word head's pooling (train.speech_pool); a change is written into RUN/config.json, "
+                        "so the run's later epochs keep it. Default: the run's")
     p.add_argument("--threads", type=int, default=None)
     args = p.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     cfg = EchoTrackConfig.from_json(args.run / CONFIG)
+    if args.pool is not None and args.pool != cfg.train.speech_pool:
+        cfg = cfg.replace(**{"train.speech_pool": args.pool})
     state = torch.load(args.run / CHECKPOINT, map_location="cpu", weights_only=False)
     if not state.get("speech"):
         raise SystemExit(f"{args.run}: the run has no speech word head (train.speech_warmup_steps / speech_aux_weight)")
     model = build_echotrack(cfg)
     model.load_state_dict(state["model"])
-    speech = SpeechAux(cfg.transformer.d_model, state["speech"]["vocab"])
+    speech = SpeechAux(cfg.transformer.d_model, state["speech"]["vocab"], cfg.train.speech_pool)
     speech.load_state_dict(state["speech"])
     train_set = build_clip_dataset(cfg, args.data, "train")
     eval_utts = build_clip_dataset(cfg, args.eval_data, "test").utterances() if args.eval_data else None
@@ -72,12 +77,15 @@ def main() -> None:
     state["model"] = model.state_dict()
     state["speech"] = speech.state_dict()
     _save(args.run / CHECKPOINT, state)
+    if cfg.train.speech_pool != EchoTrackConfig.from_json(args.run / CONFIG).train.speech_pool:
+        cfg.to_json(args.run / CONFIG)
     _MetricsLog(args.run / METRICS).write({
         "kind": "speech_warmup_done", "epoch": state["epoch"], "step": state["global_step"],
         "lr": args.lr or cfg.train.speech_warmup_lr, "seconds": round(result["seconds"], 1), "loss": result["loss"]})
     stages = args.run / "speech_stages.json"
     history = json.loads(stages.read_text()) if stages.exists() else []
-    history.append({"epoch": state["epoch"], "step_in_epoch": state["step_in_epoch"], "steps": args.steps, **report})
+    history.append({"epoch": state["epoch"], "step_in_epoch": state["step_in_epoch"], "steps": args.steps,
+                    "pool": cfg.train.speech_pool, **report})
     stages.write_text(json.dumps(history, indent=2) + "\n")
     print(f"speech stage: loss {result['loss']:.4f} in {result['seconds']:.0f} s; checkpoint updated")
 

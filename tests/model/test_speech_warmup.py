@@ -7,7 +7,7 @@ import torch
 from echotrack.config import load_config
 from model import train as train_mod
 from model.echotrack import build_echotrack
-from model.speech_warmup import vocabulary, warmup_speech_encoder, word_targets, words
+from model.speech_warmup import BagOfWordsHead, vocabulary, warmup_speech_encoder, word_targets, words
 from model.train import TrainOptions, train
 
 
@@ -34,6 +34,44 @@ def test_warmup_learns_which_words_each_utterance_holds():
     assert result["exact_word_sets"] == 1.0
     assert result["loss"] < 0.2  # ln 2 = 0.69 at chance
     assert any(not torch.equal(before[k], v) for k, v in encoder.state_dict().items() if "hubert" in k)
+
+
+def test_max_pooled_head_scores_the_best_valid_token_and_ignores_padding():
+    head = BagOfWordsHead(2, 2, pool="max")
+    with torch.no_grad():
+        head.linear.weight.copy_(torch.eye(2))
+        head.linear.bias.zero_()
+    audio = torch.tensor([[[1.0, 0.0], [0.0, 5.0], [9.0, 9.0]]])  # the third token is padding
+    mask = torch.tensor([[False, False, True]])
+    assert head(audio, mask).tolist() == [[1.0, 5.0]]
+    assert head(audio, None).tolist() == [[9.0, 9.0]]
+    mean = BagOfWordsHead(2, 2, pool="mean")
+    mean.load_state_dict(head.state_dict())  # same parameters under either pooling
+    assert mean(audio, mask).tolist() == [[0.5, 2.5]]
+    with pytest.raises(ValueError, match="pool"):
+        BagOfWordsHead(2, 2, pool="sum")
+
+
+def test_max_pooled_warmup_learns_a_word_said_in_one_part_of_the_utterance():
+    torch.manual_seed(0)
+    encoder = build_echotrack(load_config("tiny")).query_encoder
+    t = np.arange(4000) / 16000
+    tone, noise = np.sin(2 * np.pi * 300 * t).astype(np.float32), 0.1 * np.ones(4000, np.float32)
+    # "red" is a short tone at the start or the end of a longer utterance; "blue" is its absence
+    utterances = [(np.concatenate([tone, noise, noise, noise]), "red car"),
+                  (np.concatenate([noise, noise, noise, tone]), "red car"),
+                  (np.concatenate([noise, noise, noise, noise]), "blue car")]
+    result = warmup_speech_encoder(encoder, utterances, steps=150, lr=3e-3, batch_size=3, progress=False,
+                                   pool="max")
+    assert result["exact_word_sets"] == 1.0
+
+
+def test_speech_pool_is_validated():
+    cfg = load_config("tiny")
+    assert cfg.train.speech_pool == "mean"
+    assert cfg.replace(**{"train.speech_pool": "max"}).train.speech_pool == "max"
+    with pytest.raises(ValueError, match="speech_pool"):
+        cfg.replace(**{"train.speech_pool": "sum"})
 
 
 def test_warmup_rejects_bad_inputs():

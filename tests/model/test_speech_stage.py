@@ -1,0 +1,38 @@
+"""scripts/speech_stage.py: a second speech stage trains only the audio encoder and its word head, in place."""
+
+import csv
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+from echotrack.config import load_config
+from model.train import TrainOptions, train
+
+_spec = importlib.util.spec_from_file_location(
+    "speech_stage", Path(__file__).resolve().parents[2] / "scripts" / "speech_stage.py")
+speech_stage = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(speech_stage)
+
+
+def test_stage_updates_the_encoder_and_head_only_and_records_a_pool_change(synth_data, tmp_path, monkeypatch):
+    cfg = load_config("tiny").replace(**{"train.epochs": 1, "train.speech_warmup_steps": 2,
+                                         "train.speech_warmup_batch": 2, "train.speech_aux_weight": 0.5})
+    run = train(cfg, TrainOptions(data_dir=synth_data, out_dir=tmp_path / "run", clips_per_epoch=1, progress=False))
+    before = torch.load(run / "checkpoint.pt", weights_only=False)
+    monkeypatch.setattr(sys, "argv", ["speech_stage.py", "--run", str(run), "--data", str(synth_data), "--steps", "3",
+                                      "--pool", "max", "--eval-data", str(synth_data)])
+    speech_stage.main()
+
+    after = torch.load(run / "checkpoint.pt", weights_only=False)
+    changed = {k for k, v in before["model"].items() if not torch.equal(v, after["model"][k])}
+    assert changed and all(k.startswith("query_encoder.") for k in changed)
+    assert not torch.equal(before["speech"]["head"]["linear.weight"], after["speech"]["head"]["linear.weight"])
+    assert after["global_step"] == before["global_step"] and after["epoch"] == before["epoch"]
+    assert json.loads((run / "config.json").read_text())["train"]["speech_pool"] == "max"
+    stages = json.loads((run / "speech_stages.json").read_text())
+    assert len(stages) == 1 and stages[0]["pool"] == "max" and stages[0]["steps"] == 3
+    assert 0.0 <= stages[0]["auc_after"] <= 1.0
+    assert list(csv.DictReader((run / "metrics.csv").open()))[-1]["kind"] == "speech_warmup_done"
