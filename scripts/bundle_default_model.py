@@ -23,6 +23,13 @@ def _table(rows: list[tuple[str, int, dict]]) -> str:
     return "\n".join(out)
 
 
+def _stage_position(stage: dict) -> str:
+    """Where in its run a speech stage ran: ``after epoch 3`` or ``after 360 clips of epoch 2``."""
+    if stage["step_in_epoch"] == 0:
+        return f"after epoch {stage['epoch']}"
+    return f"after {stage['step_in_epoch']} clips of epoch {stage['epoch'] + 1}"
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--run", type=Path, required=True, help="training run directory")
@@ -58,12 +65,15 @@ def main() -> None:
         with (run / "metrics.csv").open() as f:
             rows_csv = list(csv.DictReader(f))
         epochs += [{**r, "run": number} for r in rows_csv if r["kind"] == "epoch"]
-        warmups += [r for r in rows_csv if r["kind"] == "speech_warmup_done"]
+        # train's own warm-up logs epoch 0; scripts/speech_stage.py also logs a row (epoch >= 1), but its
+        # stages are counted from speech_stages.json, which has their word AUCs
+        warmups += [r for r in rows_csv if r["kind"] == "speech_warmup_done" and int(float(r["epoch"])) == 0]
         stages_path = run / "speech_stages.json"  # scripts/speech_stage.py, between epochs
-        stages += json.loads(stages_path.read_text()) if stages_path.exists() else []
+        stages += [{**st, "run": number} for st in json.loads(stages_path.read_text())] if stages_path.exists() else []
     hours = (sum(float(r["seconds"] or 0) for r in epochs + warmups) + sum(st["seconds"] for st in stages)) / 3600
     stage_line = "".join(
-        f"\n- speech stage after {st['step_in_epoch']} clips of epoch {st['epoch'] + 1} (`scripts/speech_stage.py`): "
+        f"\n- speech stage {_stage_position(st)} of run {st['run']} (`scripts/speech_stage.py`"
+        f"{', max-pooled word head' if st.get('pool') == 'max' else ''}): "
         f"{st['steps']} steps, {st['seconds'] / 60:.1f} min, content-word AUC on the test voices "
         f"{st['auc_before']:.3f} -> {st['auc_after']:.3f}" for st in stages)
     warmup_line = ""
