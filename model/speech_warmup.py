@@ -13,10 +13,11 @@ where ``A`` are the encoder's audio tokens (the same ``Avg`` as ``Q_a`` of Eq. 1
 the training transcripts. With ``train.speech_pool = "max"`` the head scores every token and keeps the
 best one per word, ``p_w = sigmoid(max_t (W a_t + b)_w)`` (multiple-instance pooling, as in keyword
 spotting): a word must then be heard in *some* token, which is what the cross-attention of the fusion
-reads, instead of shifting the average of all of them; a short word ("red", "gray") in a long sentence
-barely moves the average. Only transcripts are used (every audio layout ships its ``sentence``), no
-attribute labels; the head is discarded afterwards. ``echotrack train`` logs the loss and, at the end,
-the share of utterances whose word set is recovered exactly.
+reads, instead of shifting the average of all of them. Measured on the edge model it heard unseen voices
+no better than the mean (DEVELOPERS.md), so the mean stays the default. Only transcripts are used (every
+audio layout ships its ``sentence``), no attribute labels; the head is discarded afterwards.
+``echotrack train`` logs the loss and, at the end, the share of utterances whose word set is recovered
+exactly.
 """
 
 from __future__ import annotations

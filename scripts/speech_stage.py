@@ -22,7 +22,7 @@ import torch
 from echotrack.config import EchoTrackConfig
 from model.data.datasets import build_clip_dataset
 from model.echotrack import build_echotrack
-from model.speech_warmup import warmup_speech_encoder, word_auc
+from model.speech_warmup import POOLS, warmup_speech_encoder, word_auc
 from model.train import CHECKPOINT, CONFIG, METRICS, SpeechAux, _MetricsLog, _save
 
 FUNCTION_WORDS = {"the", "a", "that", "are", "is", "of", "on", "in", "to", "which", "who", "side", "road"}
@@ -42,7 +42,7 @@ def main() -> None:
     p.add_argument("--lr", type=float, default=None, help="default: the config's train.speech_warmup_lr")
     p.add_argument("--speeds", type=float, nargs=2, default=(0.6, 1.5), metavar=("LO", "HI"))
     p.add_argument("--eval-data", default=None, help="report word AUC on this set's split 'test'")
-    p.add_argument("--pool", choices=("mean", "max"), default=None,
+    p.add_argument("--pool", choices=POOLS, default=None,
                    help="the word head's pooling (train.speech_pool); a change is written into RUN/config.json, "
                         "so the run's later epochs keep it. Default: the run's")
     p.add_argument("--threads", type=int, default=None)
@@ -50,7 +50,8 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     cfg = EchoTrackConfig.from_json(args.run / CONFIG)
-    if args.pool is not None and args.pool != cfg.train.speech_pool:
+    pool_changed = args.pool is not None and args.pool != cfg.train.speech_pool
+    if pool_changed:
         cfg = cfg.replace(**{"train.speech_pool": args.pool})
     state = torch.load(args.run / CHECKPOINT, map_location="cpu", weights_only=False)
     if not state.get("speech"):
@@ -77,7 +78,7 @@ def main() -> None:
     state["model"] = model.state_dict()
     state["speech"] = speech.state_dict()
     _save(args.run / CHECKPOINT, state)
-    if cfg.train.speech_pool != EchoTrackConfig.from_json(args.run / CONFIG).train.speech_pool:
+    if pool_changed:
         cfg.to_json(args.run / CONFIG)
     _MetricsLog(args.run / METRICS).write({
         "kind": "speech_warmup_done", "epoch": state["epoch"], "step": state["global_step"],
