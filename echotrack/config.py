@@ -24,6 +24,10 @@ from typing import Any
 PRESETS = ("paper", "edge", "tiny")
 
 
+# Pooling of the speech word head over audio tokens (model/speech_warmup.py): "mean" (Avg, Eq. 12) or "max".
+SPEECH_POOLS = ("mean", "max")
+
+
 def _fail(field_name: str, message: str) -> None:
     raise ValueError(f"config field '{field_name}': {message}")
 
@@ -275,7 +279,7 @@ class TrainConfig:
     speech_warmup_lr: float = 1e-3
     speech_warmup_batch: int = 8
     speech_aux_weight: float = 0.0  # > 0 keeps the bag-of-words loss on every clip's query
-    speech_pool: str = "mean"  # the word head's pooling over audio tokens: "mean" (Avg, Eq. 12) or "max"
+    speech_pool: str = "mean"  # the word head's pooling over audio tokens, one of SPEECH_POOLS
     # Speed perturbation of each training clip's spoken query (Ko et al. 2015, Kaldi's 0.9 / 1.0 / 1.1):
     # a factor drawn uniformly from [low, high] in steps of 0.05 plays the waveform that much faster
     # (shorter, higher-pitched), so one voice stands for several. None: the audio as recorded.
@@ -289,7 +293,7 @@ class TrainConfig:
             _fail(f"{prefix}.speech_aux_weight", "must be >= 0")
         if self.speech_warmup_lr <= 0:
             _fail(f"{prefix}.speech_warmup_lr", "must be > 0")
-        _choice(prefix, self, "speech_pool", ("mean", "max"))
+        _choice(prefix, self, "speech_pool", SPEECH_POOLS)
         if self.lr <= 0:
             _fail(f"{prefix}.lr", "must be > 0")
         if self.clip_frames < 1:

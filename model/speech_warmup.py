@@ -31,6 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from echotrack.config import SPEECH_POOLS as POOLS
 from model.fusion import masked_mean
 from model.query_encoder import AudioEncoder, waveform_batch
 
@@ -61,9 +62,6 @@ def word_targets(sentences: Sequence[str], vocab: Sequence[str]) -> Tensor:
 def words_loss(head: BagOfWordsHead, audio: Tensor, padding_mask: Tensor | None, targets: Tensor) -> Tensor:
     """``L_words`` of the module docstring: mean BCE of ``head``'s word logits against ``targets [B, V]``."""
     return F.binary_cross_entropy_with_logits(head(audio, padding_mask), targets)
-
-
-POOLS = ("mean", "max")
 
 
 class BagOfWordsHead(nn.Module):
