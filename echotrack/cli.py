@@ -50,6 +50,9 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--renditions", type=int, default=1,
                    help="speak each expression this many times (independent voice, speed, noise draws), "
                         "each written as its own expression: more voices per sentence for training")
+    p.add_argument("--attributes-only", action="store_true",
+                   help="only (re)write the object attribute files of the dataset at --out, drawn again from "
+                        "its split.json (for datasets generated before those files existed)")
 
     def run(args: argparse.Namespace) -> int:
         if not _has_torch():

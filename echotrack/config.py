@@ -280,6 +280,9 @@ class TrainConfig:
     speech_warmup_batch: int = 8
     speech_aux_weight: float = 0.0  # > 0 keeps the bag-of-words loss on every clip's query
     speech_pool: str = "mean"  # the word head's pooling over audio tokens, one of SPEECH_POOLS
+    # > 0: linear heads read each matched query's colour and motion from its embedding, with this weight on
+    # their cross-entropy (training only; needs the object attribute files that echotrack synth writes).
+    attribute_aux_weight: float = 0.0
     # Speed perturbation of each training clip's spoken query (Ko et al. 2015, Kaldi's 0.9 / 1.0 / 1.1):
     # a factor drawn uniformly from [low, high] in steps of 0.05 plays the waveform that much faster
     # (shorter, higher-pitched), so one voice stands for several. None: the audio as recorded.
@@ -291,6 +294,8 @@ class TrainConfig:
             _fail(f"{prefix}.speech_warmup_steps", f"must be a non-negative integer, got {self.speech_warmup_steps!r}")
         if self.speech_aux_weight < 0:
             _fail(f"{prefix}.speech_aux_weight", "must be >= 0")
+        if not isinstance(self.attribute_aux_weight, (int, float)) or self.attribute_aux_weight < 0:
+            _fail(f"{prefix}.attribute_aux_weight", f"must be a number >= 0, got {self.attribute_aux_weight!r}")
         if self.speech_warmup_lr <= 0:
             _fail(f"{prefix}.speech_warmup_lr", "must be > 0")
         _choice(prefix, self, "speech_pool", SPEECH_POOLS)

@@ -41,7 +41,8 @@ WEIGHTS = "model.pt"
 CONFIG = "config.json"
 METRICS = "metrics.csv"
 # last decoder layer (aux layers are summed into "loss"); loss_words: the speech auxiliary term
-LOGGED = ("loss", "loss_cls", "loss_l1", "loss_giou", "loss_refer", "loss_words")
+# loss_attr: the attribute auxiliary term (AttributeAux)
+LOGGED = ("loss", "loss_cls", "loss_l1", "loss_giou", "loss_refer", "loss_words", "loss_attr")
 
 
 @dataclass
@@ -124,6 +125,47 @@ class SpeechAux:
         return lambda audio, mask: weight * words_loss(self.head, audio, mask, targets)
 
 
+class AttributeAux:
+    """Training-only linear heads that read each matched query's colour and motion from its embedding.
+
+    Not in the paper. The decoder is trained class-agnostic (one "object" class) and learns what an object
+    looks like only through the refer loss, so its query embeddings ``Q'_t`` carried little colour: a linear
+    probe on ``runs/edge-11``'s read the colour of 34 % of test objects (six colours). The cosine refer
+    score of Eq. 13 can only match a spoken colour that the embedding holds. These heads make the
+    embedding hold it, with a cross-entropy per attribute on the queries matched to objects whose attribute
+    is known (``colour_ids`` / ``motion_ids`` of the dataset, -1 = unknown; Echo-Synth's attribute files).
+    Inference and export never see them.
+    """
+
+    ATTRIBUTES = ("colour", "motion")
+
+    def __init__(self, d_model: int) -> None:
+        from model.data.datasets import ATTRIBUTE_COLOURS, ATTRIBUTE_MOTIONS
+
+        widths = {"colour": len(ATTRIBUTE_COLOURS), "motion": len(ATTRIBUTE_MOTIONS)}
+        self.head = torch.nn.ModuleDict({a: torch.nn.Linear(d_model, widths[a]) for a in self.ATTRIBUTES})
+
+    def state_dict(self) -> dict:
+        return self.head.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.head.load_state_dict(state)
+
+    def loss(self, targets: list[dict], weight: float):
+        """``(embeddings [K, d], gt_idx [K], frame t) -> weight * sum over attributes of the mean CE``."""
+
+        def frame_loss(embeddings: torch.Tensor, gt_idx: torch.Tensor, t: int) -> torch.Tensor:
+            total = embeddings.new_zeros(())
+            for attribute, head in self.head.items():
+                labels = targets[t][f"{attribute}_ids"][gt_idx]  # [K], -1 = unknown
+                known = labels >= 0
+                if known.any():
+                    total = total + torch.nn.functional.cross_entropy(head(embeddings[known]), labels[known])
+            return weight * total
+
+        return frame_loss
+
+
 def speed_perturb(wave: torch.Tensor, rate: int, low: float, high: float, generator: torch.Generator
                   ) -> torch.Tensor:
     """``wave`` [S] at ``rate`` Hz played ``r`` times faster, ``r`` uniform on the 0.05 grid of ``[low, high]``
@@ -137,7 +179,8 @@ def speed_perturb(wave: torch.Tensor, rate: int, low: float, high: float, genera
 
 
 def train_step(model: EchoTrack, criterion: ClipCriterion, item: dict, cfg: EchoTrackConfig,
-               generator: torch.Generator, speech: SpeechAux | None = None) -> dict[str, torch.Tensor]:
+               generator: torch.Generator, speech: SpeechAux | None = None,
+               attributes: AttributeAux | None = None) -> dict[str, torch.Tensor]:
     targets = [to_frame_targets(t) for t in item["targets"]]
     if cfg.train.audio_speed_perturb is not None and "waveform_16k" in item:
         item = {**item, "waveform_16k": speed_perturb(item["waveform_16k"], cfg.input.sample_rate_hz,
@@ -145,8 +188,11 @@ def train_step(model: EchoTrack, criterion: ClipCriterion, item: dict, cfg: Echo
     query_loss = None
     if speech is not None and cfg.train.speech_aux_weight > 0:
         query_loss = speech.loss(item["sentence_text"], cfg.train.speech_aux_weight)
+    attribute_loss = None
+    if attributes is not None and cfg.train.attribute_aux_weight > 0:
+        attribute_loss = attributes.loss(item["targets"], cfg.train.attribute_aux_weight)
     return clip_loss(model, criterion, item["images"], query_inputs(model, item), targets,
-                     cfg.train.track_drop_prob, cfg.train.track_fp_prob, generator, query_loss)
+                     cfg.train.track_drop_prob, cfg.train.track_fp_prob, generator, query_loss, attribute_loss)
 
 
 def _epoch_order(num_items: int, epoch: int, seed: int, count: int | None) -> list[int]:
@@ -221,6 +267,11 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
         speech = SpeechAux(cfg.transformer.d_model, vocabulary([seq.sentence for seq in dataset.sequences]),
                            cfg.train.speech_pool)
         optimizer.add_param_group({"params": list(speech.head.parameters()), "lr": cfg.train.lr})
+    attributes = None
+    if cfg.train.attribute_aux_weight > 0:
+        _check_attribute_files(dataset)
+        attributes = AttributeAux(cfg.transformer.d_model)
+        optimizer.add_param_group({"params": list(attributes.head.parameters()), "lr": cfg.train.lr})
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.train.lr_drop_epoch, gamma=0.1)
     noise_rng = torch.Generator().manual_seed(cfg.train.seed + rank)
     start_epoch, start_step, global_step = 0, 0, 0
@@ -229,7 +280,8 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
     if options.speech_init is not None and not options.resume:
         _load_speech_init(model, speech, Path(options.speech_init))
     if options.init_from is not None and not options.resume:
-        _load_init(model, speech, Path(options.init_from), options.init_skip, verbose=options.progress or rank == 0)
+        _load_init(model, speech, Path(options.init_from), options.init_skip, verbose=options.progress or rank == 0,
+                   attributes=attributes)
     partial: dict = {}
     if options.resume:
         state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
@@ -237,6 +289,8 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
         optimizer.load_state_dict(state["optimizer"])
         if speech is not None:
             speech.load_state_dict(state["speech"])
+        if attributes is not None:
+            attributes.load_state_dict(state["attributes"])
         scheduler.load_state_dict(state["scheduler"])
         noise_rng.set_state(state["noise_rng"][rank] if rank < len(state["noise_rng"]) else state["noise_rng"][0])
         torch.set_rng_state(state["torch_rng"])
@@ -251,6 +305,8 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
         for p in model.state_dict().values():
             dist.broadcast(p, src=0)
         for p in speech.head.state_dict().values() if speech is not None else ():
+            dist.broadcast(p, src=0)
+        for p in attributes.head.state_dict().values() if attributes is not None else ():
             dist.broadcast(p, src=0)
 
     def checkpoint(epoch: int, step_in_epoch: int, epoch_partial: dict | None = None) -> None:
@@ -267,6 +323,7 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
             "epoch": epoch, "step_in_epoch": step_in_epoch, "global_step": global_step,
             "world_size": world_size, "config": cfg.to_dict(),
             "speech": speech.state_dict() if speech is not None else None,
+            "attributes": attributes.state_dict() if attributes is not None else None,
             "epoch_partial": epoch_partial,
         })
 
@@ -276,7 +333,8 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
     if warmup:
         checkpoint(0, 0)  # --resume after this point skips the warm-up
     previous = signal.signal(signal.SIGTERM, on_signal)
-    trained = list(model.parameters()) + (list(speech.head.parameters()) if speech is not None else [])
+    trained = (list(model.parameters()) + (list(speech.head.parameters()) if speech is not None else [])
+               + (list(attributes.head.parameters()) if attributes is not None else []))
     epoch, step = start_epoch, start_step
     started, sums = None, {}
     try:
@@ -291,7 +349,7 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
             started = time.perf_counter() - resumed.get("seconds", 0.0)  # wall time of the whole epoch
             for step in range(first, len(shard)):
                 rng_at_step = (noise_rng.get_state(), torch.get_rng_state())  # restored on interrupt
-                losses = train_step(model, criterion, dataset[shard[step]], cfg, noise_rng, speech)
+                losses = train_step(model, criterion, dataset[shard[step]], cfg, noise_rng, speech, attributes)
                 optimizer.zero_grad(set_to_none=True)
                 losses["loss"].backward()
                 if world_size > 1:
@@ -338,6 +396,20 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
     return out
 
 
+def _check_attribute_files(dataset) -> None:
+    """``train.attribute_aux_weight > 0`` needs attribute files; fail before training if the data has none."""
+    videos = sorted({seq.video for seq in dataset.sequences})
+    missing = [v for v in videos if (p := dataset.layout.attributes_path(v)) is None or not p.is_file()]
+    if missing:
+        where = dataset.layout.attributes_path(missing[0])
+        raise ValueError(
+            f"train.attribute_aux_weight > 0 needs the object attribute files, but {len(missing)} of "
+            f"{len(videos)} training videos have none (first: {where or dataset.layout.name + ' has no such files'}). "
+            "Echo-Synth writes them; for an older Echo-Synth dataset run "
+            "`echotrack synth --out DIR --attributes-only`; otherwise set train.attribute_aux_weight=0"
+        )
+
+
 def read_source(source: Path, flag: str) -> tuple[Path, dict]:
     """``(path, state)`` of a run directory's ``checkpoint.pt`` or of a checkpoint / weights file."""
     path = source / CHECKPOINT if source.is_dir() else source
@@ -365,7 +437,7 @@ def _load_speech_init(model: EchoTrack, speech: SpeechAux | None, source: Path) 
 
 
 def _load_init(model: EchoTrack, speech: SpeechAux | None, source: Path, skip: tuple[str, ...],
-               verbose: bool) -> None:
+               verbose: bool, attributes: AttributeAux | None = None) -> None:
     """Every weight of another run whose name and shape match, except the ``skip`` prefixes (fine-tuning
     protocol of ``scripts/ablation.py``: a shared trained model, the ablated parts freshly initialised)."""
     path, state = read_source(source, "--init-from")
@@ -377,6 +449,8 @@ def _load_init(model: EchoTrack, speech: SpeechAux | None, source: Path, skip: t
     model.load_state_dict({**own, **{k: v.to(own[k].dtype) for k, v in loaded.items()}})
     if speech is not None and state.get("speech") and state["speech"]["vocab"] == speech.vocab:
         speech.load_state_dict(state["speech"])
+    if attributes is not None and state.get("attributes"):
+        attributes.load_state_dict(state["attributes"])
     if verbose:
         print(f"--init-from {path}: {len(loaded)} of {len(own)} tensors loaded; fresh: "
               f"{sorted({k.split('.')[0] for k in own if k not in loaded})}")

@@ -13,7 +13,13 @@ highest class score) and reports
   object seen together, which is the choice the tracker has to make), in total and by what the sentence
   names besides the class (colour, position, motion; ``class only`` when nothing else).
 
-    python scripts/diagnose.py --run runs/edge-3 --data data/echosynth-test --clips 300
+With ``--probe-data`` (an Echo-Synth training set) it also reports **what the query embeddings hold**:
+linear probes of each localised object's colour and motion from its decoder embedding, fitted on that
+set and scored on ``--data``. A low colour accuracy means the refer head cannot match spoken colours,
+however well the audio encoder hears them.
+
+    python scripts/diagnose.py --run runs/edge-3 --data data/echosynth-test --clips 300 \
+        --probe-data data/echosynth-train-v48x3
 """
 
 from __future__ import annotations
@@ -32,12 +38,11 @@ from model.train import load_trained, query_inputs
 
 
 @torch.no_grad()
-def diagnose(run: str, data: str, split: str = "test", clips: int = 150, seed: int = 0) -> dict:
-    model, cfg = load_trained(run)
-    dataset = build_clip_dataset(cfg.replace(**{"train.clip_frames": 1}), data, split)
+def _frames(model, dataset, clips: int, seed: int):
+    """For ``clips`` sampled one-frame items with objects: ``(item, targets, scores [Q], refer [Q], hs [Q, d],
+    best)`` where ``best[g]`` is the detect query that localises object ``g`` (IoU > 0.5, highest class
+    score), or None."""
     order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))[:clips].tolist()
-    class_on_objects, best_unmatched = [], []
-    frames: list[tuple[frozenset[str], list[float], list[float]]] = []  # (attributes, referred, others)
     for i in order:
         item = dataset[i]
         targets = item["targets"][0]
@@ -46,16 +51,27 @@ def diagnose(run: str, data: str, split: str = "test", clips: int = 150, seed: i
         audio, mask = model.encode_query(*query_inputs(model, item))
         out = model(model.encode_frame(item["images"][:1]), audio, mask, TrackQueries.empty(1, model.d_model))
         scores = out.pred_logits[-1, 0].sigmoid().max(-1).values  # [Q]
-        refer = out.refer_logits[-1, 0].sigmoid()  # [Q]
         iou = box_iou(box_cxcywh_to_xyxy(out.pred_boxes[-1, 0]), box_cxcywh_to_xyxy(targets["boxes_cxcywh"]))[0]
-        matched = set()
-        frame_pos, frame_neg = [], []
+        best = []
         for g in range(iou.shape[1]):  # iou: [Q, G]
             candidates = (iou[:, g] > 0.5).nonzero().flatten()
-            if len(candidates) == 0:
+            best.append(int(candidates[scores[candidates].argmax()]) if len(candidates) else None)
+        yield item, targets, scores, out.refer_logits[-1, 0].sigmoid(), out.hs[0], best
+
+
+@torch.no_grad()
+def diagnose(run: str, data: str, split: str = "test", clips: int = 150, seed: int = 0) -> dict:
+    model, cfg = load_trained(run)
+    dataset = build_clip_dataset(cfg.replace(**{"train.clip_frames": 1}), data, split)
+    class_on_objects, best_unmatched = [], []
+    frames: list[tuple[frozenset[str], list[float], list[float]]] = []  # (attributes, referred, others)
+    for item, targets, scores, refer, _, best in _frames(model, dataset, clips, seed):
+        matched = set()
+        frame_pos, frame_neg = [], []
+        for g, q in enumerate(best):
+            if q is None:
                 class_on_objects.append(0.0)
                 continue
-            q = int(candidates[scores[candidates].argmax()])
             matched.add(q)
             class_on_objects.append(float(scores[q]))
             (frame_pos if bool(targets["referred"][g]) else frame_neg).append(float(refer[q]))
@@ -78,6 +94,68 @@ def diagnose(run: str, data: str, split: str = "test", clips: int = 150, seed: i
     }
 
 
+def _embeddings(model, dataset, clips: int, seed: int) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Query embeddings ``[N, d]`` of the localised objects, and their attribute ids ``{name: [N]}`` (-1 unknown)."""
+    rows, labels = [], {"colour": [], "motion": []}
+    for _, targets, _, _, hs, best in _frames(model, dataset, clips, seed):
+        for g, q in enumerate(best):
+            if q is not None:
+                rows.append(hs[q])
+                for name in labels:
+                    labels[name].append(int(targets[f"{name}_ids"][g]))
+    if not rows:
+        return torch.zeros(0, model.d_model), {k: torch.zeros(0, dtype=torch.long) for k in labels}
+    return torch.stack(rows), {k: torch.tensor(v) for k, v in labels.items()}
+
+
+def linear_probe(train_x: torch.Tensor, train_y: torch.Tensor, test_x: torch.Tensor, test_y: torch.Tensor,
+                 num_classes: int, l2: float = 1e-3) -> dict[str, float]:
+    """Multinomial logistic regression (standardised inputs, L2 ``l2``, L-BFGS) fitted on the train rows.
+    Returns accuracy on the train and test rows and the test accuracy of always answering the most
+    frequent test label. Rows labelled -1 (unknown) are left out."""
+    train_x, train_y = train_x[train_y >= 0], train_y[train_y >= 0]
+    test_x, test_y = test_x[test_y >= 0], test_y[test_y >= 0]
+    if len(train_y) == 0 or len(test_y) == 0:
+        return {"train": float("nan"), "test": float("nan"), "majority": float("nan"), "n_train": len(train_y),
+                "n_test": len(test_y)}
+    mean, std = train_x.mean(0), train_x.std(0) + 1e-6
+    a, b = (train_x - mean) / std, (test_x - mean) / std
+    with torch.enable_grad():
+        weight = torch.zeros(a.shape[1], num_classes, requires_grad=True)
+        bias = torch.zeros(num_classes, requires_grad=True)
+        optimizer = torch.optim.LBFGS([weight, bias], max_iter=300)
+
+        def closure():
+            optimizer.zero_grad()
+            loss = torch.nn.functional.cross_entropy(a @ weight + bias, train_y) + l2 * weight.pow(2).sum()
+            loss.backward()
+            return loss
+
+        optimizer.step(closure)
+    with torch.no_grad():
+        train_acc = float(((a @ weight + bias).argmax(1) == train_y).float().mean())
+        test_acc = float(((b @ weight + bias).argmax(1) == test_y).float().mean())
+    majority = float(torch.bincount(test_y, minlength=num_classes).max()) / len(test_y)
+    return {"train": train_acc, "test": test_acc, "majority": majority, "n_train": len(train_y), "n_test": len(test_y)}
+
+
+@torch.no_grad()
+def probe_embeddings(run: str, probe_data: str, data: str, split: str = "test", probe_clips: int = 700,
+                     clips: int = 300, seed: int = 0) -> dict[str, dict[str, float]]:
+    """What the decoder's query embeddings ``Q'_t`` (the ``Z_t`` of Eq. 13 before normalising) hold: linear
+    probes of each localised object's colour and motion, fitted on ``probe_data``'s training split and
+    scored on ``data``'s ``split``. Both need Echo-Synth's object attribute files. The cosine refer score
+    can only match a spoken attribute that the embedding carries."""
+    from model.data.datasets import ATTRIBUTE_COLOURS, ATTRIBUTE_MOTIONS
+
+    model, cfg = load_trained(run)
+    one_frame = cfg.replace(**{"train.clip_frames": 1})
+    train_x, train_y = _embeddings(model, build_clip_dataset(one_frame, probe_data, "train"), probe_clips, seed)
+    test_x, test_y = _embeddings(model, build_clip_dataset(one_frame, data, split), clips, seed)
+    widths = {"colour": len(ATTRIBUTE_COLOURS), "motion": len(ATTRIBUTE_MOTIONS)}
+    return {name: linear_probe(train_x, train_y[name], test_x, test_y[name], widths[name]) for name in widths}
+
+
 def within_frame_auc(frames: list[tuple[frozenset[str], list[float], list[float]]]) -> tuple[float, int]:
     """ROC AUC over the (referred, other) pairs of objects in the same frame, and the number of such pairs."""
     wins, pairs = 0.0, 0
@@ -95,6 +173,10 @@ def main() -> None:
     p.add_argument("--split", default="test")
     p.add_argument("--clips", type=int, default=150, help="frames sampled (one expression each)")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--probe-data", default=None,
+                   help="also fit linear probes of colour and motion on the query embeddings of this dataset's "
+                        "training split (Echo-Synth, with its attribute files) and score them on --data")
+    p.add_argument("--probe-clips", type=int, default=700, help="training frames for the probes")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     r = diagnose(args.run, args.data, args.split, args.clips)
@@ -106,6 +188,11 @@ def main() -> None:
     auc, pairs = r["refer_auc_within_frames"]
     print(f"within frames: ROC AUC {auc:.3f} over {pairs} (referred, other) pairs; by what the sentence names: "
           + ", ".join(f"{k} {a:.3f} ({n})" for k, (a, n) in r["refer_auc_within_frames_by_attribute"].items()))
+    if args.probe_data:
+        probes = probe_embeddings(args.run, args.probe_data, args.data, args.split, args.probe_clips, args.clips)
+        print("query embeddings, linear probe accuracy (test / train; majority): " + ", ".join(
+            f"{k} {v['test']:.3f} / {v['train']:.3f} ({v['majority']:.3f})" for k, v in probes.items())
+            + f"; {probes['colour']['n_train']} training and {probes['colour']['n_test']} test objects")
 
 
 if __name__ == "__main__":

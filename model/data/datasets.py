@@ -11,6 +11,8 @@ Eq. 13-14). Layouts (ARCHITECTURE.md, "Dataset layout"):
       expression/<video>/<name>.json                      {"label": {"<frame>": [ids]}, "sentence": ...}
       audio-expression/<video>/<name>.mp3                 (or .wav / .flac / .ogg, same stem)
       seqmap-<split>.txt                                  optional: "name" header, "<video>+<name>" rows
+      KITTI/attributes/image_02/<video>.json              optional (Echo-Synth writes it): each object's
+                                                          colour and per-frame motion
 
   Without a seqmap the test videos are 0005, 0011 and 0013 and every other video is training.
 * Refer-KITTI: the same paths without ``audio-expression/`` (written queries only).
@@ -86,6 +88,7 @@ class DatasetLayout:
     audio_dir_template: str | None
     first_frame_number: int = 0
     default_test_videos: tuple[str, ...] = ()
+    attributes_template: str | None = None  # per-video object attributes (Echo-Synth); optional
     _video_splits: dict[str, str] = field(default_factory=dict, repr=False, compare=False)
 
     # ---- per-frame files ---------------------------------------------------------------------
@@ -127,6 +130,13 @@ class DatasetLayout:
         if not directory.is_dir():
             raise DatasetError(f"expression folder of video {video!r} not found: {directory}")
         return sorted(directory.glob("*.json"))
+
+    def attributes_path(self, video: str) -> Path | None:
+        """The object attribute file of ``video`` (``echotrack synth`` writes one), or None if the layout
+        has none. The file may be absent: then the attributes are unknown."""
+        if self.attributes_template is None:
+            return None
+        return self.root / self.attributes_template.format(video=video)
 
     def audio_path(self, video: str, name: str) -> Path | None:
         """The audio file of an expression: the first existing of ``<name>.{mp3,wav,flac,ogg}``, else
@@ -203,6 +213,7 @@ def detect_layout(root: str | Path) -> DatasetLayout:
             audio_dir_template="audio-expression/{video}" if has_audio else None,
             first_frame_number=0,
             default_test_videos=ECHO_KITTI_TEST_VIDEOS,
+            attributes_template="KITTI/attributes/image_02/{video}.json",
         )
     raise DatasetError(
         f"{root} is not a dataset root: expected KITTI/ and expression/ (Echo-KITTI, Refer-KITTI, "
@@ -352,6 +363,25 @@ def _load_image(
         raise DatasetError(str(exc)) from None
 
 
+# The attribute vocabularies of the attribute files (Echo-Synth's, ``model.data.synth``), in head order.
+ATTRIBUTE_COLOURS = ("red", "black", "blue", "gray", "yellow", "white")
+ATTRIBUTE_MOTIONS = ("same-direction", "oncoming", "turning-left", "turning-right", "stopped", "walking", "standing")
+
+
+def read_attributes(path: Path) -> tuple[dict[int, int], dict[int, list[int]]]:
+    """An object attribute file -> ``(colour index by obj id, per-frame motion indices by obj id)``."""
+    try:
+        record = json.loads(path.read_text())
+        colours = {int(k): ATTRIBUTE_COLOURS.index(v) for k, v in record.get("colour", {}).items()}
+        motions = {int(k): [ATTRIBUTE_MOTIONS.index(m) for m in v] for k, v in record.get("motion", {}).items()}
+    except (json.JSONDecodeError, AttributeError, TypeError) as exc:
+        raise DatasetError(f"{path}: not an object attribute file ({exc})") from None
+    except ValueError as exc:
+        raise DatasetError(f"{path}: unknown attribute or object id ({exc}); expected colours "
+                           f"{ATTRIBUTE_COLOURS} and motions {ATTRIBUTE_MOTIONS}") from None
+    return colours, motions
+
+
 class ClipDataset(Dataset):
     """Clips of ``clip_frames`` consecutive annotated frames of one expression of one video.
 
@@ -360,7 +390,9 @@ class ClipDataset(Dataset):
     * ``"images"``: float32 ``[T, 3, H, W]``, normalised RGB;
     * ``"targets"``: T dicts with ``"boxes_cxcywh"`` ``[G, 4]`` (normalised), ``"labels"`` ``[G]`` long
       (all 0: one "object" class), ``"class_ids"`` ``[G]`` long (the dataset's class), ``"obj_ids"``
-      ``[G]`` long and ``"referred"`` ``[G]`` bool (the object is referred in that frame);
+      ``[G]`` long and ``"referred"`` ``[G]`` bool (the object is referred in that frame), and
+      ``"colour_ids"`` / ``"motion_ids"`` ``[G]`` long, indices into ``ATTRIBUTE_COLOURS`` /
+      ``ATTRIBUTE_MOTIONS``, -1 where the dataset has no attribute file (only Echo-Synth has them);
     * ``"waveform_16k"``: float32 ``[S]`` (``query_mode="audio"``) or ``"sentence"``: str (``"text"``);
     * ``"sentence_text"``: the transcript in both modes;
     * ``"video"``, ``"expression"``, ``"frames"`` (the 0-based frame indices).
@@ -396,6 +428,7 @@ class ClipDataset(Dataset):
         self.min_audio_s = min_audio_s
         self.max_audio_s = max_audio_s
         self._audio_cache: dict[Path, np.ndarray] = {}
+        self._attribute_cache: dict[str, tuple[dict[int, int], dict[int, list[int]]]] = {}
         if query_mode == "audio":
             if self.layout.audio_dir_template is None:
                 raise DatasetError(
@@ -462,13 +495,26 @@ class ClipDataset(Dataset):
         kept = labels[keep]  # [G, 6]
         obj_ids = kept[:, 1].astype(np.int64)
         referred = np.isin(obj_ids, np.asarray(seq.referred_ids.get(frame, []), dtype=np.int64))
+        colours, motions = self._attributes(seq.video)
         return {
             "boxes_cxcywh": torch.from_numpy(boxes.astype(np.float32)),
             "labels": torch.zeros(len(kept), dtype=torch.long),
             "class_ids": torch.from_numpy(kept[:, 0].astype(np.int64)),
             "obj_ids": torch.from_numpy(obj_ids),
             "referred": torch.from_numpy(referred),
+            "colour_ids": torch.tensor([colours.get(int(i), -1) for i in obj_ids], dtype=torch.long),
+            "motion_ids": torch.tensor(
+                [m[frame] if (m := motions.get(int(i))) is not None and frame < len(m) else -1 for i in obj_ids],
+                dtype=torch.long,
+            ),
         }
+
+    def _attributes(self, video: str) -> tuple[dict[int, int], dict[int, list[int]]]:
+        """``(colour index by obj id, motion index of every frame by obj id)``; empty without a file."""
+        if video not in self._attribute_cache:
+            path = self.layout.attributes_path(video)
+            self._attribute_cache[video] = read_attributes(path) if path is not None and path.is_file() else ({}, {})
+        return self._attribute_cache[video]
 
     def _waveform(self, seq: ExpressionSequence) -> np.ndarray:
         path = seq.audio_path

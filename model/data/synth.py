@@ -21,6 +21,9 @@ Layout written under ``out_dir`` (ARCHITECTURE.md, "Dataset layout")::
                                       "voice", "gender", "speed", "snr_db", "condition", "length",
                                       "attributes"}; every frame 0..F-1 has a key (empty list allowed)
     audio-expression/<video>/<name>.wav   16 kHz mono PCM-16
+    KITTI/attributes/image_02/<video>.json   {"colour": {"<obj_id>": colour}, "motion": {"<obj_id>": [motion
+                                      of every frame 0..F-1]}}: each object's attributes, for the attribute
+                                      auxiliary loss (``loss.attribute_weight``); not part of Echo-KITTI
     seqmap-train.txt, seqmap-test.txt     "name" then "<video>+<name>" rows
     split.json                            train/test videos, size, classes, colours, generator arguments
 
@@ -44,12 +47,12 @@ import numpy as np
 import soundfile as sf
 from tqdm import tqdm
 
+from model.data.datasets import ATTRIBUTE_COLOURS as COLOURS  # the attribute files' vocabularies
+from model.data.datasets import ATTRIBUTE_MOTIONS as MOTIONS
 from model.data.tts import NOISE_KINDS, SAMPLE_RATE_HZ, add_noise, synthesize, voice_gender
 
 CLASSES = ("car", "truck", "bus", "pedestrian", "cyclist", "motorcycle")
-COLOURS = ("red", "black", "blue", "gray", "yellow", "white")
 POSITIONS = ("left", "ahead", "right")
-MOTIONS = ("same-direction", "oncoming", "turning-left", "turning-right", "stopped", "walking", "standing")
 CONDITIONS = ("daylight", "night", "rain", "overexposure", "underexposure")
 VEHICLES = ("car", "truck", "bus")  # what "vehicles" refers to
 
@@ -619,6 +622,43 @@ def _render_video(rng, num_frames: int, size_hw: tuple[int, int]):
     return condition, objects, frames, visible
 
 
+ATTRIBUTES_TEMPLATE = "KITTI/attributes/image_02/{video}.json"  # relative to the dataset root
+
+
+def _write_attributes(out: Path, video: str, objects: list[_Object], num_frames: int) -> None:
+    """The colour and per-frame motion of every object of ``video`` (layout in the module docstring)."""
+    record = {
+        "colour": {str(o.obj_id): o.colour for o in objects},
+        "motion": {str(o.obj_id): [o.motion[t] for t in range(num_frames)] for o in objects},
+    }
+    path = out / ATTRIBUTES_TEMPLATE.format(video=video)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(record, indent=1) + "\n")
+
+
+def write_attribute_files(out_dir: str | Path, progress: bool = True) -> int:
+    """Write the object attribute files of an Echo-Synth dataset generated before they existed.
+
+    The scenes are drawn again from the generator arguments in ``split.json`` (a video's scene is the first
+    thing its random stream draws, so this reproduces it exactly); images, labels and audio are not
+    touched. Returns the number of files written.
+    """
+    out = Path(out_dir)
+    split_path = out / "split.json"
+    if not split_path.is_file():
+        raise FileNotFoundError(f"{split_path} not found: not an Echo-Synth dataset")
+    generator = json.loads(split_path.read_text()).get("generator")
+    if not generator:
+        raise ValueError(f"{split_path} has no 'generator' entry: not written by echotrack synth")
+    num_videos, num_frames = int(generator["num_videos"]), int(generator["num_frames"])
+    size_hw = tuple(int(s) for s in generator["size_hw"])
+    children = np.random.SeedSequence(int(generator["seed"])).spawn(num_videos)
+    for i, child in enumerate(tqdm(children, desc="attributes", disable=not progress)):
+        _, objects, _, _ = _render_video(np.random.default_rng(child), num_frames, size_hw)
+        _write_attributes(out, f"{i:04d}", objects, num_frames)
+    return num_videos
+
+
 def _validate(num_videos, num_frames, size_hw, voices, speeds, snr_db, test_fraction) -> None:
     if num_videos < 1:
         raise ValueError(f"num_videos: expected >= 1, got {num_videos}")
@@ -673,7 +713,8 @@ def generate(
     for video, child in tqdm(list(zip(names, children)), desc="echo-synth", disable=not progress):
         rng = np.random.default_rng(child)
         extra_rng = np.random.default_rng(child.spawn(1)[0])  # renditions 2..K: rng's draws stay as for K=1
-        condition, _, frames, visible = _render_video(rng, num_frames, size_hw)
+        condition, objects, frames, visible = _render_video(rng, num_frames, size_hw)
+        _write_attributes(out, video, objects, num_frames)
         image_dir = out / "KITTI" / "training" / "image_02" / video
         label_dir = out / "KITTI" / "labels_with_ids" / "image_02" / video
         image_dir.mkdir(parents=True, exist_ok=True)
@@ -773,6 +814,10 @@ def _parse_snr(item: str) -> float | None:
 
 def run_from_args(args: argparse.Namespace) -> None:
     """Parse the ``echotrack synth`` arguments, generate, and print a summary."""
+    if getattr(args, "attributes_only", False):
+        count = write_attribute_files(args.out)
+        print(f"object attributes of {count} videos written to {Path(args.out) / ATTRIBUTES_TEMPLATE.format(video='*')}")
+        return
     match = re.fullmatch(r"(\d+)x(\d+)", args.size.strip())
     if match is None:
         raise ValueError(f"--size: expected HxW such as 224x384, got {args.size!r}")

@@ -41,6 +41,7 @@ def test_paper_preset_matches_the_paper():
         ({"transformer.num_feature_levels": 5}, "transformer.num_feature_levels"),
         ({"query_encoder.kind": "wav2vec"}, "query_encoder.kind"),
         ({"loss.l1_weight": -1}, "loss.l1_weight"),
+        ({"train.attribute_aux_weight": -0.5}, "train.attribute_aux_weight"),
     ],
 )
 def test_bad_combinations_name_the_field(override, field):

@@ -45,3 +45,26 @@ def test_within_frame_auc_counts_only_pairs_in_the_same_frame():
     assert diagnose_mod.within_frame_auc([(a, [0.9, 0.7], [0.1]), (a, [0.1], [0.2])]) == (2 / 3, 3)
     auc, pairs = diagnose_mod.within_frame_auc([(a, [0.5], [])])
     assert pairs == 0 and auc != auc
+
+
+def test_linear_probe_reads_a_linearly_coded_label_and_not_noise():
+    g = torch.Generator().manual_seed(0)
+    y = torch.randint(0, 3, (300,), generator=g)
+    coded = torch.randn(300, 8, generator=g) + 3.0 * torch.nn.functional.one_hot(y, 8).float()
+    r = diagnose_mod.linear_probe(coded[:200], y[:200], coded[200:], y[200:], 3)
+    assert r["test"] > 0.9 and r["n_train"] == 200 and r["n_test"] == 100
+    noise = torch.randn(300, 8, generator=g)
+    assert diagnose_mod.linear_probe(noise[:200], y[:200], noise[200:], y[200:], 3)["test"] < 0.6
+    unknown = torch.full((300,), -1)  # rows of unknown attribute are left out
+    assert diagnose_mod.linear_probe(coded[:200], unknown[:200], coded[200:], y[200:], 3)["n_train"] == 0
+
+
+def test_probe_embeddings_of_an_untrained_model(synth_data, tmp_path):
+    cfg = load_config("tiny")
+    torch.save({"model": build_echotrack(cfg).state_dict(), "config": cfg.to_dict(), "epoch": 0},
+               tmp_path / "model.pt")
+    r = diagnose_mod.probe_embeddings(str(tmp_path / "model.pt"), str(synth_data), str(synth_data),
+                                      probe_clips=4, clips=4)
+    assert set(r) == {"colour", "motion"}
+    for v in r.values():  # nan when an untrained model localises nothing
+        assert v["test"] != v["test"] or 0.0 <= v["test"] <= 1.0

@@ -122,9 +122,9 @@ def test_init_from_loads_matching_weights_and_keeps_skipped_prefixes_fresh(synth
     seen = {}
     real_load = train_mod._load_init
 
-    def spy(model, speech, path, skip, verbose):
+    def spy(model, speech, path, skip, verbose, **kwargs):
         fresh = {k: v.clone() for k, v in model.state_dict().items()}
-        real_load(model, speech, path, skip, verbose)
+        real_load(model, speech, path, skip, verbose, **kwargs)
         seen.update(fresh=fresh, after={k: v.clone() for k, v in model.state_dict().items()})
 
     monkeypatch.setattr(train_mod, "_load_init", spy)
@@ -138,3 +138,48 @@ def test_init_from_loads_matching_weights_and_keeps_skipped_prefixes_fresh(synth
             assert torch.equal(value, trained[key]), key
     with pytest.raises(FileNotFoundError, match="--init-from"):
         train(cfg, TrainOptions(out_dir=tmp_path / "bad", init_from=tmp_path / "nowhere", **opts))
+
+
+def test_attribute_aux_trains_its_heads_and_resumes(synth_data, tmp_path):
+    """``train.attribute_aux_weight``: a logged ``loss_attr``, heads saved in the checkpoint, and the
+    gradient reaches the decoder (the point: its query embeddings must carry colour and motion)."""
+    cfg = _cfg().replace(**{"train.attribute_aux_weight": 0.5, "train.epochs": 1})
+    run = train(cfg, TrainOptions(data_dir=synth_data, out_dir=tmp_path / "run", epochs=1, clips_per_epoch=3,
+                                  progress=False))
+    state = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert set(state["attributes"]) == {"colour.weight", "colour.bias", "motion.weight", "motion.bias"}
+    assert state["attributes"]["colour.weight"].shape[0] == 6 and state["attributes"]["motion.weight"].shape[0] == 7
+    row = _epoch_row(run, 1)
+    assert float(row["loss_attr"]) > 0
+    resumed = train(None, TrainOptions(data_dir=synth_data, out_dir=run, epochs=2, clips_per_epoch=3,
+                                       progress=False, resume=True))
+    after = torch.load(resumed / "checkpoint.pt", weights_only=False)
+    assert not torch.equal(after["attributes"]["colour.weight"], state["attributes"]["colour.weight"])
+
+    from model.clip import clip_loss
+    from model.data.datasets import build_clip_dataset
+    from model.echotrack import build_echotrack
+    from model.losses import build_criterion
+
+    model, criterion = build_echotrack(cfg), build_criterion(cfg)
+    item = next(it for it in (build_clip_dataset(cfg, synth_data, "train")[i] for i in range(4))
+                if any(len(t["labels"]) for t in it["targets"]))
+    aux = train_mod.AttributeAux(cfg.transformer.d_model)
+    losses = clip_loss(model, criterion, item["images"], train_mod.query_inputs(model, item),
+                       [train_mod.to_frame_targets(t) for t in item["targets"]],
+                       attribute_loss=aux.loss(item["targets"], 1.0))
+    model.zero_grad()
+    losses["loss_attr"].backward()
+    assert losses["loss_attr"] > 0
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.transformer.parameters())
+
+
+def test_attribute_aux_without_attribute_files_is_a_clear_error(synth_data, tmp_path):
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(synth_data, data)
+    shutil.rmtree(data / "KITTI" / "attributes")
+    cfg = _cfg().replace(**{"train.attribute_aux_weight": 0.5})
+    with pytest.raises(ValueError, match="--attributes-only"):
+        train(cfg, TrainOptions(data_dir=data, out_dir=tmp_path / "run", epochs=1, clips_per_epoch=1, progress=False))

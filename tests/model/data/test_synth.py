@@ -196,6 +196,11 @@ def test_cli_arguments_run(tmp_path: Path, capsys):
     assert main(argv) == 0
     assert "1 videos" in capsys.readouterr().out
     assert json.loads((tmp_path / "split.json").read_text())["size_hw"] == [64, 96]
+    attributes = tmp_path / synth.ATTRIBUTES_TEMPLATE.format(video="0000")
+    written = attributes.read_bytes()
+    attributes.unlink()
+    assert main(["synth", "--out", str(tmp_path), "--attributes-only"]) == 0
+    assert "object attributes of 1 videos" in capsys.readouterr().out and attributes.read_bytes() == written
 
 
 # ----------------------------------------------------------------------------- speech
@@ -249,3 +254,40 @@ def test_sentence_attributes_read_back_what_built_the_sentence():
                     named = {k for k, v in (("colour", colour), ("position", position), ("motion", motion)) if v}
                     for length in ("short", "long"):
                         assert synth.sentence_attributes(q.sentence(length)) == named, q.sentence(length)
+
+
+def test_attribute_files_agree_with_labels_and_are_redrawn_exactly(dataset: Path, tmp_path: Path):
+    """Each object's colour and per-frame motion: what the expressions that name them refer to; and
+    ``write_attribute_files`` (for datasets written before the files existed) reproduces them byte for byte."""
+    attributes = {}
+    for video in ("0000", "0001", "0002"):
+        path = dataset / synth.ATTRIBUTES_TEMPLATE.format(video=video)
+        attributes[video] = json.loads(path.read_text())
+        ids = {int(r[1]) for f in range(8) for r in _labels(dataset, video, f)}
+        assert ids <= {int(k) for k in attributes[video]["colour"]}  # every labelled object has attributes
+        assert all(len(m) == 8 for m in attributes[video]["motion"].values())
+    checked = 0
+    for path in (dataset / "expression").rglob("*.json"):
+        record = json.loads(path.read_text())
+        record_attrs, video = record["attributes"], record["video_name"]
+        for frame, ids in record["label"].items():
+            for obj in map(str, ids):
+                if record_attrs["colour"] is not None:
+                    assert attributes[video]["colour"][obj] == record_attrs["colour"]
+                    checked += 1
+                if record_attrs["motion"] is not None:
+                    assert attributes[video]["motion"][obj][int(frame)] == record_attrs["motion"]
+                    checked += 1
+    assert checked > 0
+    copy = tmp_path / "copy"
+    _generate(copy)
+    written = {p: p.read_bytes() for p in (copy / "KITTI" / "attributes").rglob("*.json")}
+    for p in written:
+        p.unlink()
+    assert synth.write_attribute_files(copy, progress=False) == 3
+    assert {p: p.read_bytes() for p in (copy / "KITTI" / "attributes").rglob("*.json")} == written
+
+
+def test_attributes_only_needs_an_echo_synth_dataset(tmp_path: Path):
+    with pytest.raises(FileNotFoundError, match="split.json"):
+        synth.write_attribute_files(tmp_path)
