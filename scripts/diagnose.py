@@ -65,6 +65,7 @@ def diagnose(run: str, data: str, split: str = "test", clips: int = 150, seed: i
     dataset = build_clip_dataset(cfg.replace(**{"train.clip_frames": 1}), data, split)
     class_on_objects, best_unmatched = [], []
     frames: list[tuple[frozenset[str], list[float], list[float]]] = []  # (attributes, referred, others)
+    only: dict[str, list[float]] = {name: [] for name in PAIR_ATTRIBUTES}  # wins of pairs differing in one
     for item, targets, scores, refer, _, best in _frames(model, dataset, clips, seed):
         matched = set()
         frame_pos, frame_neg = [], []
@@ -75,6 +76,8 @@ def diagnose(run: str, data: str, split: str = "test", clips: int = 150, seed: i
             matched.add(q)
             class_on_objects.append(float(scores[q]))
             (frame_pos if bool(targets["referred"][g]) else frame_neg).append(float(refer[q]))
+        for name, wins in _single_difference_pairs(targets, refer, best).items():
+            only[name].extend(wins)
         frames.append((sentence_attributes(item["sentence_text"]), frame_pos, frame_neg))
         unmatched = [float(scores[q]) for q in range(len(scores)) if q not in matched]
         best_unmatched.append(max(unmatched, default=0.0))
@@ -91,7 +94,34 @@ def diagnose(run: str, data: str, split: str = "test", clips: int = 150, seed: i
             name: within_frame_auc([f for f in frames if wanted(f[0])]) for name, wanted in (
                 ("class only", lambda a: not a), ("colour", lambda a: "colour" in a),
                 ("position", lambda a: "position" in a), ("motion", lambda a: "motion" in a))},
+        "refer_auc_pairs_differing_only_in": {
+            name: (float(np.mean(w)) if w else float("nan"), len(w)) for name, w in only.items()},
     }
+
+
+PAIR_ATTRIBUTES = {"class": "class_ids", "colour": "colour_ids", "position": "position_ids", "motion": "motion_ids"}
+
+
+def _single_difference_pairs(targets: dict, refer: torch.Tensor, best: list) -> dict[str, list[float]]:
+    """For each (referred, other) pair of localised objects in this frame whose known attributes differ in
+    exactly one of ``PAIR_ATTRIBUTES``: 1 if the referred one has the higher refer score, 0.5 on a tie, 0
+    if not, keyed by that attribute. Such a pair can only be told apart by that attribute, so its win
+    rate is the ROC AUC of the refer head on that attribute alone. Needs the attribute files."""
+    table = torch.stack([targets[key] for key in PAIR_ATTRIBUTES.values()], dim=1)  # [G, 4]
+    found = [g for g, q in enumerate(best) if q is not None and bool((table[g] >= 0).all())]
+    wins: dict[str, list[float]] = {name: [] for name in PAIR_ATTRIBUTES}
+    names = list(PAIR_ATTRIBUTES)
+    for a in found:
+        if not bool(targets["referred"][a]):
+            continue
+        for b in found:
+            if bool(targets["referred"][b]):
+                continue
+            differs = (table[a] != table[b]).nonzero().flatten().tolist()
+            if len(differs) == 1:
+                sa, sb = float(refer[best[a]]), float(refer[best[b]])
+                wins[names[differs[0]]].append(1.0 if sa > sb else 0.5 if sa == sb else 0.0)
+    return wins
 
 
 def _embeddings(model, dataset, clips: int, seed: int) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -115,8 +145,8 @@ def linear_probe(train_x: torch.Tensor, train_y: torch.Tensor, test_x: torch.Ten
     frequent test label. Rows labelled -1 (unknown) are left out."""
     train_x, train_y = train_x[train_y >= 0], train_y[train_y >= 0]
     test_x, test_y = test_x[test_y >= 0], test_y[test_y >= 0]
-    if len(train_y) == 0 or len(test_y) == 0:
-        return {"train": float("nan"), "test": float("nan"), "majority": float("nan"), "n_train": len(train_y),
+    if len(train_y) == 0:
+        return {"train": float("nan"), "test": float("nan"), "majority": float("nan"), "n_train": 0,
                 "n_test": len(test_y)}
     mean, std = train_x.mean(0), train_x.std(0) + 1e-6
     a, b = (train_x - mean) / std, (test_x - mean) / std
@@ -134,8 +164,8 @@ def linear_probe(train_x: torch.Tensor, train_y: torch.Tensor, test_x: torch.Ten
         optimizer.step(closure)
     with torch.no_grad():
         train_acc = float(((a @ weight + bias).argmax(1) == train_y).float().mean())
-        test_acc = float(((b @ weight + bias).argmax(1) == test_y).float().mean())
-    majority = float(torch.bincount(test_y, minlength=num_classes).max()) / len(test_y)
+        test_acc = float(((b @ weight + bias).argmax(1) == test_y).float().mean()) if len(test_y) else float("nan")
+    majority = float(torch.bincount(test_y, minlength=num_classes).max()) / len(test_y) if len(test_y) else float("nan")
     return {"train": train_acc, "test": test_acc, "majority": majority, "n_train": len(train_y), "n_test": len(test_y)}
 
 
@@ -188,6 +218,9 @@ def main() -> None:
     auc, pairs = r["refer_auc_within_frames"]
     print(f"within frames: ROC AUC {auc:.3f} over {pairs} (referred, other) pairs; by what the sentence names: "
           + ", ".join(f"{k} {a:.3f} ({n})" for k, (a, n) in r["refer_auc_within_frames_by_attribute"].items()))
+    if any(n for _, n in r["refer_auc_pairs_differing_only_in"].values()):
+        print("pairs that differ in one attribute only (attribute files): ROC AUC " + ", ".join(
+            f"{k} {a:.3f} ({n})" for k, (a, n) in r["refer_auc_pairs_differing_only_in"].items()))
     if args.probe_data:
         probes = probe_embeddings(args.run, args.probe_data, args.data, args.split, args.probe_clips, args.clips)
         print("query embeddings, linear probe accuracy (test / train; majority): " + ", ".join(

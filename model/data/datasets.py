@@ -366,20 +366,23 @@ def _load_image(
 # The attribute vocabularies of the attribute files (Echo-Synth's, ``model.data.synth``), in head order.
 ATTRIBUTE_COLOURS = ("red", "black", "blue", "gray", "yellow", "white")
 ATTRIBUTE_MOTIONS = ("same-direction", "oncoming", "turning-left", "turning-right", "stopped", "walking", "standing")
+ATTRIBUTE_POSITIONS = ("left", "ahead", "right")
 
 
-def read_attributes(path: Path) -> tuple[dict[int, int], dict[int, list[int]]]:
-    """An object attribute file -> ``(colour index by obj id, per-frame motion indices by obj id)``."""
+def read_attributes(path: Path) -> tuple[dict[int, int], dict[int, list[int]], dict[int, list[int]]]:
+    """An object attribute file -> ``(colour index by obj id, per-frame motion indices by obj id, per-frame
+    position indices by obj id)``."""
     try:
         record = json.loads(path.read_text())
         colours = {int(k): ATTRIBUTE_COLOURS.index(v) for k, v in record.get("colour", {}).items()}
         motions = {int(k): [ATTRIBUTE_MOTIONS.index(m) for m in v] for k, v in record.get("motion", {}).items()}
+        positions = {int(k): [ATTRIBUTE_POSITIONS.index(m) for m in v] for k, v in record.get("position", {}).items()}
     except (json.JSONDecodeError, AttributeError, TypeError) as exc:
         raise DatasetError(f"{path}: not an object attribute file ({exc})") from None
     except ValueError as exc:
         raise DatasetError(f"{path}: unknown attribute or object id ({exc}); expected colours "
-                           f"{ATTRIBUTE_COLOURS} and motions {ATTRIBUTE_MOTIONS}") from None
-    return colours, motions
+                           f"{ATTRIBUTE_COLOURS}, motions {ATTRIBUTE_MOTIONS} and positions {ATTRIBUTE_POSITIONS}") from None
+    return colours, motions, positions
 
 
 class ClipDataset(Dataset):
@@ -391,8 +394,9 @@ class ClipDataset(Dataset):
     * ``"targets"``: T dicts with ``"boxes_cxcywh"`` ``[G, 4]`` (normalised), ``"labels"`` ``[G]`` long
       (all 0: one "object" class), ``"class_ids"`` ``[G]`` long (the dataset's class), ``"obj_ids"``
       ``[G]`` long and ``"referred"`` ``[G]`` bool (the object is referred in that frame), and
-      ``"colour_ids"`` / ``"motion_ids"`` ``[G]`` long, indices into ``ATTRIBUTE_COLOURS`` /
-      ``ATTRIBUTE_MOTIONS``, -1 where the dataset has no attribute file (only Echo-Synth has them);
+      ``"colour_ids"`` / ``"motion_ids"`` / ``"position_ids"`` ``[G]`` long, indices into
+      ``ATTRIBUTE_COLOURS`` / ``ATTRIBUTE_MOTIONS`` / ``ATTRIBUTE_POSITIONS``, -1 where the dataset has no
+      attribute file (only Echo-Synth has them);
     * ``"waveform_16k"``: float32 ``[S]`` (``query_mode="audio"``) or ``"sentence"``: str (``"text"``);
     * ``"sentence_text"``: the transcript in both modes;
     * ``"video"``, ``"expression"``, ``"frames"`` (the 0-based frame indices).
@@ -428,7 +432,7 @@ class ClipDataset(Dataset):
         self.min_audio_s = min_audio_s
         self.max_audio_s = max_audio_s
         self._audio_cache: dict[Path, np.ndarray] = {}
-        self._attribute_cache: dict[str, tuple[dict[int, int], dict[int, list[int]]]] = {}
+        self._attribute_cache: dict[str, tuple[dict, dict, dict]] = {}
         if query_mode == "audio":
             if self.layout.audio_dir_template is None:
                 raise DatasetError(
@@ -495,7 +499,12 @@ class ClipDataset(Dataset):
         kept = labels[keep]  # [G, 6]
         obj_ids = kept[:, 1].astype(np.int64)
         referred = np.isin(obj_ids, np.asarray(seq.referred_ids.get(frame, []), dtype=np.int64))
-        colours, motions = self._attributes(seq.video)
+        colours, motions, positions = self._attributes(seq.video)
+
+        def per_frame(table: dict[int, list[int]]) -> torch.Tensor:
+            return torch.tensor([v[frame] if (v := table.get(int(i))) is not None and frame < len(v) else -1
+                                 for i in obj_ids], dtype=torch.long)
+
         return {
             "boxes_cxcywh": torch.from_numpy(boxes.astype(np.float32)),
             "labels": torch.zeros(len(kept), dtype=torch.long),
@@ -503,17 +512,16 @@ class ClipDataset(Dataset):
             "obj_ids": torch.from_numpy(obj_ids),
             "referred": torch.from_numpy(referred),
             "colour_ids": torch.tensor([colours.get(int(i), -1) for i in obj_ids], dtype=torch.long),
-            "motion_ids": torch.tensor(
-                [m[frame] if (m := motions.get(int(i))) is not None and frame < len(m) else -1 for i in obj_ids],
-                dtype=torch.long,
-            ),
+            "motion_ids": per_frame(motions),
+            "position_ids": per_frame(positions),
         }
 
-    def _attributes(self, video: str) -> tuple[dict[int, int], dict[int, list[int]]]:
-        """``(colour index by obj id, motion index of every frame by obj id)``; empty without a file."""
+    def _attributes(self, video: str) -> tuple[dict[int, int], dict[int, list[int]], dict[int, list[int]]]:
+        """``read_attributes`` of the video's attribute file; empty tables without a file."""
         if video not in self._attribute_cache:
             path = self.layout.attributes_path(video)
-            self._attribute_cache[video] = read_attributes(path) if path is not None and path.is_file() else ({}, {})
+            found = path is not None and path.is_file()
+            self._attribute_cache[video] = read_attributes(path) if found else ({}, {}, {})
         return self._attribute_cache[video]
 
     def _waveform(self, seq: ExpressionSequence) -> np.ndarray:

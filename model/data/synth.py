@@ -22,8 +22,9 @@ Layout written under ``out_dir`` (ARCHITECTURE.md, "Dataset layout")::
                                       "attributes"}; every frame 0..F-1 has a key (empty list allowed)
     audio-expression/<video>/<name>.wav   16 kHz mono PCM-16
     KITTI/attributes/image_02/<video>.json   {"colour": {"<obj_id>": colour}, "motion": {"<obj_id>": [motion
-                                      of every frame 0..F-1]}}: each object's attributes, for the attribute
-                                      auxiliary loss (``loss.attribute_weight``); not part of Echo-KITTI
+                                      of every frame 0..F-1]}, "position": (the same)}: each object's
+                                      attributes, for the attribute auxiliary loss
+                                      (``train.attribute_aux_weight``) and diagnostics; not in Echo-KITTI
     seqmap-train.txt, seqmap-test.txt     "name" then "<video>+<name>" rows
     split.json                            train/test videos, size, classes, colours, generator arguments
 
@@ -49,10 +50,10 @@ from tqdm import tqdm
 
 from model.data.datasets import ATTRIBUTE_COLOURS as COLOURS  # the attribute files' vocabularies
 from model.data.datasets import ATTRIBUTE_MOTIONS as MOTIONS
+from model.data.datasets import ATTRIBUTE_POSITIONS as POSITIONS
 from model.data.tts import NOISE_KINDS, SAMPLE_RATE_HZ, add_noise, synthesize, voice_gender
 
 CLASSES = ("car", "truck", "bus", "pedestrian", "cyclist", "motorcycle")
-POSITIONS = ("left", "ahead", "right")
 CONDITIONS = ("daylight", "night", "rain", "overexposure", "underexposure")
 VEHICLES = ("car", "truck", "bus")  # what "vehicles" refers to
 
@@ -630,6 +631,7 @@ def _write_attributes(out: Path, video: str, objects: list[_Object], num_frames:
     record = {
         "colour": {str(o.obj_id): o.colour for o in objects},
         "motion": {str(o.obj_id): [o.motion[t] for t in range(num_frames)] for o in objects},
+        "position": {str(o.obj_id): [position_of(o.x_m[t]) for t in range(num_frames)] for o in objects},
     }
     path = out / ATTRIBUTES_TEMPLATE.format(video=video)
     path.parent.mkdir(parents=True, exist_ok=True)

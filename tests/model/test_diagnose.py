@@ -68,3 +68,16 @@ def test_probe_embeddings_of_an_untrained_model(synth_data, tmp_path):
     assert set(r) == {"colour", "motion"}
     for v in r.values():  # nan when an untrained model localises nothing
         assert v["test"] != v["test"] or 0.0 <= v["test"] <= 1.0
+
+
+def test_pairs_differing_in_one_attribute_only():
+    t = lambda *v: torch.tensor(v)  # noqa: E731
+    targets = {  # objects: 0 referred red car; 1 the same but blue; 2 blue truck on the right; 3 attributes unknown
+        "referred": t(True, False, False, False), "class_ids": t(0, 0, 1, 0), "colour_ids": t(0, 2, 2, -1),
+        "position_ids": t(0, 0, 2, 0), "motion_ids": t(4, 4, 4, 4),
+    }
+    refer = torch.tensor([0.2, 0.9, 0.7, 0.1, 0.6])  # per query
+    wins = diagnose_mod._single_difference_pairs(targets, refer, best=[4, 0, 1, 3])
+    assert wins == {"class": [], "colour": [1.0], "position": [], "motion": []}  # 0.6 > 0.2; 2 and 3 excluded
+    wins = diagnose_mod._single_difference_pairs(targets, refer, best=[0, 1, None, None])
+    assert wins["colour"] == [0.0]  # 0.2 < 0.9

@@ -298,14 +298,16 @@ def test_attribute_files_give_colour_and_motion_ids(echo_kitti):
     path = echo_kitti / "KITTI/attributes/image_02/0001.json"
     path.parent.mkdir(parents=True)
     path.write_text(json.dumps({"colour": {"1": "red", "2": "white"},
-                                "motion": {"1": ["stopped", "oncoming", "turning-left"]}}))
+                                "motion": {"1": ["stopped", "oncoming", "turning-left"]},
+                                "position": {"2": ["left", "right", "ahead"]}}))
     dataset = ClipDataset(echo_kitti, "train", clip_frames=2, image_hw=(16, 32))
     items = [dataset[i] for i in range(len(dataset))]
     first, second = next(it for it in items if it["video"] == "0001" and it["frames"] == [0, 1])["targets"]
     assert first["colour_ids"].tolist() == [0, 5]  # red, white (ATTRIBUTE_COLOURS order)
     assert first["motion_ids"].tolist() == [4, -1] and second["motion_ids"].tolist() == [1, -1]  # 2 has none
+    assert first["position_ids"].tolist() == [-1, 0] and second["position_ids"].tolist() == [-1, 2]
     other = ClipDataset(echo_kitti, "test", clip_frames=1, image_hw=(16, 32))[0]["targets"][0]  # 0005: no file
-    assert other["colour_ids"].tolist() == [-1] and other["motion_ids"].tolist() == [-1]
+    assert other["colour_ids"].tolist() == other["motion_ids"].tolist() == other["position_ids"].tolist() == [-1]
 
 
 @pytest.mark.parametrize("content, what", [("{not json", "not an object attribute file"),

@@ -265,7 +265,7 @@ def test_attribute_files_agree_with_labels_and_are_redrawn_exactly(dataset: Path
         attributes[video] = json.loads(path.read_text())
         ids = {int(r[1]) for f in range(8) for r in _labels(dataset, video, f)}
         assert ids <= {int(k) for k in attributes[video]["colour"]}  # every labelled object has attributes
-        assert all(len(m) == 8 for m in attributes[video]["motion"].values())
+        assert all(len(m) == 8 for k in ("motion", "position") for m in attributes[video][k].values())
     checked = 0
     for path in (dataset / "expression").rglob("*.json"):
         record = json.loads(path.read_text())
@@ -275,9 +275,10 @@ def test_attribute_files_agree_with_labels_and_are_redrawn_exactly(dataset: Path
                 if record_attrs["colour"] is not None:
                     assert attributes[video]["colour"][obj] == record_attrs["colour"]
                     checked += 1
-                if record_attrs["motion"] is not None:
-                    assert attributes[video]["motion"][obj][int(frame)] == record_attrs["motion"]
-                    checked += 1
+                for key in ("motion", "position"):
+                    if record_attrs[key] is not None:
+                        assert attributes[video][key][obj][int(frame)] == record_attrs[key]
+                        checked += 1
     assert checked > 0
     copy = tmp_path / "copy"
     _generate(copy)
