@@ -129,12 +129,17 @@ class AttributeAux:
     """Training-only linear heads that read each matched query's colour and motion from its embedding.
 
     Not in the paper. The decoder is trained class-agnostic (one "object" class) and learns what an object
-    looks like only through the refer loss, so its query embeddings ``Q'_t`` carried little colour: a linear
-    probe on ``runs/edge-11``'s read the colour of 34 % of test objects (six colours). The cosine refer
-    score of Eq. 13 can only match a spoken colour that the embedding holds. These heads make the
-    embedding hold it, with a cross-entropy per attribute on the queries matched to objects whose attribute
-    is known (``colour_ids`` / ``motion_ids`` of the dataset, -1 = unknown; Echo-Synth's attribute files).
-    Inference and export never see them.
+    looks like only through the refer loss, so its query embeddings ``Q'_t`` carry little colour: a linear
+    probe (``scripts/diagnose.py --probe-data``) reads the colour of 34 % of the test objects from the
+    embeddings of ``runs/edge-11`` (six colours; 23 % by always answering the most frequent). The cosine
+    refer score of Eq. 13 can only match a spoken colour that the embedding holds. These heads push the
+    embedding to hold it, with a cross-entropy per attribute on the queries matched to objects whose
+    attribute is known (``colour_ids`` / ``motion_ids`` of the dataset, -1 = unknown; Echo-Synth's
+    attribute files). Inference and export never see them.
+
+    Measured (``runs/edge-13``: 3,000 clips from ``runs/edge-11`` at weight 0.5): the colour probe rose to
+    46 %, but the refer head did not use it (within-frame colour AUC 0.739 against 0.754) and test HOTA
+    fell (37.11); off by default.
     """
 
     ATTRIBUTES = ("colour", "motion")
