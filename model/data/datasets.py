@@ -380,8 +380,8 @@ def read_attributes(path: Path) -> tuple[dict[int, int], dict[int, list[int]], d
     except (json.JSONDecodeError, AttributeError, TypeError) as exc:
         raise DatasetError(f"{path}: not an object attribute file ({exc})") from None
     except ValueError as exc:
-        raise DatasetError(f"{path}: unknown attribute or object id ({exc}); expected colours "
-                           f"{ATTRIBUTE_COLOURS}, motions {ATTRIBUTE_MOTIONS} and positions {ATTRIBUTE_POSITIONS}") from None
+        raise DatasetError(f"{path}: unknown attribute or object id ({exc}); expected colours {ATTRIBUTE_COLOURS}, "
+                           f"motions {ATTRIBUTE_MOTIONS} and positions {ATTRIBUTE_POSITIONS}") from None
     return colours, motions, positions
 
 

@@ -48,9 +48,10 @@ import numpy as np
 import soundfile as sf
 from tqdm import tqdm
 
-from model.data.datasets import ATTRIBUTE_COLOURS as COLOURS  # the attribute files' vocabularies
-from model.data.datasets import ATTRIBUTE_MOTIONS as MOTIONS
-from model.data.datasets import ATTRIBUTE_POSITIONS as POSITIONS
+# The benchmark's attribute vocabularies are the attribute files' (re-exported: synth.MOTIONS etc.).
+from model.data.datasets import ATTRIBUTE_COLOURS as COLOURS
+from model.data.datasets import ATTRIBUTE_MOTIONS as MOTIONS  # noqa: F401
+from model.data.datasets import ATTRIBUTE_POSITIONS as POSITIONS  # noqa: F401
 from model.data.tts import NOISE_KINDS, SAMPLE_RATE_HZ, add_noise, synthesize, voice_gender
 
 CLASSES = ("car", "truck", "bus", "pedestrian", "cyclist", "motorcycle")
@@ -818,7 +819,8 @@ def run_from_args(args: argparse.Namespace) -> None:
     """Parse the ``echotrack synth`` arguments, generate, and print a summary."""
     if getattr(args, "attributes_only", False):
         count = write_attribute_files(args.out)
-        print(f"object attributes of {count} videos written to {Path(args.out) / ATTRIBUTES_TEMPLATE.format(video='*')}")
+        where = Path(args.out) / ATTRIBUTES_TEMPLATE.format(video="*")
+        print(f"object attributes of {count} videos written to {where}")
         return
     match = re.fullmatch(r"(\d+)x(\d+)", args.size.strip())
     if match is None:
