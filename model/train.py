@@ -139,7 +139,7 @@ class AttributeAux:
 
     Measured (``runs/edge-13``: 3,000 clips from ``runs/edge-11`` at weight 0.5): the colour probe rose to
     46 %, but the refer head did not use it (within-frame colour AUC 0.739 against 0.754) and test HOTA
-    fell (37.11); off by default.
+    fell to 37.11 (the same clips without these heads: 40.57); off by default.
     """
 
     ATTRIBUTES = ("colour", "motion")
