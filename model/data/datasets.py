@@ -12,7 +12,7 @@ Eq. 13-14). Layouts (ARCHITECTURE.md, "Dataset layout"):
       audio-expression/<video>/<name>.mp3                 (or .wav / .flac / .ogg, same stem)
       seqmap-<split>.txt                                  optional: "name" header, "<video>+<name>" rows
       KITTI/attributes/image_02/<video>.json              optional (Echo-Synth writes it): each object's
-                                                          colour and per-frame motion
+                                                          colour, per-frame motion and position
 
   Without a seqmap the test videos are 0005, 0011 and 0013 and every other video is training.
 * Refer-KITTI: the same paths without ``audio-expression/`` (written queries only).
