@@ -63,6 +63,8 @@ __all__ = [
 
 AUDIO_EXTENSIONS = (".mp3", ".wav", ".flac", ".ogg")
 ECHO_KITTI_TEST_VIDEOS = ("0005", "0011", "0013")
+# Echo-Synth's object attribute file of a video, relative to the dataset root (``model.data.synth`` writes it).
+ATTRIBUTES_TEMPLATE = "KITTI/attributes/image_02/{video}.json"
 # JSON keys of an expression file that are not free-form metadata.
 _EXPRESSION_KEYS = ("label", "ignore", "video_name", "sentence")
 
@@ -213,7 +215,7 @@ def detect_layout(root: str | Path) -> DatasetLayout:
             audio_dir_template="audio-expression/{video}" if has_audio else None,
             first_frame_number=0,
             default_test_videos=ECHO_KITTI_TEST_VIDEOS,
-            attributes_template="KITTI/attributes/image_02/{video}.json",
+            attributes_template=ATTRIBUTES_TEMPLATE,
         )
     raise DatasetError(
         f"{root} is not a dataset root: expected KITTI/ and expression/ (Echo-KITTI, Refer-KITTI, "

@@ -52,6 +52,7 @@ from tqdm import tqdm
 from model.data.datasets import ATTRIBUTE_COLOURS as COLOURS
 from model.data.datasets import ATTRIBUTE_MOTIONS as MOTIONS  # noqa: F401
 from model.data.datasets import ATTRIBUTE_POSITIONS as POSITIONS  # noqa: F401
+from model.data.datasets import ATTRIBUTES_TEMPLATE
 from model.data.tts import NOISE_KINDS, SAMPLE_RATE_HZ, add_noise, synthesize, voice_gender
 
 CLASSES = ("car", "truck", "bus", "pedestrian", "cyclist", "motorcycle")
@@ -624,11 +625,8 @@ def _render_video(rng, num_frames: int, size_hw: tuple[int, int]):
     return condition, objects, frames, visible
 
 
-ATTRIBUTES_TEMPLATE = "KITTI/attributes/image_02/{video}.json"  # relative to the dataset root
-
-
 def _write_attributes(out: Path, video: str, objects: list[_Object], num_frames: int) -> None:
-    """The colour and per-frame motion of every object of ``video`` (layout in the module docstring)."""
+    """The colour and per-frame motion and position of every object of ``video`` (module docstring)."""
     record = {
         "colour": {str(o.obj_id): o.colour for o in objects},
         "motion": {str(o.obj_id): [o.motion[t] for t in range(num_frames)] for o in objects},
