@@ -206,9 +206,16 @@ class HeadsConfig:
     refer_head: str = "actl"  # "actl" (Eq. 12-13) or "linear" (TransRMOT's refer head)
     actl_init_temperature: float = 0.07  # e^phi at initialisation (CLIP's choice)
     prior_prob: float = 0.01  # focal-loss bias initialisation of the class and refer logits
+    # k > 0: the refer head also sees what lies inside each query's box, an MLP of the mean of k x k samples
+    # of the fused stride-8 map there, added to Q'_t before Eq. 13 normalises it (model.heads.BoxDescriptor).
+    # Not in the paper; 0 (the paper) leaves the refer head as Eq. 13 has it.
+    refer_box_grid: int = 0
 
     def validate(self, prefix: str = "heads") -> None:
         _positive(prefix, self, "num_classes")
+        if not isinstance(self.refer_box_grid, int) or isinstance(self.refer_box_grid, bool) \
+                or not 0 <= self.refer_box_grid <= 8:
+            _fail(f"{prefix}.refer_box_grid", f"must be an integer in 0..8, got {self.refer_box_grid!r}")
         _choice(prefix, self, "refer_head", ("actl", "linear"))
         if self.actl_init_temperature <= 0:
             _fail(f"{prefix}.actl_init_temperature", "must be > 0")

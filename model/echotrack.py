@@ -100,6 +100,7 @@ class EchoTrack(nn.Module):
         query_interaction: nn.Module,
         num_queries: int,
         d_model: int,
+        box_descriptor: nn.Module | None = None,
     ) -> None:
         super().__init__()
         self.backbone = backbone
@@ -112,6 +113,7 @@ class EchoTrack(nn.Module):
         self.bbox_embed = bbox_embed
         self.refer_embed = refer_embed
         self.query_interaction = query_interaction
+        self.box_descriptor = box_descriptor  # heads.refer_box_grid > 0; None: the paper's refer head
         self.num_queries = num_queries
         self.d_model = d_model
         # Detect queries (Deformable DETR): a positional and a content half per query.
@@ -191,9 +193,12 @@ class EchoTrack(nn.Module):
         hs, references = self.transformer.decode(tgt, reference_boxes, query_pos, memory, spatial_shapes)
         # hs, references: [L, B, Q, d], [L, B, Q, 4] (references before each layer's refinement)
         logits, boxes, refer = [], [], []
+        box_map = self._box_descriptor_map(fused_visual, spatial_shapes)
         for layer, (h, ref) in enumerate(zip(hs, references)):
             logits.append(self.class_embed[layer](h))  # [B, Q, C]
             boxes.append((self.bbox_embed[layer](h) + inverse_sigmoid(ref)).sigmoid())  # [B, Q, 4]
+            if box_map is not None:  # Q'_t plus what lies inside the query's box (model.heads.BoxDescriptor)
+                h = h + self.box_descriptor(box_map, boxes[-1].detach())
             refer.append(self.refer_embed[layer](h, fused_audio, audio_padding_mask))  # [B, Q]
         return FrameOutput(
             pred_logits=torch.stack(logits),
@@ -204,6 +209,13 @@ class EchoTrack(nn.Module):
             tgt=tgt,
             num_track_queries=num_tracks,
         )
+
+    def _box_descriptor_map(self, fused_visual: Tensor, spatial_shapes: list[tuple[int, int]]) -> Tensor | None:
+        """The fused stride-8 level of ``F'_v`` as a map ``[B, d, H_0, W_0]`` for the box descriptor, or None."""
+        if self.box_descriptor is None:
+            return None
+        h0, w0 = spatial_shapes[0]
+        return fused_visual[:, : h0 * w0].transpose(1, 2).reshape(fused_visual.shape[0], self.d_model, h0, w0)
 
     def _detect_queries(self, batch_size: int) -> tuple[Tensor, Tensor, Tensor]:
         query_pos, tgt = self.query_embed.weight.split(self.d_model, dim=1)  # [D, d] each
@@ -218,7 +230,7 @@ def build_echotrack(cfg) -> EchoTrack:
     from model.backbone import build_backbone, build_input_projection
     from model.deformable_transformer import build_deformable_transformer
     from model.fusion import build_fusion
-    from model.heads import build_heads
+    from model.heads import BoxDescriptor, build_heads
     from model.position_encoding import build_position_encoding
     from model.query_encoder import build_query_encoder
     from model.query_interaction import build_query_interaction
@@ -238,6 +250,8 @@ def build_echotrack(cfg) -> EchoTrack:
         query_interaction=build_query_interaction(cfg),
         num_queries=cfg.transformer.num_queries,
         d_model=cfg.transformer.d_model,
+        box_descriptor=(BoxDescriptor(cfg.transformer.d_model, cfg.heads.refer_box_grid)
+                        if cfg.heads.refer_box_grid > 0 else None),
     )
 
 

@@ -6,6 +6,10 @@
   (``model.losses.actl_loss``).
 - ``LinearReferHead`` -- the baseline refer head of TransRMOT: a linear layer on the query embedding
   (the query has seen the audio only through the fused encoder memory).
+- ``BoxDescriptor`` -- not in the paper, off unless ``heads.refer_box_grid > 0``: what lies inside each
+  query's box (a k x k grid of samples of the fused stride-8 map ``F'_v``, averaged, through an MLP whose
+  last layer starts at zero), added to ``Q'_t`` before Eq. 13 normalises it. The query embedding alone holds
+  little of an object's colour (``scripts/diagnose.py --probe-data``); the pixels under its box do.
 
 One refer head per decoder layer, so the auxiliary losses train every layer (as the class and box
 heads). The decoder sees audio only through the refer head and the fused memory (ARCHITECTURE.md).
@@ -56,6 +60,36 @@ class LinearReferHead(nn.Module):
 
     def forward(self, queries: Tensor, audio: Tensor, audio_padding_mask: Tensor | None = None) -> Tensor:
         return self.linear(queries).squeeze(-1)
+
+
+class BoxDescriptor(nn.Module):
+    """``forward(feature_map [B, d, H, W], boxes_cxcywh [B, Q, 4]) -> [B, Q, d]``.
+
+    Samples ``grid x grid`` points spread over the central ``extent`` of each (normalised) box, bilinearly
+    as the deformable attention does, averages them and maps the mean through a 2-layer MLP. The MLP's last
+    layer is zero at initialisation, so a model fine-tuned with the descriptor starts as the one without.
+    """
+
+    def __init__(self, d_model: int, grid: int, extent: float = 0.6) -> None:
+        super().__init__()
+        if grid < 1:
+            raise ValueError(f"grid must be >= 1, got {grid}")
+        self.grid = grid
+        self.register_buffer("offsets", ((torch.arange(grid) + 0.5) / grid - 0.5) * extent, persistent=False)
+        self.mlp = MLP(d_model, d_model, d_model, 2)
+        nn.init.zeros_(self.mlp.layers[-1].weight)
+        nn.init.zeros_(self.mlp.layers[-1].bias)
+
+    def forward(self, feature_map: Tensor, boxes_cxcywh: Tensor) -> Tensor:
+        batch_size, num_queries = boxes_cxcywh.shape[:2]
+        cx, cy, w, h = boxes_cxcywh.unbind(-1)  # [B, Q] each
+        xs = cx.unsqueeze(-1) + w.unsqueeze(-1) * self.offsets  # [B, Q, k]
+        ys = cy.unsqueeze(-1) + h.unsqueeze(-1) * self.offsets
+        k = self.grid
+        grid = torch.stack([xs.unsqueeze(-2).expand(-1, -1, k, -1), ys.unsqueeze(-1).expand(-1, -1, -1, k)], dim=-1)
+        grid = grid.reshape(batch_size, num_queries, k * k, 2) * 2 - 1  # grid_sample's (-1, 1) coordinates
+        sampled = F.grid_sample(feature_map, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        return self.mlp(sampled.mean(-1).transpose(1, 2))  # [B, d, Q, k*k] -> [B, Q, d]
 
 
 def make_class_embed(d_model: int, num_classes: int, prior_prob: float) -> nn.Linear:

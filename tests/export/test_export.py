@@ -156,6 +156,35 @@ def test_decoder_matches_pytorch_on_two_real_frames_with_carried_tracks(exported
     assert len(tracks) == 3
 
 
+def test_decoder_with_the_box_descriptor_matches_pytorch(exported, tmp_path):
+    """``heads.refer_box_grid``: the refer head's box samples (grid_sample on the fused stride-8 map at each
+    query's box, a dynamic number of boxes) export with the decoder."""
+    torch.manual_seed(1)
+    cfg = exported.cfg.replace(**{"heads.refer_box_grid": 2})
+    model = build_echotrack(cfg).eval()
+    with torch.no_grad():  # a descriptor that has learned something (its last layer starts at zero)
+        torch.nn.init.normal_(model.box_descriptor.mlp.layers[-1].weight, std=0.5)
+    spec = next(s for s in onnx_export.graph_specs(model, cfg) if s.name == "decoder")
+    path = onnx_export.export_graph(spec, tmp_path / spec.file)
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    audio, mask = (t.numpy() for t in _torch_audio(model, exported.wave))
+    visual, spatial_shapes = _torch_visual(model, exported.images[0])
+    with torch.inference_mode():
+        fused_visual, fused_audio = (t.numpy() for t in model.fuse(visual, torch.from_numpy(audio),
+                                                                   torch.from_numpy(mask)))
+    for num_tracks in (0, 4):
+        generator = torch.Generator().manual_seed(num_tracks)
+        tracks = TrackQueries(*(torch.randn(1, num_tracks, 32, generator=generator) for _ in range(3)),
+                              torch.rand(1, num_tracks, 4, generator=generator))
+        got = session.run(None, _decoder_feeds(fused_visual, fused_audio, mask, tracks))
+        out, want = _torch_decoder(model, spatial_shapes, fused_visual, fused_audio, mask, tracks)
+        _assert_close(got, want)
+    without = build_echotrack(exported.cfg).eval()
+    without.load_state_dict(model.state_dict(), strict=False)
+    _, plain = _torch_decoder(without, spatial_shapes, fused_visual, fused_audio, mask, tracks)
+    assert np.abs(got[2] - plain[2].numpy()).max() > 1e-3  # the descriptor changes the refer logits
+
+
 def test_graphs_pass_the_full_checker_and_the_manifest_describes_them(exported):
     manifest = exported.manifest
     assert manifest["format_version"] == 1 and manifest["opset"] == OPSET >= 18

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from model.fusion import masked_mean
-from model.heads import ACTLReferHead, LinearReferHead, build_heads
+from model.heads import ACTLReferHead, BoxDescriptor, LinearReferHead, build_heads
 from model.query_interaction import QueryInteraction
 
 
@@ -65,3 +65,53 @@ def test_query_interaction_is_permutation_equivariant(num_tracks):
         hs2 = hs.clone()
         hs2[:, 1] += 1.0
         assert not torch.allclose(qim(hs2, pos, tgt)[0][:, 0], new_tgt[:, 0])
+
+
+def test_box_descriptor_averages_the_samples_inside_each_box():
+    descriptor = BoxDescriptor(d_model=4, grid=3)
+    # an identity MLP read-out: the first layer passes the (non-negative) mean through, the last copies it
+    with torch.no_grad():
+        for layer in descriptor.mlp.layers:
+            layer.weight.copy_(torch.eye(4))
+            layer.bias.zero_()
+    fmap = torch.zeros(1, 4, 20, 40)
+    fmap[0, 0, 0:10, 0:20] = 1.0  # channel 0 lights the top-left quadrant
+    fmap[0, 1] = torch.linspace(0, 1, 40)  # channel 1 ramps left to right
+    boxes = torch.tensor([[[0.25, 0.25, 0.2, 0.2], [0.75, 0.75, 0.2, 0.2], [0.25, 0.25, 0.5, 0.5]]])
+    with torch.no_grad():
+        out = descriptor(fmap, boxes)
+    assert out.shape == (1, 3, 4)
+    assert out[0, 0, 0] == pytest.approx(1.0) and out[0, 1, 0] == pytest.approx(0.0)
+    assert out[0, 2, 0] == pytest.approx(1.0)  # samples stay in the central 60 % of the box
+    assert out[0, 0, 1] < 0.3 < 0.7 < out[0, 1, 1]  # left box sees the low end of the ramp
+    assert torch.equal(out[..., 2:], torch.zeros(1, 3, 2))
+
+
+def test_box_descriptor_starts_as_the_paper_refer_head_and_then_learns(tiny_cfg):
+    """With ``heads.refer_box_grid`` the model's outputs at initialisation are those of the same weights
+    without it (the descriptor's last layer is zero), and the refer loss reaches the descriptor."""
+    from model.echotrack import TrackQueries, build_echotrack
+
+    torch.manual_seed(0)
+    paper = build_echotrack(tiny_cfg).eval()
+    boxed = build_echotrack(tiny_cfg.replace(**{"heads.refer_box_grid": 2})).eval()
+    missing, unexpected = boxed.load_state_dict(paper.state_dict(), strict=False)
+    assert unexpected == [] and missing and all(k.startswith("box_descriptor.") for k in missing)
+    audio, mask = paper.encode_query(torch.randn(1, 8000) * 0.1, None)
+    features = paper.encode_frame(torch.randn(1, 3, tiny_cfg.input.image_height, tiny_cfg.input.image_width))
+    tracks = TrackQueries.empty(1, tiny_cfg.transformer.d_model)
+    with torch.no_grad():
+        want = paper(features, audio, mask, tracks)
+        got = boxed(features, audio, mask, tracks)
+    assert torch.equal(got.refer_logits, want.refer_logits) and torch.equal(got.pred_boxes, want.pred_boxes)
+    boxed.train()
+    boxed(features, audio, mask, tracks).refer_logits.sum().backward()
+    last = boxed.box_descriptor.mlp.layers[-1]
+    assert last.weight.grad is not None and last.weight.grad.abs().sum() > 0
+    assert boxed.box_descriptor.mlp.layers[0].weight.grad.abs().sum() == 0  # behind the zero layer, first step
+
+
+def test_refer_box_grid_is_validated(tiny_cfg):
+    for bad in (-1, 9, 2.5, True):
+        with pytest.raises(ValueError, match="heads.refer_box_grid"):
+            tiny_cfg.replace(**{"heads.refer_box_grid": bad})
