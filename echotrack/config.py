@@ -207,7 +207,7 @@ class HeadsConfig:
     actl_init_temperature: float = 0.07  # e^phi at initialisation (CLIP's choice)
     prior_prob: float = 0.01  # focal-loss bias initialisation of the class and refer logits
     # k > 0: the refer head also sees what lies inside each query's box, an MLP of the mean of k x k samples
-    # of the fused stride-8 map there, added to Q'_t before Eq. 13 normalises it (model.heads.BoxDescriptor).
+    # of the fused stride-8 map there, added to the unit-norm Q'_t before Eq. 13 (model.heads.BoxDescriptor).
     # Not in the paper; 0 (the paper) leaves the refer head as Eq. 13 has it.
     refer_box_grid: int = 0
 

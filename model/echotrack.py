@@ -23,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from model.deformable_transformer import DeformableTransformer, inverse_sigmoid
@@ -197,8 +198,8 @@ class EchoTrack(nn.Module):
         for layer, (h, ref) in enumerate(zip(hs, references)):
             logits.append(self.class_embed[layer](h))  # [B, Q, C]
             boxes.append((self.bbox_embed[layer](h) + inverse_sigmoid(ref)).sigmoid())  # [B, Q, 4]
-            if box_map is not None:  # Q'_t plus what lies inside the query's box (model.heads.BoxDescriptor)
-                h = h + self.box_descriptor(box_map, boxes[-1].detach())
+            if box_map is not None:  # Norm(Q'_t) plus what lies inside the query's box (model.heads.BoxDescriptor)
+                h = F.normalize(h, dim=-1) + self.box_descriptor(box_map, boxes[-1].detach())
             refer.append(self.refer_embed[layer](h, fused_audio, audio_padding_mask))  # [B, Q]
         return FrameOutput(
             pred_logits=torch.stack(logits),

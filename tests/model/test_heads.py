@@ -103,7 +103,8 @@ def test_box_descriptor_starts_as_the_paper_refer_head_and_then_learns(tiny_cfg)
     with torch.no_grad():
         want = paper(features, audio, mask, tracks)
         got = boxed(features, audio, mask, tracks)
-    assert torch.equal(got.refer_logits, want.refer_logits) and torch.equal(got.pred_boxes, want.pred_boxes)
+    assert torch.equal(got.pred_boxes, want.pred_boxes)
+    assert torch.allclose(got.refer_logits, want.refer_logits, atol=1e-5, rtol=0)  # Norm(Norm(x)) = Norm(x)
     boxed.train()
     boxed(features, audio, mask, tracks).refer_logits.sum().backward()
     last = boxed.box_descriptor.mlp.layers[-1]
