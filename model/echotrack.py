@@ -211,12 +211,14 @@ class EchoTrack(nn.Module):
             num_track_queries=num_tracks,
         )
 
-    def _box_descriptor_map(self, fused_visual: Tensor, spatial_shapes: list[tuple[int, int]]) -> Tensor | None:
-        """The fused stride-8 level of ``F'_v`` as a map ``[B, d, H_0, W_0]`` for the box descriptor, or None."""
-        if self.box_descriptor is None:
-            return None
+    def stride8_map(self, fused_visual: Tensor, spatial_shapes: list[tuple[int, int]]) -> Tensor:
+        """The first (stride-8) level of the flattened ``F'_v [B, N, d]`` as a map ``[B, d, H_0, W_0]``."""
         h0, w0 = spatial_shapes[0]
         return fused_visual[:, : h0 * w0].transpose(1, 2).reshape(fused_visual.shape[0], self.d_model, h0, w0)
+
+    def _box_descriptor_map(self, fused_visual: Tensor, spatial_shapes: list[tuple[int, int]]) -> Tensor | None:
+        """The map the box descriptor samples, or None without one."""
+        return None if self.box_descriptor is None else self.stride8_map(fused_visual, spatial_shapes)
 
     def _detect_queries(self, batch_size: int) -> tuple[Tensor, Tensor, Tensor]:
         query_pos, tgt = self.query_embed.weight.split(self.d_model, dim=1)  # [D, d] each

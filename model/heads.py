@@ -82,7 +82,8 @@ class BoxDescriptor(nn.Module):
         nn.init.zeros_(self.mlp.layers[-1].weight)
         nn.init.zeros_(self.mlp.layers[-1].bias)
 
-    def forward(self, feature_map: Tensor, boxes_cxcywh: Tensor) -> Tensor:
+    def pool(self, feature_map: Tensor, boxes_cxcywh: Tensor) -> Tensor:
+        """The mean of the ``grid x grid`` samples in each box, before the MLP: ``[B, Q, d]``."""
         batch_size, num_queries = boxes_cxcywh.shape[:2]
         cx, cy, w, h = boxes_cxcywh.unbind(-1)  # [B, Q] each
         xs = cx.unsqueeze(-1) + w.unsqueeze(-1) * self.offsets  # [B, Q, k]
@@ -91,7 +92,10 @@ class BoxDescriptor(nn.Module):
         grid = torch.stack([xs.unsqueeze(-2).expand(-1, -1, k, -1), ys.unsqueeze(-1).expand(-1, -1, -1, k)], dim=-1)
         grid = grid.reshape(batch_size, num_queries, k * k, 2) * 2 - 1  # grid_sample's (-1, 1) coordinates
         sampled = F.grid_sample(feature_map, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        return self.mlp(sampled.mean(-1).transpose(1, 2))  # [B, d, Q, k*k] -> [B, Q, d]
+        return sampled.mean(-1).transpose(1, 2)  # [B, d, Q, k*k] -> [B, Q, d]
+
+    def forward(self, feature_map: Tensor, boxes_cxcywh: Tensor) -> Tensor:
+        return self.mlp(self.pool(feature_map, boxes_cxcywh))
 
 
 def make_class_embed(d_model: int, num_classes: int, prior_prob: float) -> nn.Linear:

@@ -33,15 +33,22 @@ from model.box_ops import box_cxcywh_to_xyxy, box_iou
 from model.data.datasets import build_clip_dataset
 from model.data.synth import sentence_attributes
 from model.echotrack import TrackQueries
+from model.heads import BoxDescriptor
 from model.speech_warmup import roc_auc
 from model.train import load_trained, query_inputs
+
+PROBE_SOURCES = ("query", "box")
+PROBE_LABELS = {"query": "query embeddings", "box": "stride-8 map pooled in the box"}
+_BOX_POOL = BoxDescriptor(1, grid=3)  # only its pool(): the sampling is independent of the width
 
 
 @torch.no_grad()
 def _frames(model, dataset, clips: int, seed: int):
-    """For ``clips`` sampled one-frame items with objects: ``(item, targets, scores [Q], refer [Q], hs [Q, d],
+    """For ``clips`` sampled one-frame items with objects: ``(item, targets, scores [Q], refer [Q], embeddings,
     best)`` where ``best[g]`` is the detect query that localises object ``g`` (IoU > 0.5, highest class
-    score), or None."""
+    score), or None, and ``embeddings`` holds ``[Q, d]`` per :data:`PROBE_SOURCES`: ``"query"``, the last
+    decoder layer's ``Q'_t``; ``"box"``, the fused stride-8 map pooled in each query's box as the refer
+    head's box descriptor pools it (``model.heads.BoxDescriptor.pool``, 3 x 3 samples)."""
     order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))[:clips].tolist()
     for i in order:
         item = dataset[i]
@@ -49,14 +56,18 @@ def _frames(model, dataset, clips: int, seed: int):
         if len(targets["labels"]) == 0:
             continue
         audio, mask = model.encode_query(*query_inputs(model, item))
-        out = model(model.encode_frame(item["images"][:1]), audio, mask, TrackQueries.empty(1, model.d_model))
+        visual, spatial_shapes = model.flatten_frame(model.encode_frame(item["images"][:1]))
+        fused_visual, fused_audio = model.fuse(visual, audio, mask)
+        out = model.decode(fused_visual, fused_audio, mask, TrackQueries.empty(1, model.d_model), spatial_shapes)
+        embeddings = {"query": out.hs[0], "box": _BOX_POOL.pool(model.stride8_map(fused_visual, spatial_shapes),
+                                                                 out.pred_boxes[-1])[0]}
         scores = out.pred_logits[-1, 0].sigmoid().max(-1).values  # [Q]
         iou = box_iou(box_cxcywh_to_xyxy(out.pred_boxes[-1, 0]), box_cxcywh_to_xyxy(targets["boxes_cxcywh"]))[0]
         best = []
         for g in range(iou.shape[1]):  # iou: [Q, G]
             candidates = (iou[:, g] > 0.5).nonzero().flatten()
             best.append(int(candidates[scores[candidates].argmax()]) if len(candidates) else None)
-        yield item, targets, scores, out.refer_logits[-1, 0].sigmoid(), out.hs[0], best
+        yield item, targets, scores, out.refer_logits[-1, 0].sigmoid(), embeddings, best
 
 
 @torch.no_grad()
@@ -124,13 +135,15 @@ def _single_difference_pairs(targets: dict, refer: torch.Tensor, best: list) -> 
     return wins
 
 
-def _embeddings(model, dataset, clips: int, seed: int) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Query embeddings ``[N, d]`` of the localised objects, and their attribute ids ``{name: [N]}`` (-1 unknown)."""
+def _embeddings(model, dataset, clips: int, seed: int, source: str = "query"
+                ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """``source`` embeddings ``[N, d]`` of the localised objects, and their attribute ids ``{name: [N]}``
+    (-1 unknown)."""
     rows, labels = [], {"colour": [], "motion": []}
-    for _, targets, _, _, hs, best in _frames(model, dataset, clips, seed):
+    for _, targets, _, _, embeddings, best in _frames(model, dataset, clips, seed):
         for g, q in enumerate(best):
             if q is not None:
-                rows.append(hs[q])
+                rows.append(embeddings[source][q])
                 for name in labels:
                     labels[name].append(int(targets[f"{name}_ids"][g]))
     if not rows:
@@ -171,17 +184,21 @@ def linear_probe(train_x: torch.Tensor, train_y: torch.Tensor, test_x: torch.Ten
 
 @torch.no_grad()
 def probe_embeddings(run: str, probe_data: str, data: str, split: str = "test", probe_clips: int = 700,
-                     clips: int = 300, seed: int = 0) -> dict[str, dict[str, float]]:
+                     clips: int = 300, seed: int = 0, source: str = "query") -> dict[str, dict[str, float]]:
     """What the decoder's query embeddings ``Q'_t`` (the ``Z_t`` of Eq. 13 before normalising) hold: linear
     probes of each localised object's colour and motion, fitted on ``probe_data``'s training split and
     scored on ``data``'s ``split``. Both need Echo-Synth's object attribute files. The cosine refer score
-    can only match a spoken attribute that the embedding carries."""
+    can only match a spoken attribute that the embedding carries. ``source="box"`` probes instead what the
+    refer head's box descriptor would see (:func:`_frames`)."""
+    if source not in PROBE_SOURCES:
+        raise ValueError(f"source must be one of {PROBE_SOURCES}, got {source!r}")
     from model.data.datasets import ATTRIBUTE_COLOURS, ATTRIBUTE_MOTIONS
 
     model, cfg = load_trained(run)
     one_frame = cfg.replace(**{"train.clip_frames": 1})
-    train_x, train_y = _embeddings(model, build_clip_dataset(one_frame, probe_data, "train"), probe_clips, seed)
-    test_x, test_y = _embeddings(model, build_clip_dataset(one_frame, data, split), clips, seed)
+    train_x, train_y = _embeddings(model, build_clip_dataset(one_frame, probe_data, "train"), probe_clips, seed,
+                                   source)
+    test_x, test_y = _embeddings(model, build_clip_dataset(one_frame, data, split), clips, seed, source)
     widths = {"colour": len(ATTRIBUTE_COLOURS), "motion": len(ATTRIBUTE_MOTIONS)}
     return {name: linear_probe(train_x, train_y[name], test_x, test_y[name], widths[name]) for name in widths}
 
@@ -207,6 +224,9 @@ def main() -> None:
                    help="also fit linear probes of colour and motion on the query embeddings of this dataset's "
                         "training split (Echo-Synth, with its attribute files) and score them on --data")
     p.add_argument("--probe-clips", type=int, default=700, help="training frames for the probes")
+    p.add_argument("--probe-source", choices=PROBE_SOURCES, action="append", default=None,
+                   help="what to probe: query (the decoder's query embeddings, default) or box (the fused "
+                        "stride-8 map pooled in each query's box); repeatable")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     r = diagnose(args.run, args.data, args.split, args.clips)
@@ -221,9 +241,10 @@ def main() -> None:
     if any(n for _, n in r["refer_auc_pairs_differing_only_in"].values()):
         print("pairs that differ in one attribute only (attribute files): ROC AUC " + ", ".join(
             f"{k} {a:.3f} ({n})" for k, (a, n) in r["refer_auc_pairs_differing_only_in"].items()))
-    if args.probe_data:
-        probes = probe_embeddings(args.run, args.probe_data, args.data, args.split, args.probe_clips, args.clips)
-        print("query embeddings, linear probe accuracy (test / train; majority): " + ", ".join(
+    for source in (args.probe_source or ["query"]) if args.probe_data else []:
+        probes = probe_embeddings(args.run, args.probe_data, args.data, args.split, args.probe_clips, args.clips,
+                                  source=source)
+        print(f"{PROBE_LABELS[source]}, linear probe accuracy (test / train; majority): " + ", ".join(
             f"{k} {v['test']:.3f} / {v['train']:.3f} ({v['majority']:.3f})" for k, v in probes.items())
             + f"; {probes['colour']['n_train']} training and {probes['colour']['n_test']} test objects")
 

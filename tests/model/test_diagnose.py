@@ -4,6 +4,7 @@ import importlib.util
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from echotrack.config import load_config
@@ -63,11 +64,14 @@ def test_probe_embeddings_of_an_untrained_model(synth_data, tmp_path):
     cfg = load_config("tiny")
     torch.save({"model": build_echotrack(cfg).state_dict(), "config": cfg.to_dict(), "epoch": 0},
                tmp_path / "model.pt")
-    r = diagnose_mod.probe_embeddings(str(tmp_path / "model.pt"), str(synth_data), str(synth_data),
-                                      probe_clips=4, clips=4)
-    assert set(r) == {"colour", "motion"}
-    for v in r.values():  # nan when an untrained model localises nothing
-        assert v["test"] != v["test"] or 0.0 <= v["test"] <= 1.0
+    for source in diagnose_mod.PROBE_SOURCES:
+        r = diagnose_mod.probe_embeddings(str(tmp_path / "model.pt"), str(synth_data), str(synth_data),
+                                          probe_clips=4, clips=4, source=source)
+        assert set(r) == {"colour", "motion"}
+        for v in r.values():  # nan when an untrained model localises nothing
+            assert v["test"] != v["test"] or 0.0 <= v["test"] <= 1.0
+    with pytest.raises(ValueError, match="source"):
+        diagnose_mod.probe_embeddings(str(tmp_path / "model.pt"), str(synth_data), str(synth_data), source="pixels")
 
 
 def test_pairs_differing_in_one_attribute_only():
