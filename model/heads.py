@@ -10,8 +10,9 @@
   query's box (a k x k grid of samples of the fused stride-8 map ``F'_v``, averaged, through an MLP whose
   last layer starts at zero), added to the unit-norm ``Q'_t``: ``Z_t = Norm(Norm(Q'_t) + D_t)`` in Eq. 13,
   which is the paper's ``Z_t`` while ``D_t = 0``. (Added to ``Q'_t`` itself, whose norm is ~12 in the edge
-  model, the descriptor stayed at 2 % of it after 3,000 clips and changed nothing.) The query embedding
-  alone holds little of an object's colour (``scripts/diagnose.py --probe-data``).
+  model, the descriptor stayed at 2 % of it after 3,000 clips and the losses matched a run without it.)
+  The query embedding alone holds little of an object's colour, the map under its box more
+  (``scripts/diagnose.py --probe-data ... --probe-source query --probe-source box``).
 
 One refer head per decoder layer, so the auxiliary losses train every layer (as the class and box
 heads). The decoder sees audio only through the refer head and the fused memory (ARCHITECTURE.md).
