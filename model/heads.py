@@ -78,25 +78,32 @@ class BoxDescriptor(nn.Module):
         if grid < 1:
             raise ValueError(f"grid must be >= 1, got {grid}")
         self.grid = grid
-        self.register_buffer("offsets", ((torch.arange(grid) + 0.5) / grid - 0.5) * extent, persistent=False)
+        self.register_buffer("offsets", box_offsets(grid, extent), persistent=False)
         self.mlp = MLP(d_model, d_model, d_model, 2)
         nn.init.zeros_(self.mlp.layers[-1].weight)
         nn.init.zeros_(self.mlp.layers[-1].bias)
 
-    def pool(self, feature_map: Tensor, boxes_cxcywh: Tensor) -> Tensor:
-        """The mean of the ``grid x grid`` samples in each box, before the MLP: ``[B, Q, d]``."""
-        batch_size, num_queries = boxes_cxcywh.shape[:2]
-        cx, cy, w, h = boxes_cxcywh.unbind(-1)  # [B, Q] each
-        xs = cx.unsqueeze(-1) + w.unsqueeze(-1) * self.offsets  # [B, Q, k]
-        ys = cy.unsqueeze(-1) + h.unsqueeze(-1) * self.offsets
-        k = self.grid
-        grid = torch.stack([xs.unsqueeze(-2).expand(-1, -1, k, -1), ys.unsqueeze(-1).expand(-1, -1, -1, k)], dim=-1)
-        grid = grid.reshape(batch_size, num_queries, k * k, 2) * 2 - 1  # grid_sample's (-1, 1) coordinates
-        sampled = F.grid_sample(feature_map, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        return sampled.mean(-1).transpose(1, 2)  # [B, d, Q, k*k] -> [B, Q, d]
-
     def forward(self, feature_map: Tensor, boxes_cxcywh: Tensor) -> Tensor:
-        return self.mlp(self.pool(feature_map, boxes_cxcywh))
+        return self.mlp(pool_boxes(feature_map, boxes_cxcywh, self.offsets))
+
+
+def box_offsets(grid: int, extent: float = 0.6) -> Tensor:
+    """Where :func:`pool_boxes` samples along each box side, as fractions of it around the centre: ``[grid]``."""
+    return ((torch.arange(grid) + 0.5) / grid - 0.5) * extent
+
+
+def pool_boxes(feature_map: Tensor, boxes_cxcywh: Tensor, offsets: Tensor) -> Tensor:
+    """The mean of ``k x k`` bilinear samples (``k = len(offsets)``) of ``feature_map [B, d, H, W]`` in each
+    normalised box of ``boxes_cxcywh [B, Q, 4]``: ``[B, Q, d]`` (:class:`BoxDescriptor` before its MLP)."""
+    batch_size, num_queries = boxes_cxcywh.shape[:2]
+    cx, cy, w, h = boxes_cxcywh.unbind(-1)  # [B, Q] each
+    xs = cx.unsqueeze(-1) + w.unsqueeze(-1) * offsets  # [B, Q, k]
+    ys = cy.unsqueeze(-1) + h.unsqueeze(-1) * offsets
+    k = offsets.shape[0]
+    grid = torch.stack([xs.unsqueeze(-2).expand(-1, -1, k, -1), ys.unsqueeze(-1).expand(-1, -1, -1, k)], dim=-1)
+    grid = grid.reshape(batch_size, num_queries, k * k, 2) * 2 - 1  # grid_sample's (-1, 1) coordinates
+    sampled = F.grid_sample(feature_map, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return sampled.mean(-1).transpose(1, 2)  # [B, d, Q, k*k] -> [B, Q, d]
 
 
 def make_class_embed(d_model: int, num_classes: int, prior_prob: float) -> nn.Linear:

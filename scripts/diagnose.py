@@ -33,13 +33,13 @@ from model.box_ops import box_cxcywh_to_xyxy, box_iou
 from model.data.datasets import build_clip_dataset
 from model.data.synth import sentence_attributes
 from model.echotrack import TrackQueries
-from model.heads import BoxDescriptor
+from model.heads import box_offsets, pool_boxes
 from model.speech_warmup import roc_auc
 from model.train import load_trained, query_inputs
 
 PROBE_SOURCES = ("query", "box")
 PROBE_LABELS = {"query": "query embeddings", "box": "stride-8 map pooled in the box"}
-_BOX_POOL = BoxDescriptor(1, grid=3)  # only its pool(): the sampling is independent of the width
+_BOX_OFFSETS = box_offsets(3)  # the 3 x 3 samples of heads.refer_box_grid = 3
 
 
 @torch.no_grad()
@@ -48,7 +48,7 @@ def _frames(model, dataset, clips: int, seed: int):
     best)`` where ``best[g]`` is the detect query that localises object ``g`` (IoU > 0.5, highest class
     score), or None, and ``embeddings`` holds ``[Q, d]`` per :data:`PROBE_SOURCES`: ``"query"``, the last
     decoder layer's ``Q'_t``; ``"box"``, the fused stride-8 map pooled in each query's box as the refer
-    head's box descriptor pools it (``model.heads.BoxDescriptor.pool``, 3 x 3 samples)."""
+    head's box descriptor pools it (``model.heads.pool_boxes``, 3 x 3 samples)."""
     order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))[:clips].tolist()
     for i in order:
         item = dataset[i]
@@ -59,8 +59,8 @@ def _frames(model, dataset, clips: int, seed: int):
         visual, spatial_shapes = model.flatten_frame(model.encode_frame(item["images"][:1]))
         fused_visual, fused_audio = model.fuse(visual, audio, mask)
         out = model.decode(fused_visual, fused_audio, mask, TrackQueries.empty(1, model.d_model), spatial_shapes)
-        embeddings = {"query": out.hs[0], "box": _BOX_POOL.pool(model.stride8_map(fused_visual, spatial_shapes),
-                                                                 out.pred_boxes[-1])[0]}
+        box_map = model.stride8_map(fused_visual, spatial_shapes)
+        embeddings = {"query": out.hs[0], "box": pool_boxes(box_map, out.pred_boxes[-1], _BOX_OFFSETS)[0]}
         scores = out.pred_logits[-1, 0].sigmoid().max(-1).values  # [Q]
         iou = box_iou(box_cxcywh_to_xyxy(out.pred_boxes[-1, 0]), box_cxcywh_to_xyxy(targets["boxes_cxcywh"]))[0]
         best = []
