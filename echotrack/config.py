@@ -257,9 +257,16 @@ class TrackerConfig:
     miss_tolerance_frames: int = 5  # a track ends after this many consecutive misses
     max_tracks: int = 100  # cap on live track queries carried to the next frame
     refer_momentum: float = 0.0  # > 0: a track's refer score is a moving average (echotrack/tracking.py)
+    # class score for a live track to be reported; None: det_threshold (MOTR). Between keep and det: hysteresis
+    report_threshold: float | None = None
 
     def validate(self, prefix: str = "tracker") -> None:
         _unit_interval(prefix, self, "det_threshold", "refer_threshold", "keep_threshold")
+        if self.report_threshold is not None:
+            _unit_interval(prefix, self, "report_threshold")
+            if self.report_threshold < self.keep_threshold:
+                _fail(f"{prefix}.report_threshold", f"must be >= keep_threshold ({self.keep_threshold}), "
+                      f"got {self.report_threshold!r}")
         if not isinstance(self.refer_momentum, (int, float)) or not 0.0 <= self.refer_momentum < 1.0:
             _fail(f"{prefix}.refer_momentum", f"must be in [0, 1), got {self.refer_momentum!r}")
         _positive(prefix, self, "miss_tolerance_frames", "max_tracks")

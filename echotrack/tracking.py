@@ -8,8 +8,11 @@ Rules (paper Sec. 5.2; MOTR's runtime tracker, as in the reference code):
 - a detect query whose class score is ``>= det_threshold`` is born as a new track with a fresh ID;
 - a live track whose class score falls below ``keep_threshold`` counts a miss; after
   ``miss_tolerance_frames`` consecutive misses it ends; a score at or above it resets the count;
-- a track is *reported* for a frame when its class score is ``> det_threshold`` and its refer score
-  ``> refer_threshold`` (the paper's 0.7 / 0.5): the referred objects of that frame.
+- a track is *reported* for a frame when its class score is ``> report_threshold`` (by default the
+  ``det_threshold``, as in MOTR) and its refer score ``> refer_threshold`` (the paper's 0.7 / 0.5): the
+  referred objects of that frame. A ``report_threshold`` between ``keep_threshold`` and ``det_threshold``
+  is a hysteresis: an object must score ``det_threshold`` to be born but, once tracked, is reported down to
+  ``report_threshold``.
 - optionally (``refer_momentum > 0``; 0, the paper's rule, by default) the refer score that decides is
   the track's exponential moving average ``s_t = m s_(t-1) + (1 - m) r_t``, started at the birth
   frame's ``r``: one frame's doubt about a tracked object no longer flips it out of the referred set,
@@ -17,6 +20,12 @@ Rules (paper Sec. 5.2; MOTR's runtime tracker, as in the reference code):
 
 Track queries of every live track (referred or not) are carried to the next frame, so an object
 keeps its ID when the sentence starts or stops applying to it (a car that starts turning left).
+
+The reporting rule (the last two points) is ``ReferFilter``. It never changes which tracks live, so the
+decoder's inputs do not depend on it: every frame's ``LifecycleStep.observations`` (each live track's
+class score, raw refer score and box) replayed through another ``ReferFilter`` gives exactly what a run
+with that filter's settings reports (``scripts/tune_thresholds.py`` tunes it that way, one model pass per
+birth threshold).
 """
 
 from __future__ import annotations
@@ -55,6 +64,58 @@ class ReferredTrack:
 
 
 @dataclass
+class TrackObservation:
+    """One live track in one frame, before the reporting rule: what ``ReferFilter`` decides on."""
+
+    track_id: int
+    box_cxcywh: np.ndarray  # normalised to the frame, shape [4]
+    score: float  # class score
+    refer_raw: float  # this frame's refer probability (not smoothed)
+    born: bool  # born this frame (starts the moving average)
+
+
+class ReferFilter:
+    """Which live tracks are reported as referred in a frame (the paper's Sec. 5.2 output rule).
+
+    A track is reported when its class score is ``> report_threshold`` and its refer score ``>
+    refer_threshold``; with ``refer_momentum = m > 0`` that refer score is the track's moving average
+    ``s_t = m s_(t-1) + (1 - m) r_t``, started at the birth frame's ``r``. The averages of tracks that are
+    no longer observed are dropped.
+    """
+
+    def __init__(self, report_threshold: float = 0.7, refer_threshold: float = 0.5,
+                 refer_momentum: float = 0.0) -> None:
+        if not 0.0 <= refer_momentum < 1.0:
+            raise ValueError(f"refer_momentum must be in [0, 1), got {refer_momentum}")
+        self.report_threshold = report_threshold
+        self.refer_threshold = refer_threshold
+        self.refer_momentum = refer_momentum
+        self._smoothed: dict[int, float] = {}
+
+    def __call__(self, observations: list[TrackObservation]) -> list[ReferredTrack]:
+        momentum = self.refer_momentum
+        smoothed: dict[int, float] = {}
+        referred = []
+        for obs in observations:
+            previous = self._smoothed.get(obs.track_id)
+            s = obs.refer_raw if obs.born or previous is None else momentum * previous + (1 - momentum) * obs.refer_raw
+            smoothed[obs.track_id] = s
+            if obs.score > self.report_threshold and s > self.refer_threshold:
+                referred.append(ReferredTrack(obs.track_id, obs.box_cxcywh.copy(), obs.score, s))
+        self._smoothed = smoothed
+        return referred
+
+    def smoothed(self, track_id: int) -> float:
+        """The refer score that decided for ``track_id`` in the last frame (0 if it was not observed)."""
+        return self._smoothed.get(track_id, 0.0)
+
+
+def replay(observations: list[list[TrackObservation]], refer_filter: ReferFilter) -> list[list[ReferredTrack]]:
+    """The referred tracks of every frame of one recorded (stream, query) under another reporting rule."""
+    return [refer_filter(frame) for frame in observations]
+
+
+@dataclass
 class LifecycleStep:
     """What the lifecycle decided for one frame.
 
@@ -64,6 +125,7 @@ class LifecycleStep:
 
     keep_query_idx: np.ndarray  # [T_next] int64
     referred: list[ReferredTrack] = field(default_factory=list)
+    observations: list[TrackObservation] = field(default_factory=list)  # every live track, in query order
     born: list[int] = field(default_factory=list)
     ended: list[int] = field(default_factory=list)
 
@@ -73,7 +135,8 @@ class TrackLifecycle:
 
     Args:
         det_threshold: class score for a detect query to start a track, and (strictly above) for a
-            track to be reported. Higher: fewer false tracks, later births. Paper: 0.7.
+            track to be reported unless ``report_threshold`` is given. Higher: fewer false tracks, later
+            births. Paper: 0.7.
         refer_threshold: refer score (strictly above) for a reported track to count as referred.
             Paper: 0.5.
         keep_threshold: a live track below this class score counts a miss. Lower keeps tracks through
@@ -84,6 +147,8 @@ class TrackLifecycle:
         max_tracks: most live tracks carried; the weakest births are refused beyond it (bounds the
             decoder's dynamic query count and so its memory).
         id_counter: source of new IDs; inject one to share a counter, default counts from 1.
+        report_threshold: class score (strictly above) for a live track to be reported; None (MOTR's
+            rule) means ``det_threshold``. Must lie in ``[keep_threshold, 1]``.
     """
 
     def __init__(
@@ -95,23 +160,27 @@ class TrackLifecycle:
         max_tracks: int = 100,
         id_counter: Iterator[int] | None = None,
         refer_momentum: float = 0.0,
+        report_threshold: float | None = None,
     ) -> None:
         if not 0.0 <= keep_threshold <= det_threshold <= 1.0:
             raise ValueError(
                 f"need 0 <= keep_threshold ({keep_threshold}) <= det_threshold ({det_threshold}) <= 1"
             )
-        if not 0.0 <= refer_momentum < 1.0:
-            raise ValueError(f"refer_momentum must be in [0, 1), got {refer_momentum}")
+        report_threshold = det_threshold if report_threshold is None else report_threshold
+        if not keep_threshold <= report_threshold <= 1.0:
+            raise ValueError(
+                f"need keep_threshold ({keep_threshold}) <= report_threshold ({report_threshold}) <= 1"
+            )
         if miss_tolerance_frames < 1:
             raise ValueError(f"miss_tolerance_frames must be >= 1, got {miss_tolerance_frames}")
         self.det_threshold = det_threshold
-        self.refer_threshold = refer_threshold
         self.keep_threshold = keep_threshold
         self.miss_tolerance_frames = miss_tolerance_frames
         self.max_tracks = max_tracks
-        self.refer_momentum = refer_momentum
+        self.refer_filter = ReferFilter(report_threshold, refer_threshold, refer_momentum)
         self._id_counter = id_counter if id_counter is not None else itertools.count(1)
         self.tracks: list[Track] = []  # one per carried track query, in query order
+        self.last_step: LifecycleStep | None = None  # what step() decided last (its observations: replay)
 
     @classmethod
     def from_config(cls, tracker_cfg, id_counter: Iterator[int] | None = None) -> TrackLifecycle:
@@ -124,6 +193,7 @@ class TrackLifecycle:
             max_tracks=tracker_cfg.max_tracks,
             id_counter=id_counter,
             refer_momentum=getattr(tracker_cfg, "refer_momentum", 0.0),
+            report_threshold=getattr(tracker_cfg, "report_threshold", None),
         )
 
     @property
@@ -132,6 +202,20 @@ class TrackLifecycle:
 
     def reset(self) -> None:
         self.tracks = []
+        self.last_step = None
+        self.refer_filter = ReferFilter(self.report_threshold, self.refer_threshold, self.refer_momentum)
+
+    @property
+    def refer_threshold(self) -> float:
+        return self.refer_filter.refer_threshold
+
+    @property
+    def report_threshold(self) -> float:
+        return self.refer_filter.report_threshold
+
+    @property
+    def refer_momentum(self) -> float:
+        return self.refer_filter.refer_momentum
 
     def step_logits(self, class_logits: np.ndarray, refer_logits: np.ndarray,
                     boxes_cxcywh: np.ndarray) -> LifecycleStep:
@@ -188,16 +272,17 @@ class TrackLifecycle:
             kept_tracks.append(track)
             step.born.append(track.track_id)
 
-        m = self.refer_momentum
-        for i, track in zip(keep, kept_tracks):
-            r = float(refer_scores[i])
-            track.refer_score = r if track.age_frames == 0 else m * track.refer_score + (1 - m) * r  # 0: born
-            if scores[i] > self.det_threshold and track.refer_score > self.refer_threshold:
-                step.referred.append(
-                    ReferredTrack(track.track_id, boxes_cxcywh[i].copy(), float(scores[i]), track.refer_score)
-                )
+        step.observations = [
+            TrackObservation(track.track_id, boxes_cxcywh[i].copy(), float(scores[i]), float(refer_scores[i]),
+                             born=track.age_frames == 0)
+            for i, track in zip(keep, kept_tracks)
+        ]
+        step.referred = self.refer_filter(step.observations)
+        for track in kept_tracks:
+            track.refer_score = self.refer_filter.smoothed(track.track_id)
         self.tracks = kept_tracks
         step.keep_query_idx = np.asarray(keep, dtype=np.int64)
+        self.last_step = step
         return step
 
 

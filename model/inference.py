@@ -73,10 +73,42 @@ class TorchTracker:
 
 
 
-def predict_split(tracker: TorchTracker, root, split: str, pred_dir, progress: bool = True) -> list[str]:
+def mot_rows(frame: int, referred: list[ReferredTrack], image_wh: tuple[int, int]) -> list[list]:
+    """MOT rows (``frame,id,x,y,w,h,1,1,1``, pixels, 1-based ``frame``) of one frame's referred tracks."""
+    rows = []
+    for r in referred:
+        x0, y0, x1, y1 = box_cxcywh_to_xyxy_px(r.box_cxcywh, image_wh)[0].tolist()
+        rows.append([frame, r.track_id, x0, y0, x1 - x0, y1 - y0, 1, 1, 1])
+    return rows
+
+
+def write_replayed(recorded: dict[str, dict], pred_dir, report_threshold: float, refer_threshold: float,
+                   refer_momentum: float) -> None:
+    """MOT files of ``predict_split(..., record=recorded)``'s sequences under another reporting rule: a
+    fresh ``echotrack.tracking.ReferFilter`` with these settings replays each sequence's observations.
+    Equal to a run with that rule (``tests/echotrack/test_tracking.py``, ``tests/model/test_inference.py``)."""
+    from pathlib import Path
+
+    from echotrack.tracking import ReferFilter, replay
+    from model.evaluation import write_mot
+
+    for key, rec in recorded.items():
+        rows = []
+        refer_filter = ReferFilter(report_threshold, refer_threshold, refer_momentum)
+        for frame, referred in enumerate(replay(rec["frames"], refer_filter)):
+            rows += mot_rows(frame + 1, referred, rec["image_wh"])
+        write_mot(Path(pred_dir) / f"{key}.txt", rows)
+
+
+def predict_split(tracker: TorchTracker, root, split: str, pred_dir, progress: bool = True,
+                  record: dict[str, dict] | None = None) -> list[str]:
     """Track every (video, expression) of ``split`` and write ``<pred_dir>/<video>+<expression>.txt``
     in MOT format (``frame,id,x,y,w,h,1,1,1``, pixels, 1-based frames). All expressions of a video run
-    together, so each frame goes through the backbone once. Returns the sequence names written."""
+    together, so each frame goes through the backbone once. Returns the sequence names written.
+
+    ``record``, a dict, receives per sequence ``{"image_wh": (w, h), "frames": [observations, ...]}``: every
+    frame's live tracks before the reporting rule (``LifecycleStep.observations``), for
+    :func:`write_replayed`. ``tracker`` is a ``TorchTracker`` or ``service.engine.EngineTracker``."""
     from pathlib import Path
 
     from tqdm import tqdm
@@ -110,9 +142,10 @@ def predict_split(tracker: TorchTracker, root, split: str, pred_dir, progress: b
             rgb = read_image(layout.image_path(video, frame))
             height, width = rgb.shape[:2]
             for key, referred in tracker.step(rgb).items():
-                for r in referred:
-                    x0, y0, x1, y1 = box_cxcywh_to_xyxy_px(r.box_cxcywh, (width, height))[0].tolist()
-                    rows[key].append([frame + 1, r.track_id, x0, y0, x1 - x0, y1 - y0, 1, 1, 1])
+                rows[key] += mot_rows(frame + 1, referred, (width, height))
+                if record is not None:
+                    rec = record.setdefault(key, {"image_wh": (width, height), "frames": []})
+                    rec["frames"].append(tracker.queries[key].lifecycle.last_step.observations)
             bar.update(1)
         for key, seq_rows in rows.items():
             write_mot(pred_dir / f"{key}.txt", seq_rows)

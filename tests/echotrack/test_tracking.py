@@ -3,7 +3,8 @@ import itertools
 import numpy as np
 import pytest
 
-from echotrack.tracking import TrackLifecycle, box_cxcywh_to_xyxy_px, sigmoid
+from echotrack.config import TrackerConfig
+from echotrack.tracking import ReferFilter, TrackLifecycle, box_cxcywh_to_xyxy_px, replay, sigmoid
 
 
 def _boxes(n):
@@ -76,3 +77,51 @@ def test_refer_momentum_smooths_the_deciding_score():
     assert paper.step(np.array([0.9, 0.0]), np.array([0.2, 0.0]), _boxes(2)).referred == []
     with pytest.raises(ValueError, match="refer_momentum"):
         TrackLifecycle(refer_momentum=1.0)
+
+
+def test_report_threshold_is_a_hysteresis_below_the_birth_threshold():
+    born_then_weaker = [(np.array([0.9]), np.array([0.8])), (np.array([0.7, 0.0]), np.array([0.8, 0.0]))]
+    for report, expected in ((None, [[1], []]), (0.65, [[1], [1]])):
+        lc = TrackLifecycle(det_threshold=0.75, keep_threshold=0.65, report_threshold=report)
+        assert [[r.track_id for r in lc.step(s, r, _boxes(len(s))).referred] for s, r in born_then_weaker] == expected
+    assert TrackLifecycle(report_threshold=None).report_threshold == 0.7  # MOTR's rule: det_threshold
+    with pytest.raises(ValueError, match="report_threshold"):
+        TrackLifecycle(keep_threshold=0.6, report_threshold=0.5)
+    with pytest.raises(ValueError, match="tracker.report_threshold"):
+        TrackerConfig(keep_threshold=0.6, report_threshold=0.5).validate()
+    assert TrackLifecycle.from_config(TrackerConfig(report_threshold=0.62)).report_threshold == 0.62
+
+
+def _random_stream(lifecycle, rng, frames=60):
+    """Run ``lifecycle`` on random decoder outputs (births, misses and deaths all happen); returns the
+    scores fed and the steps. The query count follows the live tracks, as the decoder's does."""
+    fed, steps = [], []
+    for _ in range(frames):
+        q = len(lifecycle.tracks) + 6
+        scores, refer, boxes = rng.uniform(0.4, 1.0, q), rng.uniform(0, 1, q), rng.uniform(0, 1, (q, 4))
+        fed.append((scores, refer, boxes))
+        steps.append(lifecycle.step(scores, refer, boxes))
+    return fed, steps
+
+
+def _ids_and_scores(frames):
+    return [[(r.track_id, round(r.score, 9), round(r.refer_score, 9), r.box_cxcywh.tolist()) for r in f]
+            for f in frames]
+
+
+def test_replayed_observations_equal_an_online_run_with_other_reporting_settings():
+    """What tune_thresholds relies on: births and deaths do not depend on the reporting rule, so the
+    observations of one run replayed through any ReferFilter equal a run made with its settings."""
+    lc = TrackLifecycle(det_threshold=0.8, keep_threshold=0.7, miss_tolerance_frames=2, refer_momentum=0.5)
+    fed, steps = _random_stream(lc, np.random.default_rng(3))
+    observations = [s.observations for s in steps]
+    assert sum(len(s.born) for s in steps) > 10 and sum(len(s.ended) for s in steps) > 5
+    assert _ids_and_scores(replay(observations, ReferFilter(0.8, 0.5, 0.5))) == _ids_and_scores(
+        [s.referred for s in steps])
+    for report, refer, momentum in ((0.7, 0.3, 0.0), (0.75, 0.6, 0.8), (0.9, 0.1, 0.3)):
+        online = TrackLifecycle(det_threshold=0.8, keep_threshold=0.7, miss_tolerance_frames=2,
+                                refer_momentum=momentum, refer_threshold=refer, report_threshold=report)
+        expected = [online.step(*inputs).referred for inputs in fed]
+        replayed = replay(observations, ReferFilter(report, refer, momentum))
+        assert _ids_and_scores(replayed) == _ids_and_scores(expected)
+        assert sum(map(len, replayed)) > 0

@@ -8,7 +8,7 @@ from model.data.datasets import detect_layout, list_sequences
 from model.data.synth import generate
 from model.echotrack import build_echotrack
 from model.evaluation import read_mot, run_eval
-from model.inference import TorchTracker, predict_split
+from model.inference import TorchTracker, predict_split, write_replayed
 
 
 def _tracker(threshold=0.0):
@@ -61,3 +61,23 @@ def test_predict_split_writes_mot_files_that_eval_scores(tmp_path):
     report = run_eval(data, "test", predictions=tmp_path / "pred", out=tmp_path / "eval")
     assert 0.0 <= report["HOTA"] <= 100.0
     assert (tmp_path / "eval" / "metrics.json").exists()
+
+
+def test_recorded_tracks_replayed_under_another_reporting_rule_equal_a_run_with_it(tmp_path):
+    """What scripts/tune_thresholds.py relies on, end to end through the model and the MOT files."""
+    data = tmp_path / "data"
+    generate(data, num_videos=1, num_frames=4, seed=6, voices=["en-US"], speeds=[1.0], snr_db=[None],
+             size_hw=(64, 96), progress=False)
+    recorded: dict = {}
+    predict_split(_tracker(threshold=0.0), data, "test", tmp_path / "a", progress=False, record=recorded)
+    assert set(recorded) == {s.seq_name for s in list_sequences(data, "test")}
+    raw = np.array([o.refer_raw for rec in recorded.values() for frame in rec["frames"] for o in frame])
+    refer = float(np.median(raw))  # about half the live tracks reported
+    write_replayed(recorded, tmp_path / "b", 0.0, refer, 0.5)
+    tracker = _tracker(threshold=0.0)
+    tracker.cfg = tracker.cfg.replace(**{"tracker.refer_threshold": refer, "tracker.refer_momentum": 0.5})
+    predict_split(tracker, data, "test", tmp_path / "c", progress=False)
+    for name in recorded:
+        replayed, online = read_mot(tmp_path / "b" / f"{name}.txt"), read_mot(tmp_path / "c" / f"{name}.txt")
+        assert 0 < len(replayed) < len(read_mot(tmp_path / "a" / f"{name}.txt"))
+        np.testing.assert_array_equal(replayed, online)

@@ -34,12 +34,18 @@ def test_grid_merge_and_write(synth_data, tmp_path):
     assert len(first["grid"]) == 1 and first["grid"][0]["HOTA"] == 0.0
     (run / "stage1.json").write_text(json.dumps(first))
     printed = _tune("--run", str(run), "--data", str(synth_data), "--det", "0.001", "--refer", "0.001",
-                    "--momentum", "0.5", "--merge", str(run / "stage1.json"), "--write", "--threads", "1")
+                    "--momentum", "0.5", "--report", "0.001", "0.5", "--merge", str(run / "stage1.json"), "--write",
+                    "--threads", "1")
     tuned = json.loads((run / "thresholds.json").read_text())
-    assert len(tuned["grid"]) == 2  # the merged stage and this one
+    assert len(tuned["grid"]) == 3  # the merged stage and this one's two report thresholds
+    # one model pass for det 0.001; its report 0.5 replays to nothing reported (the scores sit near 0.01)
+    assert [row["HOTA"] for row in tuned["grid"] if row["report"] == 0.5] == [0.0]
+    assert printed.count("tracked") == 1
     best = tuned["best"]
-    assert best["HOTA"] > 0 and (best["det"], best["refer"], best["momentum"]) == (0.001, 0.001, 0.5)
+    assert best["HOTA"] > 0 and (best["det"], best["refer"], best["momentum"], best["report"]) == (
+        0.001, 0.001, 0.5, 0.001)
     assert "thresholds written" in printed
     _, written = load_trained(run)
     assert (written.tracker.det_threshold, written.tracker.refer_threshold) == (0.001, 0.001)
     assert written.tracker.refer_momentum == 0.5 and written.tracker.keep_threshold == 0.0
+    assert written.tracker.report_threshold == 0.001
