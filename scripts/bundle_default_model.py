@@ -100,6 +100,8 @@ def main() -> None:
     if not met:
         status += " It is a checkpoint of a run still in progress (DEVELOPERS.md: continue it, refresh this bundle)."
     tracker = state["config"]["tracker"]
+    report_line = ("" if tracker.get("report_threshold") is None else
+                   f" to be born and > {tracker['report_threshold']} to be reported once tracked")
     reproduce_extra = f"{args.val_command}\n" if args.val_command else ""
     tune_line = f"{args.tune_command}\n" if args.tune_command else ""
     card = f"""# Default model: EchoTrack `edge`, trained on Echo-Synth
@@ -133,7 +135,7 @@ Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `e
 
 ## Test metrics (Echo-Synth test set: unseen seed, voices, speeds and noise)
 
-Tracker: class score > {tracker['det_threshold']}, refer score > {tracker['refer_threshold']}, refer-score
+Tracker: class score > {tracker['det_threshold']}{report_line}, refer score > {tracker['refer_threshold']}, refer-score
 moving average {tracker.get('refer_momentum', 0.0)} (the paper: 0.7 / 0.5 / none). {args.eval_note}
 
 {_table(rows)}
