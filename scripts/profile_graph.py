@@ -7,6 +7,7 @@ model (``--compare DIR``, e.g. an ``--int8`` export) are timed on the same input
 so that the machine's drift hits them alike, with their output's max deviation from ``--model``'s.
 
     python scripts/profile_graph.py --model echotrack/models/default --graph decoder --compare runs/int8
+    python scripts/profile_graph.py --graph decoder --optimizers-off ""   # against ORT's own rewrites
 
 Numbers for the decoder are in DEVELOPERS.md ("Performance notes"). Run it on an idle machine.
 """
@@ -27,7 +28,7 @@ import onnxruntime as ort
 from echotrack.audio import load_audio
 from echotrack.models import DEFAULT_DIR
 from service.demo import find_clip
-from service.engine import Engine, session_options
+from service.engine import DISABLED_OPTIMIZERS, Engine, create_session, session_options
 
 
 def record_feeds(model_dir: Path, graph: str, threads: int, frames: int) -> list[dict[str, np.ndarray]]:
@@ -52,12 +53,13 @@ def record_feeds(model_dir: Path, graph: str, threads: int, frames: int) -> list
     return feeds
 
 
-def _session(path: Path, threads: int, profile_dir: str | None = None) -> ort.InferenceSession:
+def _session(path: Path, threads: int, profile_dir: str | None = None,
+             disabled_optimizers: tuple[str, ...] = DISABLED_OPTIMIZERS) -> ort.InferenceSession:
     options = session_options(threads, path.stem)  # as the engine runs it
     if profile_dir is not None:
         options.enable_profiling = True
         options.profile_file_prefix = str(Path(profile_dir) / "profile")
-    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    return create_session(path, threads, path.stem, options=options, disabled_optimizers=disabled_optimizers)
 
 
 def profile_ops(path: Path, feeds: list[dict[str, np.ndarray]], threads: int) -> list[tuple[str, float, float]]:
@@ -84,6 +86,9 @@ def main() -> None:
     p.add_argument("--frames", type=int, default=30)
     p.add_argument("--rounds", type=int, default=5, help="timing rounds over the frames, interleaved")
     p.add_argument("--top", type=int, default=15)
+    p.add_argument("--optimizers-off", action="append", default=[], metavar="LIST",
+                   help="also time --model's graph with these comma-separated ONNX Runtime rewrites off instead of "
+                        f"the engine's ({','.join(DISABLED_OPTIMIZERS)}); '' = ORT's defaults, all on (repeatable)")
     args = p.parse_args()
 
     feeds = record_feeds(args.model, args.graph, args.threads, args.frames)
@@ -96,6 +101,12 @@ def main() -> None:
 
     files = [file, *(d / f"{args.graph}.onnx" for d in args.compare)]
     sessions = [_session(f, args.threads) for f in files]
+    labels = [str(f) for f in files]
+    for off in args.optimizers_off:
+        off_list = tuple(name for name in off.split(",") if name)
+        files.append(file)
+        sessions.append(_session(file, args.threads, disabled_optimizers=off_list))
+        labels.append(f"{file} with {', '.join(off_list) or 'no'} rewrites off")
     outputs = [[s.run(None, f) for f in feeds] for s in sessions]  # also the warm-up
     times: list[list[float]] = [[] for _ in sessions]
     for _ in range(args.rounds):
@@ -106,11 +117,11 @@ def main() -> None:
                 times[i].append(1e3 * (time.perf_counter() - t0))
     base = float(np.median(times[0]))
     print(f"median wall time per run over {args.rounds} interleaved rounds:")
-    for i, f in enumerate(files):
+    for i, label in enumerate(labels):
         deviation = max(float(np.abs(a - b).max()) for got, ref in zip(outputs[i], outputs[0])
                         for a, b in zip(got, ref) if a.dtype.kind == "f")
         median = float(np.median(times[i]))
-        print(f"  {f}: {median:.2f} ms ({base / median:.2f}x), max output deviation {deviation:.3g}")
+        print(f"  {label}: {median:.2f} ms ({base / median:.2f}x), max output deviation {deviation:.3g}")
 
 
 if __name__ == "__main__":

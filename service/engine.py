@@ -147,6 +147,25 @@ def session_options(threads: int, graph: str, spin: bool = True) -> ort.SessionO
     return options
 
 
+# ONNX Runtime graph rewrites the engine turns off because they make its graphs slower on CPU. Fusing each
+# residual Add into the LayerNormalization after it (SkipLayerNormalization) made the bundle's decoder
+# graph 47.1 -> 38.5 ms per frame (demo clip, 2 threads, 6 alternating rounds, faster in every one; outputs
+# within 1.1e-5): in ORT's profile each fused node over the encoder's 1,275 tokens took ~2 ms, the
+# unfused pair a fraction of that. `python scripts/profile_graph.py --graph decoder --optimizers-off ""`
+# measures it again with ORT's defaults.
+DISABLED_OPTIMIZERS = ("SkipLayerNormFusion",)
+
+
+def create_session(path: str | Path, threads: int, graph: str, spin: bool = True,
+                   options: ort.SessionOptions | None = None,
+                   disabled_optimizers: tuple[str, ...] = DISABLED_OPTIMIZERS) -> ort.InferenceSession:
+    """An ONNX Runtime CPU session for graph file ``path`` as the engine runs it: ``session_options``
+    (or ``options``) and the graph rewrites of ``DISABLED_OPTIMIZERS`` off."""
+    options = options if options is not None else session_options(threads, graph, spin)
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"],
+                                disabled_optimizers=list(disabled_optimizers))
+
+
 class Engine:
     """The ONNX Runtime sessions of one exported model, shared by all streams.
 
@@ -184,8 +203,7 @@ class Engine:
     def _session(self, name: str) -> ort.InferenceSession:
         file = self.model_dir / self.manifest["graphs"][name]["file"]
         try:
-            session = ort.InferenceSession(str(file), session_options(self.threads, name, self.spin),
-                                           providers=["CPUExecutionProvider"])
+            session = create_session(file, self.threads, name, self.spin)
         except Exception as exc:  # ORT raises its own exception types for unreadable graphs
             raise EngineError(f"graph file {file} could not be loaded by ONNX Runtime: {exc}") from None
         inputs, outputs = GRAPHS[name]

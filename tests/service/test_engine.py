@@ -302,3 +302,22 @@ def test_the_spin_setting_reaches_the_engine(monkeypatch, setup):
     monkeypatch.setenv("ECHOTRACK_SPIN", "1")
     assert load_engine(Settings(model_dir=setup.dir)).spin is True
     assert Engine(setup.dir, threads=1).spin is True  # one stream at a time: bench, demo, eval
+
+
+def test_engine_sessions_run_the_decoder_without_the_skip_layer_norm_fusion(tmp_path):
+    """service.engine.DISABLED_OPTIMIZERS reaches ONNX Runtime: the graph it optimises keeps each
+    LayerNormalization apart from its residual Add, which ORT's defaults fuse (slower on CPU)."""
+    import onnx
+
+    from echotrack.models import DEFAULT_DIR
+    from service.engine import DISABLED_OPTIMIZERS, create_session, session_options
+
+    def optimised_ops(disabled):
+        options = session_options(1, "decoder")
+        options.optimized_model_filepath = str(tmp_path / f"opt-{len(disabled)}.onnx")
+        create_session(DEFAULT_DIR / "decoder.onnx", 1, "decoder", options=options, disabled_optimizers=disabled)
+        return {n.op_type for n in onnx.load(options.optimized_model_filepath).graph.node}
+
+    assert "SkipLayerNormalization" in optimised_ops(())  # ORT's defaults
+    engine_ops = optimised_ops(DISABLED_OPTIMIZERS)
+    assert "SkipLayerNormalization" not in engine_ops and "LayerNormalization" in engine_ops
