@@ -1,6 +1,16 @@
 """Bundles a trained run as the default model (echotrack/models/default/): the weights (stored as float16,
 loaded back into float32), the resolved config, and a model card written from the run's metrics.csv
-and an `echotrack eval` metrics.json. Every number in the card comes from those files."""
+and an `echotrack eval` metrics.json. Every number in the card comes from those files.
+
+``--retune`` changes only the tracker settings of an existing bundle (``--set-tracker
+refer_momentum=0.7 ...``, chosen with scripts/tune_thresholds.py) and rewrites the card's status and test
+metrics from ``--eval`` (made with those settings); the training history in the card stays. Re-export the
+bundle afterwards (``echotrack export --weights default --out echotrack/models/default``) so that its
+manifest carries them::
+
+    python scripts/bundle_default_model.py --retune --set-tracker refer_momentum=0.7 report_threshold=0.65 \
+        --eval runs/bundle/eval/metrics.json --tune-command "..." --eval-command "..." --eval-note "..."
+"""
 
 from __future__ import annotations
 
@@ -30,22 +40,99 @@ def _stage_position(stage: dict) -> str:
     return f"after {stage['step_in_epoch']} clips of epoch {stage['epoch'] + 1}"
 
 
+def _status(report: dict) -> str:
+    met = report["HOTA"] >= 50
+    status = (f"{'Reaches' if met else 'Does not reach'} the project's target of HOTA >= 50 on this test set "
+              f"(HOTA {report['HOTA']:.2f}).")
+    if not met:
+        status += " It is a checkpoint of a run still in progress (DEVELOPERS.md: continue it, refresh this bundle)."
+    return status
+
+
+def _metrics_section(tracker: dict, report: dict, eval_note: str) -> str:
+    """The card's "Test metrics" section: the tracker settings and the eval table with its breakdowns."""
+    rows = [("COMBINED", report["num_sequences"], report["combined"])]
+    for key, groups in report.get("breakdown", {}).items():
+        for value, m in groups.items():
+            rows.append((f"{key}={value}", m.get("num_sequences", 0), m))
+    report_line = ("" if tracker.get("report_threshold") is None else
+                   f" to be born and > {tracker['report_threshold']} to be reported once tracked")
+    return f"""## Test metrics (Echo-Synth test set: unseen seed, voices, speeds and noise)
+
+Tracker: class score > {tracker['det_threshold']}{report_line}, refer score > {tracker['refer_threshold']}, refer-score
+moving average {tracker.get('refer_momentum', 0.0)} (the paper: 0.7 / 0.5 / none). {eval_note}
+
+{_table(rows)}
+"""
+
+
+def _parse_tracker(items: list[str]) -> dict:
+    fields = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--set-tracker {item!r}: expected FIELD=VALUE")
+        fields[key] = None if value in ("none", "None", "null") else float(value)
+    return fields
+
+
+def retune(args: argparse.Namespace) -> None:
+    """New tracker settings for the bundle in ``args.out``; the card's status, reproduce block and test
+    metrics follow ``args.eval``."""
+    from echotrack.config import EchoTrackConfig
+
+    if not args.set_tracker:
+        raise SystemExit("--retune needs --set-tracker FIELD=VALUE ...")
+    state = torch.load(args.out / "model.pt", map_location="cpu", weights_only=False)
+    cfg = EchoTrackConfig.from_dict(state["config"]).replace(
+        **{f"tracker.{k}": v for k, v in _parse_tracker(args.set_tracker).items()})
+    cfg.validate()
+    state["config"] = cfg.to_dict()
+    torch.save(state, args.out / "model.pt")
+    (args.out / "config.json").write_text(json.dumps(state["config"], indent=2) + "\n")
+    report = json.loads(args.eval.read_text())
+    card_path = args.out / "MODEL_CARD.md"
+    card = card_path.read_text()
+    head, sep, _ = card.partition("## Test metrics")
+    if not sep or "## Status" not in head or "```\n\n## Training loss" not in head:
+        raise SystemExit(f"{card_path} is not a card this script wrote (sections missing)")
+    before_status, _, after_status = head.partition("## Status\n\n")
+    after_status = after_status.split("\n", 1)[1]  # drop the old status line
+    extra = "".join(f"{c}\n" for c in (args.tune_command, args.eval_command) if c)
+    end = "```\n\n## Training loss"
+    after_status = after_status.replace(end, f"# retuned tracker settings\n{extra}{end}")
+    card_path.write_text(f"{before_status}## Status\n\n{_status(report)}\n{after_status}"
+                         f"{_metrics_section(state['config']['tracker'], report, args.eval_note)}")
+    print(f"retuned {args.out}: tracker {state['config']['tracker']} (HOTA {report['HOTA']:.2f}); "
+          "now re-export it: echotrack export --weights default --out " + str(args.out))
+
+
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--run", type=Path, required=True, help="training run directory")
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--retune", action="store_true", help="only new tracker settings for the bundle in --out")
+    p.add_argument("--set-tracker", nargs="*", default=[], metavar="FIELD=VALUE",
+                   help="with --retune: tracker fields to set (e.g. refer_momentum=0.7 report_threshold=0.65)")
+    p.add_argument("--run", type=Path, help="training run directory")
     p.add_argument("--eval", type=Path, required=True, help="metrics.json written by echotrack eval")
-    p.add_argument("--data-command", required=True, help="the echotrack synth command of the training set")
-    p.add_argument("--test-command", required=True, help="the echotrack synth command of the test set")
+    p.add_argument("--data-command", help="the echotrack synth command of the training set")
+    p.add_argument("--test-command", help="the echotrack synth command of the test set")
     p.add_argument("--history", type=Path, nargs="*", default=[],
                    help="earlier runs this one continued (--init-from), oldest first: their epochs and time count")
     p.add_argument("--val-command", default=None,
                    help="the echotrack synth command of the validation set the thresholds were chosen on")
     p.add_argument("--tune-command", default=None, help="the scripts/tune_thresholds.py command(s)")
-    p.add_argument("--train-command", required=True)
-    p.add_argument("--eval-command", required=True)
+    p.add_argument("--train-command")
+    p.add_argument("--eval-command")
     p.add_argument("--eval-note", default="", help="what the evaluated model was, if not the bundled export")
     p.add_argument("--out", type=Path, default=DEFAULT_DIR)
     args = p.parse_args()
+    if args.retune:
+        retune(args)
+        return
+    missing = [f"--{name.replace('_', '-')}" for name in ("run", "data_command", "test_command", "train_command",
+                                                          "eval_command") if getattr(args, name) is None]
+    if missing:
+        p.error(f"bundling a run needs {', '.join(missing)} (or --retune)")
 
     state = torch.load(args.run / "model.pt", map_location="cpu", weights_only=False)
     half = {k: (v.half() if v.is_floating_point() else v) for k, v in state["model"].items()}
@@ -85,23 +172,11 @@ def main() -> None:
                        f"{float(warmups[0]['seconds']) / 60:.1f} min, final bag-of-words loss "
                        f"{float(warmups[0]['loss']):.3f}{vocab}, then kept as an auxiliary loss")
     report = json.loads(args.eval.read_text())
-    rows = [("COMBINED", report["num_sequences"], report["combined"])]
-    for key, groups in report.get("breakdown", {}).items():
-        for value, m in groups.items():
-            rows.append((f"{key}={value}", m.get("num_sequences", 0), m))
     loss_rows = "\n".join(
         f"| {r['run']} | {r['epoch']} | {float(r['loss']):.3f} | {float(r['loss_refer'] or 'nan'):.3f} | "
         f"{float(r.get('loss_words') or 'nan'):.3f} | {float(r['seconds'] or 0) / 60:.1f} |" for r in epochs
     )
     params = sum(v.numel() for v in state["model"].values())
-    met = report["HOTA"] >= 50
-    status = (f"{'Reaches' if met else 'Does not reach'} the project's target of HOTA >= 50 on this test set "
-              f"(HOTA {report['HOTA']:.2f}).")
-    if not met:
-        status += " It is a checkpoint of a run still in progress (DEVELOPERS.md: continue it, refresh this bundle)."
-    tracker = state["config"]["tracker"]
-    report_line = ("" if tracker.get("report_threshold") is None else
-                   f" to be born and > {tracker['report_threshold']} to be reported once tracked")
     reproduce_extra = f"{args.val_command}\n" if args.val_command else ""
     tune_line = f"{args.tune_command}\n" if args.tune_command else ""
     card = f"""# Default model: EchoTrack `edge`, trained on Echo-Synth
@@ -116,7 +191,7 @@ Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `e
 
 ## Status
 
-{status}
+{_status(report)}
 
 ## Reproduce
 
@@ -133,13 +208,7 @@ Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `e
 |---|---|---|---|---|---|
 {loss_rows}
 
-## Test metrics (Echo-Synth test set: unseen seed, voices, speeds and noise)
-
-Tracker: class score > {tracker['det_threshold']}{report_line}, refer score > {tracker['refer_threshold']}, refer-score
-moving average {tracker.get('refer_momentum', 0.0)} (the paper: 0.7 / 0.5 / none). {args.eval_note}
-
-{_table(rows)}
-"""
+{_metrics_section(state["config"]["tracker"], report, args.eval_note)}"""
     (args.out / "MODEL_CARD.md").write_text(card)
     print(f"bundled {args.run} into {args.out} (HOTA {report['HOTA']:.2f})")
 

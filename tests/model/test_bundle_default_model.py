@@ -1,0 +1,61 @@
+"""scripts/bundle_default_model.py: bundling a run writes weights, config and card; --retune changes only
+the tracker settings and the card's status and test metrics."""
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+from echotrack.config import load_config
+from model.echotrack import build_echotrack
+from model.train import load_trained
+
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "bundle_default_model.py"
+METRICS = ("HOTA", "DetA", "AssA", "MOTA", "IDF1", "DetRe", "DetPr", "AssRe", "AssPr", "LocA")
+
+
+def _bundle(*args: str) -> str:
+    out = subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=300,
+                         cwd=SCRIPT.parents[1])
+    assert out.returncode == 0, out.stderr
+    return out.stdout
+
+
+def _metrics(path: Path, hota: float) -> Path:
+    row = dict.fromkeys(METRICS, hota)
+    path.write_text(json.dumps({"HOTA": hota, "num_sequences": 3, "combined": row,
+                                "breakdown": {"speed": {"1.0": {**row, "num_sequences": 3}}}}))
+    return path
+
+
+def test_bundle_then_retune_the_tracker(tmp_path):
+    cfg = load_config("tiny")
+    run, out = tmp_path / "run", tmp_path / "bundle"
+    run.mkdir()
+    torch.save({"model": build_echotrack(cfg).state_dict(), "config": cfg.to_dict(), "epoch": 1}, run / "model.pt")
+    with (run / "metrics.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["kind", "epoch", "step", "lr", "seconds", "loss", "loss_refer", "loss_words"])
+        w.writeheader()
+        w.writerow({"kind": "epoch", "epoch": 1, "step": 10, "lr": 1e-4, "seconds": 60, "loss": 3.5,
+                    "loss_refer": 0.04, "loss_words": 0.2})
+    _bundle("--run", str(run), "--eval", str(_metrics(tmp_path / "m1.json", 40.0)), "--out", str(out),
+            "--data-command", "SYNTH-TRAIN", "--test-command", "SYNTH-TEST", "--train-command", "TRAIN",
+            "--eval-command", "EVAL-1", "--eval-note", "NOTE-1")
+    card = (out / "MODEL_CARD.md").read_text()
+    assert "(HOTA 40.00)" in card and "| 1 | 1 | 3.500 |" in card and "NOTE-1" in card
+    printed = _bundle("--retune", "--out", str(out), "--set-tracker", "refer_momentum=0.7", "report_threshold=0.65",
+                      "--eval", str(_metrics(tmp_path / "m2.json", 43.5)), "--tune-command", "TUNE-2",
+                      "--eval-command", "EVAL-2", "--eval-note", "NOTE-2")
+    assert "re-export" in printed
+    _, written = load_trained(out)
+    assert (written.tracker.refer_momentum, written.tracker.report_threshold) == (0.7, 0.65)
+    assert written.tracker.det_threshold == cfg.tracker.det_threshold
+    assert json.loads((out / "config.json").read_text())["tracker"]["report_threshold"] == 0.65
+    card = (out / "MODEL_CARD.md").read_text()
+    assert "(HOTA 43.50)" in card and "(HOTA 40.00)" not in card and "NOTE-2" in card and "NOTE-1" not in card
+    assert "| 1 | 1 | 3.500 |" in card and card.count("## Test metrics") == 1  # the history stays
+    assert card.index("EVAL-1") < card.index("TUNE-2") < card.index("EVAL-2") < card.index("## Training loss")
+    assert "> 0.65 to be reported once tracked" in card
