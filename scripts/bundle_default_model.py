@@ -76,6 +76,24 @@ def _parse_tracker(items: list[str]) -> dict:
     return fields
 
 
+def _previous_card(path: Path) -> dict:
+    """What a card this script wrote says about the history it records: hours, runs, the warm-up and speech
+    stage lines, the loss table's rows and the reproduce block (for ``--continues-card``)."""
+    import re
+
+    card = path.read_text()
+    hours = re.search(r"in (\d+) run\(s\), ([\d.]+) h of wall time", card)
+    block = re.search(r"## Reproduce\n\n```bash\n(.*?)\n```", card, re.S)
+    table = card.partition("## Training loss per epoch")[2].partition("## Test metrics")[0]
+    rows = [line for line in table.splitlines() if re.match(r"\| \d+ \| \d+ \|", line)]
+    if not (hours and block and rows):
+        raise SystemExit(f"--continues-card {path}: not a card this script wrote (history, reproduce block or "
+                         "loss table not found)")
+    return {"runs": int(hours.group(1)), "hours": float(hours.group(2)), "reproduce": block.group(1),
+            "lines": [line for line in card.splitlines() if line.startswith(("- speech warm-up", "- speech stage"))],
+            "rows": rows}
+
+
 def retune(args: argparse.Namespace) -> None:
     """New tracker settings for the bundle in ``args.out``; the card's status, reproduce block and test
     metrics follow ``args.eval``."""
@@ -118,6 +136,9 @@ def main() -> None:
     p.add_argument("--test-command", help="the echotrack synth command of the test set")
     p.add_argument("--history", type=Path, nargs="*", default=[],
                    help="earlier runs this one continued (--init-from), oldest first: their epochs and time count")
+    p.add_argument("--continues-card", type=Path, default=None,
+                   help="the card of the bundle this run continued, when its runs are gone (a new checkout): its "
+                        "epochs, hours, speech stages and reproduce block carry over, before --history's")
     p.add_argument("--val-command", default=None,
                    help="the echotrack synth command of the validation set the thresholds were chosen on")
     p.add_argument("--tune-command", default=None, help="the scripts/tune_thresholds.py command(s)")
@@ -129,8 +150,9 @@ def main() -> None:
     if args.retune:
         retune(args)
         return
-    missing = [f"--{name.replace('_', '-')}" for name in ("run", "data_command", "test_command", "train_command",
-                                                          "eval_command") if getattr(args, name) is None]
+    needed = ("run", "train_command", "eval_command")
+    needed += () if args.continues_card else ("data_command", "test_command")
+    missing = [f"--{name.replace('_', '-')}" for name in needed if getattr(args, name) is None]
     if missing:
         p.error(f"bundling a run needs {', '.join(missing)} (or --retune)")
 
@@ -147,8 +169,10 @@ def main() -> None:
     (args.out / "config.json").write_text(json.dumps(state["config"], indent=2) + "\n")
 
     # Every run of the model's history, oldest first (--init-from chains), counts towards its epochs and time.
+    previous = _previous_card(args.continues_card) if args.continues_card else {
+        "runs": 0, "hours": 0.0, "reproduce": None, "lines": [], "rows": []}
     epochs, warmups, stages = [], [], []
-    for number, run in enumerate([*args.history, args.run], start=1):
+    for number, run in enumerate([*args.history, args.run], start=previous["runs"] + 1):
         with (run / "metrics.csv").open() as f:
             rows_csv = list(csv.DictReader(f))
         epochs += [{**r, "run": number} for r in rows_csv if r["kind"] == "epoch"]
@@ -158,7 +182,8 @@ def main() -> None:
         stages_path = run / "speech_stages.json"  # scripts/speech_stage.py, between epochs
         stages += [{**st, "run": number} for st in json.loads(stages_path.read_text())] if stages_path.exists() else []
     hours = (sum(float(r["seconds"] or 0) for r in epochs + warmups) + sum(st["seconds"] for st in stages)) / 3600
-    stage_line = "".join(
+    hours += previous["hours"]
+    stage_line = "".join(f"\n{line}" for line in previous["lines"]) + "".join(
         f"\n- speech stage {_stage_position(st)} of run {st['run']} (`scripts/speech_stage.py`"
         f"{', max-pooled word head' if st.get('pool') == 'max' else ''}): "
         f"{st['steps']} steps, {st['seconds'] / 60:.1f} min, content-word AUC on the test voices "
@@ -172,13 +197,13 @@ def main() -> None:
                        f"{float(warmups[0]['seconds']) / 60:.1f} min, final bag-of-words loss "
                        f"{float(warmups[0]['loss']):.3f}{vocab}, then kept as an auxiliary loss")
     report = json.loads(args.eval.read_text())
-    loss_rows = "\n".join(
+    loss_rows = "\n".join([*previous["rows"], *(
         f"| {r['run']} | {r['epoch']} | {float(r['loss']):.3f} | {float(r['loss_refer'] or 'nan'):.3f} | "
-        f"{float(r.get('loss_words') or 'nan'):.3f} | {float(r['seconds'] or 0) / 60:.1f} |" for r in epochs
-    )
+        f"{float(r.get('loss_words') or 'nan'):.3f} | {float(r['seconds'] or 0) / 60:.1f} |" for r in epochs)])
     params = sum(v.numel() for v in state["model"].values())
-    reproduce_extra = f"{args.val_command}\n" if args.val_command else ""
-    tune_line = f"{args.tune_command}\n" if args.tune_command else ""
+    num_epochs, num_runs = len(epochs) + len(previous["rows"]), previous["runs"] + len(args.history) + 1
+    reproduce = "\n".join(c for c in (previous["reproduce"], args.data_command, args.test_command, args.val_command,
+                                       args.train_command, args.tune_command, args.eval_command) if c)
     card = f"""# Default model: EchoTrack `edge`, trained on Echo-Synth
 
 Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `echotrack eval`'s
@@ -186,7 +211,7 @@ Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `e
 
 - config: `edge` (`config.json` beside this card); {params / 1e6:.2f} M values in the state dict,
   stored as float16 and loaded into float32
-- trained for {len(epochs)} epochs in {len(args.history) + 1} run(s), {hours:.2f} h of wall time on a
+- trained for {num_epochs} epochs in {num_runs} run(s), {hours:.2f} h of wall time on a
   2-core CPU (shared with other work while it ran){warmup_line}{stage_line}
 
 ## Status
@@ -196,10 +221,7 @@ Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `e
 ## Reproduce
 
 ```bash
-{args.data_command}
-{args.test_command}
-{reproduce_extra}{args.train_command}
-{tune_line}{args.eval_command}
+{reproduce}
 ```
 
 ## Training loss per epoch

@@ -59,3 +59,33 @@ def test_bundle_then_retune_the_tracker(tmp_path):
     assert "| 1 | 1 | 3.500 |" in card and card.count("## Test metrics") == 1  # the history stays
     assert card.index("EVAL-1") < card.index("TUNE-2") < card.index("EVAL-2") < card.index("## Training loss")
     assert "> 0.65 to be reported once tracked" in card
+
+
+def test_a_run_bundled_on_a_card_whose_runs_are_gone_keeps_its_history(tmp_path):
+    """--continues-card: a later checkout continues the bundle (train --init-from) without its run
+    directories; the new card still counts the earlier epochs, hours, speech stages and commands."""
+    cfg = load_config("tiny")
+    first, second, out = tmp_path / "first", tmp_path / "second", tmp_path / "bundle"
+    for run, loss, seconds in ((first, 3.5, 3600), (second, 2.5, 1800)):
+        run.mkdir()
+        torch.save({"model": build_echotrack(cfg).state_dict(), "config": cfg.to_dict(), "epoch": 1},
+                   run / "model.pt")
+        with (run / "metrics.csv").open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=["kind", "epoch", "step", "lr", "seconds", "loss", "loss_refer"])
+            w.writeheader()
+            w.writerow({"kind": "epoch", "epoch": 1, "step": 10, "lr": 1e-4, "seconds": seconds, "loss": loss,
+                        "loss_refer": 0.04})
+    (first / "speech_stages.json").write_text(json.dumps([{"epoch": 1, "step_in_epoch": 0, "steps": 100,
+                                                          "seconds": 600, "auc_before": 0.5, "auc_after": 0.9}]))
+    _bundle("--run", str(first), "--eval", str(_metrics(tmp_path / "m1.json", 30.0)), "--out", str(out),
+            "--data-command", "SYNTH-TRAIN", "--test-command", "SYNTH-TEST", "--train-command", "TRAIN-1",
+            "--eval-command", "EVAL-1")
+    _bundle("--run", str(second), "--continues-card", str(out / "MODEL_CARD.md"), "--out", str(out),
+            "--eval", str(_metrics(tmp_path / "m2.json", 35.0)), "--train-command", "TRAIN-2",
+            "--eval-command", "EVAL-2")
+    card = (out / "MODEL_CARD.md").read_text()
+    assert "trained for 2 epochs in 2 run(s), 1.67 h of wall time" in card  # 1 h + 10 min stage, then 0.5 h
+    assert "| 1 | 1 | 3.500 |" in card and "| 2 | 1 | 2.500 |" in card
+    assert "speech stage after epoch 1 of run 1" in card and card.count("speech stage") == 1
+    assert card.index("SYNTH-TRAIN") < card.index("TRAIN-1") < card.index("EVAL-1") < card.index("TRAIN-2")
+    assert "(HOTA 35.00)" in card and "(HOTA 30.00)" not in card
