@@ -265,11 +265,41 @@ def breakdown(
     return result
 
 
-def evaluate_predictions_dir(root: str | Path, split: str, pred_dir: str | Path) -> dict[str, Any]:
+def paired_bootstrap(raw_a: Mapping[str, Mapping[str, Any]], raw_b: Mapping[str, Mapping[str, Any]],
+                     resamples: int = 1000, seed: int = 0) -> dict[str, float]:
+    """How sure a HOTA difference between two trackers on the same sequences is.
+
+    Resamples the sequences with replacement ``resamples`` times, the same draw for both, and recomputes
+    TrackEval's COMBINED HOTA of each (``raw_*`` from ``evaluate(...)["raw"]``). Returns the full-set ``a``,
+    ``b`` and ``diff`` (b - a), the 2.5 / 97.5 % percentiles of the resampled differences and the share
+    of resamples in which b scores higher.
+    """
+    seqs = sorted(raw_a)
+    if sorted(raw_b) != seqs or not seqs:
+        raise ValueError("paired_bootstrap needs results for the same, non-empty set of sequences")
+    hota = _metrics()["HOTA"]
+
+    def combined(raw: Mapping[str, Mapping[str, Any]], draw: Iterable[int]) -> float:
+        res = hota.combine_sequences({f"{i}:{seqs[j]}": raw[seqs[j]]["HOTA"] for i, j in enumerate(draw)})
+        return 100.0 * float(np.mean(res["HOTA"]))
+
+    everything = range(len(seqs))
+    a, b = combined(raw_a, everything), combined(raw_b, everything)
+    rng = np.random.default_rng(seed)
+    diffs = np.array([combined(raw_b, d) - combined(raw_a, d)
+                      for d in (rng.integers(0, len(seqs), len(seqs)) for _ in range(resamples))])
+    return {"a": a, "b": b, "diff": b - a, "ci_low": float(np.percentile(diffs, 2.5)),
+            "ci_high": float(np.percentile(diffs, 97.5)), "p_b_better": float(np.mean(diffs > 0)),
+            "num_sequences": len(seqs), "resamples": resamples}
+
+
+def evaluate_predictions_dir(root: str | Path, split: str, pred_dir: str | Path,
+                             include_raw: bool = False) -> dict[str, Any]:
     """Evaluate ``<pred_dir>/<video>+<expression>.txt`` MOT files against the ground truth of ``split``.
 
     A missing prediction file counts as no predictions (with a warning listing them). Returns
-    ``{"combined", "per_sequence", "breakdown", "num_sequences"}``.
+    ``{"combined", "per_sequence", "breakdown", "num_sequences"}``, and TrackEval's raw per-sequence results
+    under ``"raw"`` with ``include_raw`` (for :func:`paired_bootstrap`).
     """
     pred_dir = Path(pred_dir)
     if not pred_dir.is_dir():
@@ -295,12 +325,15 @@ def evaluate_predictions_dir(root: str | Path, split: str, pred_dir: str | Path)
             f"{len(missing)} prediction files missing in {pred_dir}, scored as empty: {missing}", stacklevel=2
         )
     results = evaluate(gt, pred, num_frames)
-    return {
+    out = {
         "combined": results["combined"],
         "per_sequence": results["per_sequence"],
         "breakdown": breakdown(results["raw"], {s.seq_name: s.metadata for s in sequences}),
         "num_sequences": len(sequences),
     }
+    if include_raw:
+        out["raw"] = results["raw"]
+    return out
 
 
 def _image_wh(path: Path) -> tuple[int, int]:

@@ -14,6 +14,7 @@ from model.evaluation import (
     evaluate_predictions_dir,
     format_table,
     ground_truth_rows,
+    paired_bootstrap,
     read_mot,
     sequence_metrics,
     summarise,
@@ -244,3 +245,38 @@ def test_matches_trackeval_mot_challenge_pipeline(tmp_path):
     assert ours["MOTA"] == pytest.approx(100 * reference["CLEAR"]["MOTA"], abs=1e-9)
     assert ours["IDF1"] == pytest.approx(100 * reference["Identity"]["IDF1"], abs=1e-9)
     assert 0 < ours["HOTA"] < 90  # a non-trivial case
+
+
+def test_paired_bootstrap_of_two_trackers_on_the_same_sequences():
+    gt = {f"s{i}": moving_tracks() for i in range(6)}
+    perfect = evaluate(gt, gt)["raw"]
+    # B misses half the sequences entirely: worse on every resample that draws one of them
+    half = evaluate(gt, {k: v for i, (k, v) in enumerate(gt.items()) if i % 2 == 0})["raw"]
+    same = paired_bootstrap(perfect, perfect, resamples=50)
+    assert (same["a"], same["diff"], same["ci_low"], same["ci_high"], same["p_b_better"]) == (100.0, 0.0, 0.0, 0.0, 0.0)
+    worse = paired_bootstrap(perfect, half, resamples=200, seed=1)
+    assert worse["a"] == 100.0 and worse["b"] == pytest.approx(evaluate(gt, {k: v for i, (k, v) in enumerate(
+        gt.items()) if i % 2 == 0})["combined"]["HOTA"])
+    assert worse["ci_low"] < worse["diff"] < 0 and worse["ci_high"] <= 0 and worse["p_b_better"] == 0.0
+    assert paired_bootstrap(half, perfect, resamples=200, seed=1)["p_b_better"] > 0.9
+    with pytest.raises(ValueError, match="same"):
+        paired_bootstrap(perfect, {k: v for k, v in perfect.items() if k != "s0"})
+
+
+def test_compare_evals_script_prints_the_interval(tmp_path):
+    import subprocess
+    import sys
+
+    root = write_dataset(tmp_path / "data")
+    seqs = list_sequences(root, "test")
+    a, b = tmp_path / "a", tmp_path / "b"
+    for seq in seqs:  # A: ground truth (HOTA 100); B: nothing
+        write_mot(a / f"{seq.seq_name}.txt", ground_truth_rows(seq, root, (W, H)))
+        write_mot(b / f"{seq.seq_name}.txt", [])
+    script = Path(__file__).resolve().parents[2] / "scripts" / "compare_evals.py"
+    out = subprocess.run([sys.executable, str(script), "--data", str(root), "--a", str(a), "--b", str(b),
+                          "--resamples", "20", "--json", str(tmp_path / "r.json")],
+                         capture_output=True, text=True, timeout=120, cwd=script.parents[1])
+    assert out.returncode == 0, out.stderr
+    assert "HOTA A 100.00" in out.stdout and "B higher in 0.0 %" in out.stdout
+    assert json.loads((tmp_path / "r.json").read_text())["diff"] == -100.0
