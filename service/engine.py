@@ -149,10 +149,10 @@ def session_options(threads: int, graph: str, spin: bool = True) -> ort.SessionO
 
 # ONNX Runtime graph rewrites the engine turns off because they make its graphs slower on CPU. Fusing each
 # residual Add into the LayerNormalization after it (SkipLayerNormalization) made the bundle's decoder
-# graph 47.1 -> 38.5 ms per frame (demo clip, 2 threads, 6 alternating rounds, faster in every one; outputs
-# within 1.1e-5): in ORT's profile each fused node over the encoder's 1,275 tokens took ~2 ms, the
-# unfused pair a fraction of that. `python scripts/profile_graph.py --graph decoder --optimizers-off ""`
-# measures it again with ORT's defaults.
+# graph slower: demo clip, 2 threads, alternating rounds, 15.06 -> 13.69 ms with it off on an idle machine,
+# 47.1 -> 38.5 ms while training shared the cores, faster in every round; outputs within 1.1e-5. In ORT's
+# profile each fused node over the encoder's 1,275 tokens took ~2 ms under load.
+# `python scripts/profile_graph.py --graph decoder --optimizers-off ""` measures it again with ORT's defaults.
 DISABLED_OPTIMIZERS = ("SkipLayerNormFusion",)
 
 
