@@ -55,7 +55,7 @@ class ModelInfo(BaseModel):
                           "included; null for spoken queries")
     image_hw: list[int]
     sample_rate_hz: int
-    tracker: dict[str, float | int]
+    tracker: dict[str, float | int | None]  # None: a setting left to its default rule (report_threshold)
     manifest: dict
 
 
