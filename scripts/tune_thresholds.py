@@ -85,7 +85,7 @@ def main() -> None:
                 combined = evaluate_predictions_dir(args.data, args.split, tmp)["combined"]
             grid.append({"det": det, "refer": refer, "momentum": momentum, "report": report,
                          **{k: combined[k] for k in ("HOTA", "DetA", "AssA", "MOTA")}})
-            print(f"det {det:.2f} refer {refer:.2f} momentum {momentum:.2f} report {report_at:.2f}: "
+            print(f"det {det:g} refer {refer:g} momentum {momentum:g} report {report_at:g}: "
                   f"HOTA {combined['HOTA']:.2f} DetA {combined['DetA']:.2f} AssA {combined['AssA']:.2f}", flush=True)
     best = max(grid, key=lambda row: row["HOTA"])
     print(f"best on {args.data}: det {best['det']} refer {best['refer']} momentum {best['momentum']} "
