@@ -66,16 +66,6 @@ moving average {tracker.get('refer_momentum', 0.0)} (the paper: 0.7 / 0.5 / none
 """
 
 
-def _parse_tracker(items: list[str]) -> dict:
-    fields = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise SystemExit(f"--set-tracker {item!r}: expected FIELD=VALUE")
-        fields[key] = None if value in ("none", "None", "null") else float(value)
-    return fields
-
-
 def _previous_card(path: Path) -> dict:
     """What a card this script wrote says about the history it records: hours, runs, the warm-up and speech
     stage lines, the loss table's rows and the reproduce block (for ``--continues-card``)."""
@@ -98,12 +88,13 @@ def retune(args: argparse.Namespace) -> None:
     """New tracker settings for the bundle in ``args.out``; the card's status, reproduce block and test
     metrics follow ``args.eval``."""
     from echotrack.config import EchoTrackConfig
+    from model.train import _parse_override  # train --set's FIELD=VALUE (VALUE as JSON)
 
     if not args.set_tracker:
         raise SystemExit("--retune needs --set-tracker FIELD=VALUE ...")
     state = torch.load(args.out / "model.pt", map_location="cpu", weights_only=False)
     cfg = EchoTrackConfig.from_dict(state["config"]).replace(
-        **{f"tracker.{k}": v for k, v in _parse_tracker(args.set_tracker).items()})
+        **{f"tracker.{k}": v for k, v in map(_parse_override, args.set_tracker)})
     cfg.validate()
     state["config"] = cfg.to_dict()
     torch.save(state, args.out / "model.pt")

@@ -47,12 +47,14 @@ def test_bundle_then_retune_the_tracker(tmp_path):
     card = (out / "MODEL_CARD.md").read_text()
     assert "(HOTA 40.00)" in card and "| 1 | 1 | 3.500 |" in card and "NOTE-1" in card
     printed = _bundle("--retune", "--out", str(out), "--set-tracker", "refer_momentum=0.7", "report_threshold=0.65",
+                      "miss_tolerance_frames=6",
                       "--eval", str(_metrics(tmp_path / "m2.json", 43.5)), "--tune-command", "TUNE-2",
                       "--eval-command", "EVAL-2", "--eval-note", "NOTE-2")
     assert "re-export" in printed
     _, written = load_trained(out)
     assert (written.tracker.refer_momentum, written.tracker.report_threshold) == (0.7, 0.65)
     assert written.tracker.det_threshold == cfg.tracker.det_threshold
+    assert written.tracker.miss_tolerance_frames == 6 and isinstance(written.tracker.miss_tolerance_frames, int)
     assert json.loads((out / "config.json").read_text())["tracker"]["report_threshold"] == 0.65
     card = (out / "MODEL_CARD.md").read_text()
     assert "(HOTA 43.50)" in card and "(HOTA 40.00)" not in card and "NOTE-2" in card and "NOTE-1" not in card
