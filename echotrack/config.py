@@ -210,6 +210,14 @@ class HeadsConfig:
     # of the fused stride-8 map there, added to the unit-norm Q'_t before Eq. 13 (model.heads.BoxDescriptor).
     # Not in the paper; 0 (the paper) leaves the refer head as Eq. 13 has it.
     refer_box_grid: int = 0
+    # What the box descriptor samples: "fused" (the stride-8 map of F'_v) or "image" (the normalised input
+    # frame; the mean and variance of its pixels in the box, so the refer head sees the object's colour).
+    refer_box_source: str = "fused"
+
+    @property
+    def needs_image(self) -> bool:
+        """Whether the decoder needs the normalised frame itself (a box descriptor of its pixels)."""
+        return self.refer_box_grid > 0 and self.refer_box_source == "image"
 
     def validate(self, prefix: str = "heads") -> None:
         _positive(prefix, self, "num_classes")
@@ -217,6 +225,7 @@ class HeadsConfig:
                 or not 0 <= self.refer_box_grid <= 8:
             _fail(f"{prefix}.refer_box_grid", f"must be an integer in 0..8, got {self.refer_box_grid!r}")
         _choice(prefix, self, "refer_head", ("actl", "linear"))
+        _choice(prefix, self, "refer_box_source", ("fused", "image"))
         if self.actl_init_temperature <= 0:
             _fail(f"{prefix}.actl_init_temperature", "must be > 0")
         if not 0 < self.prior_prob < 1:

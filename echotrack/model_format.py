@@ -20,6 +20,14 @@ MANIFEST = "manifest.json"
 FORMAT_VERSION = 1
 QUERY_GRAPHS = {"hubert": "audio_encoder", "text": "text_encoder"}  # query_encoder.kind -> its graph
 FRAME_GRAPHS = ("backbone", "fusion", "decoder")  # every model has these
+DECODER_INPUTS = ("fused_visual", "fused_audio", "audio_padding_mask", "track_hs", "track_query_pos", "track_tgt",
+                  "track_boxes_cxcywh")
+
+
+def decoder_input_names(needs_image: bool) -> list[str]:
+    """The decoder graph's inputs; a model whose refer head samples the frame's pixels
+    (``heads.refer_box_source = "image"``, ``HeadsConfig.needs_image``) also takes the normalised ``image``."""
+    return [*DECODER_INPUTS, *(("image",) if needs_image else ())]
 
 
 def graph_names(query_kind: str) -> tuple[str, ...]:

@@ -176,7 +176,7 @@ def stage_flops(model: EchoTrack, cfg: EchoTrackConfig, rgb: np.ndarray, query_1
         "preprocess": 0,
         "backbone": _count_flops(lambda: model.flatten_frame(model.encode_frame(image))),
         "fusion": _count_flops(lambda: model.fuse(visual, audio, audio_mask)),
-        "decoder": _count_flops(lambda: model.decode(fused_visual, fused_audio, audio_mask, tracks, shapes)),
+        "decoder": _count_flops(lambda: model.decode(fused_visual, fused_audio, audio_mask, tracks, shapes, image)),
         "lifecycle": 0,
     }
 
@@ -211,7 +211,7 @@ class TorchStream:
         t2 = time.perf_counter()
         fused_visual, fused_audio = self.model.fuse(visual, self.audio, self.audio_mask)
         t3 = time.perf_counter()
-        out = self.model.decode(fused_visual, fused_audio, self.audio_mask, self.tracks, shapes)
+        out = self.model.decode(fused_visual, fused_audio, self.audio_mask, self.tracks, shapes, image)
         t4 = time.perf_counter()
         decision = self.lifecycle.step_logits(out.pred_logits[-1, 0].numpy(), out.refer_logits[-1, 0].numpy(),
                                               out.pred_boxes[-1, 0].numpy())
@@ -309,10 +309,12 @@ def scale_tracks(engine, rgb: np.ndarray, query_16k: np.ndarray, options: BenchO
     taken (cyclically) from a real first-frame decoder output."""
     query = engine.encode_query(query_16k)
     audio = {"audio_features": query.features, "audio_padding_mask": query.padding_mask}
-    (visual,) = engine.run("backbone", {"image": engine.preprocess(rgb)})
+    image = engine.preprocess(rgb)
+    (visual,) = engine.run("backbone", {"image": image})
     fused_visual, fused_audio = engine.run("fusion", {"visual_tokens": visual, **audio})
     stream_inputs = {"fused_visual": fused_visual, "fused_audio": fused_audio,
-                     "audio_padding_mask": query.padding_mask}
+                     "audio_padding_mask": query.padding_mask,
+                     **({"image": image} if engine.config.heads.needs_image else {})}
     d = engine.config.transformer.d_model
     empty = {name: np.zeros((1, 0, 4 if name == "track_boxes_cxcywh" else d), dtype=np.float32)
              for name in ("track_hs", "track_query_pos", "track_tgt", "track_boxes_cxcywh")}  # T = 0

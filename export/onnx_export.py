@@ -44,7 +44,7 @@ from torch import Tensor, nn
 
 from echotrack import text
 from echotrack.config import EchoTrackConfig
-from echotrack.model_format import query_entry
+from echotrack.model_format import decoder_input_names, query_entry
 from export.manifest import build_manifest, file_sha256, write_manifest
 from model.echotrack import EchoTrack, TrackQueries
 from model.query_encoder import ByteTokenizer
@@ -107,7 +107,9 @@ class DecoderGraph(nn.Module):
 
     Inputs: ``fused_visual [1, N, d]``, ``fused_audio [1, M, d]``, ``audio_padding_mask [1, M]`` and the
     track queries ``track_hs``, ``track_query_pos``, ``track_tgt`` ``[1, T, d]``,
-    ``track_boxes_cxcywh [1, T, 4]``. Outputs: the last layer's ``pred_logits [1, Q, C]``,
+    ``track_boxes_cxcywh [1, T, 4]``, and for a model whose refer head samples the frame's pixels
+    (``heads.refer_box_source = "image"``, ``EchoTrack.needs_image``) the normalised ``image [1, 3, H, W]``
+    last. Outputs: the last layer's ``pred_logits [1, Q, C]``,
     ``pred_boxes_cxcywh [1, Q, 4]``, ``refer_logits [1, Q]``, then ``hs``, ``query_pos``, ``tgt`` ``[1, Q, d]``.
     """
 
@@ -118,9 +120,9 @@ class DecoderGraph(nn.Module):
 
     def forward(self, fused_visual: Tensor, fused_audio: Tensor, audio_padding_mask: Tensor,
                 track_hs: Tensor, track_query_pos: Tensor, track_tgt: Tensor,
-                track_boxes_cxcywh: Tensor) -> tuple[Tensor, ...]:
+                track_boxes_cxcywh: Tensor, image: Tensor | None = None) -> tuple[Tensor, ...]:
         tracks = TrackQueries(track_hs, track_query_pos, track_tgt, track_boxes_cxcywh)
-        out = self.model.decode(fused_visual, fused_audio, audio_padding_mask, tracks, self.spatial_shapes)
+        out = self.model.decode(fused_visual, fused_audio, audio_padding_mask, tracks, self.spatial_shapes, image)
         return out.pred_logits[-1], out.pred_boxes[-1], out.refer_logits[-1], out.hs, out.query_pos, out.tgt
 
 
@@ -189,17 +191,18 @@ def graph_specs(model: EchoTrack, cfg: EchoTrackConfig, example_tracks: int = 3)
     boxes = torch.rand(1, example_tracks, 4, generator=generator)
     audio_axes = {1: "M"}
     track_axes = {1: "T"}
+    decoder_inputs = decoder_input_names(model.needs_image)
+    decoder_examples = (visual, audio, audio_mask, *tracks, boxes) + ((image,) if model.needs_image else ())
     return [
         query,
         GraphSpec("backbone", BackboneGraph(model), (image,), ["image"], ["visual_tokens"], [{}]),
         GraphSpec("fusion", FusionGraph(model), (visual, audio, audio_mask),
                   ["visual_tokens", "audio_features", "audio_padding_mask"], ["fused_visual", "fused_audio"],
                   [{}, audio_axes, audio_axes]),
-        GraphSpec("decoder", DecoderGraph(model, spatial_shapes), (visual, audio, audio_mask, *tracks, boxes),
-                  ["fused_visual", "fused_audio", "audio_padding_mask", "track_hs", "track_query_pos",
-                   "track_tgt", "track_boxes_cxcywh"],
+        GraphSpec("decoder", DecoderGraph(model, spatial_shapes), decoder_examples, decoder_inputs,
                   ["pred_logits", "pred_boxes_cxcywh", "refer_logits", "hs", "query_pos", "tgt"],
-                  [{}, audio_axes, audio_axes, track_axes, track_axes, track_axes, track_axes]),
+                  [{}, audio_axes, audio_axes, track_axes, track_axes, track_axes, track_axes]
+                  + ([{}] if model.needs_image else [])),
     ]
 
 

@@ -57,7 +57,7 @@ def clip_loss(
     frame_losses, attribute_terms = [], []
     for t in range(images.shape[0]):
         features = model.encode_frame(images[t : t + 1])
-        out = model(features, audio, audio_mask, tracks)
+        out = model(features, audio, audio_mask, tracks, images[t : t + 1])
         losses, assignment = criterion.frame_loss(
             out.pred_logits[:, 0], out.pred_boxes[:, 0], out.refer_logits[:, 0],
             out.num_track_queries, track_obj_ids, targets[t],

@@ -102,6 +102,7 @@ class EchoTrack(nn.Module):
         num_queries: int,
         d_model: int,
         box_descriptor: nn.Module | None = None,
+        box_descriptor_source: str = "fused",
     ) -> None:
         super().__init__()
         self.backbone = backbone
@@ -115,6 +116,7 @@ class EchoTrack(nn.Module):
         self.refer_embed = refer_embed
         self.query_interaction = query_interaction
         self.box_descriptor = box_descriptor  # heads.refer_box_grid > 0; None: the paper's refer head
+        self.box_descriptor_source = box_descriptor_source  # heads.refer_box_source: "fused" or "image"
         self.num_queries = num_queries
         self.d_model = d_model
         # Detect queries (Deformable DETR): a positional and a content half per query.
@@ -150,11 +152,14 @@ class EchoTrack(nn.Module):
         audio: Tensor,
         audio_padding_mask: Tensor | None,
         tracks: TrackQueries,
+        image: Tensor | None = None,
     ) -> FrameOutput:
-        """One frame. ``features`` from ``encode_frame``; ``audio`` from ``encode_query``."""
+        """One frame. ``features`` from ``encode_frame``; ``audio`` from ``encode_query``; ``image`` the
+        normalised frame ``[B, 3, H, W]`` that ``features`` came from (needed only by a box descriptor of
+        the image, :attr:`needs_image`)."""
         src, spatial_shapes = self.flatten_frame(features)  # [B, N, d]
         fused_visual, fused_audio = self.fuse(src, audio, audio_padding_mask)
-        return self.decode(fused_visual, fused_audio, audio_padding_mask, tracks, spatial_shapes)
+        return self.decode(fused_visual, fused_audio, audio_padding_mask, tracks, spatial_shapes, image)
 
     def fuse(self, visual: Tensor, audio: Tensor, audio_padding_mask: Tensor | None) -> tuple[Tensor, Tensor]:
         """Audio-visual fusion, Eq. 1-10: ``[B, N, d]``, ``[B, M, d]`` -> ``F'_v [B, N, d]``, ``F'_a [B, M, d]``."""
@@ -174,8 +179,9 @@ class EchoTrack(nn.Module):
         audio_padding_mask: Tensor | None,
         tracks: TrackQueries,
         spatial_shapes: list[tuple[int, int]],
+        image: Tensor | None = None,
     ) -> FrameOutput:
-        """Deformable encoder, QIM on the carried tracks, decoder and heads."""
+        """Deformable encoder, QIM on the carried tracks, decoder and heads. ``image``: as in ``forward``."""
         batch_size = fused_visual.shape[0]
         pos_flat = self.positions(spatial_shapes, batch_size, fused_visual.device)
         memory = self.transformer.encode(fused_visual, pos_flat, spatial_shapes)  # [B, N, d]
@@ -194,7 +200,7 @@ class EchoTrack(nn.Module):
         hs, references = self.transformer.decode(tgt, reference_boxes, query_pos, memory, spatial_shapes)
         # hs, references: [L, B, Q, d], [L, B, Q, 4] (references before each layer's refinement)
         logits, boxes, refer = [], [], []
-        box_map = self._box_descriptor_map(fused_visual, spatial_shapes)
+        box_map = self._box_descriptor_map(fused_visual, spatial_shapes, image)
         for layer, (h, ref) in enumerate(zip(hs, references)):
             logits.append(self.class_embed[layer](h))  # [B, Q, C]
             boxes.append((self.bbox_embed[layer](h) + inverse_sigmoid(ref)).sigmoid())  # [B, Q, 4]
@@ -216,9 +222,22 @@ class EchoTrack(nn.Module):
         h0, w0 = spatial_shapes[0]
         return fused_visual[:, : h0 * w0].transpose(1, 2).reshape(fused_visual.shape[0], self.d_model, h0, w0)
 
-    def _box_descriptor_map(self, fused_visual: Tensor, spatial_shapes: list[tuple[int, int]]) -> Tensor | None:
+    @property
+    def needs_image(self) -> bool:
+        """Whether ``forward`` / ``decode`` need the frame itself (``heads.refer_box_source = "image"``)."""
+        return self.box_descriptor is not None and self.box_descriptor_source == "image"
+
+    def _box_descriptor_map(self, fused_visual: Tensor, spatial_shapes: list[tuple[int, int]],
+                            image: Tensor | None) -> Tensor | None:
         """The map the box descriptor samples, or None without one."""
-        return None if self.box_descriptor is None else self.stride8_map(fused_visual, spatial_shapes)
+        if self.box_descriptor is None:
+            return None
+        if self.box_descriptor_source == "fused":
+            return self.stride8_map(fused_visual, spatial_shapes)
+        if image is None:
+            raise ValueError("this model's refer head samples the frame's pixels (heads.refer_box_source = "
+                             "'image'): pass the normalised frame as image=")
+        return image
 
     def _detect_queries(self, batch_size: int) -> tuple[Tensor, Tensor, Tensor]:
         query_pos, tgt = self.query_embed.weight.split(self.d_model, dim=1)  # [D, d] each
@@ -233,7 +252,7 @@ def build_echotrack(cfg) -> EchoTrack:
     from model.backbone import build_backbone, build_input_projection
     from model.deformable_transformer import build_deformable_transformer
     from model.fusion import build_fusion
-    from model.heads import BoxDescriptor, build_heads
+    from model.heads import build_heads
     from model.position_encoding import build_position_encoding
     from model.query_encoder import build_query_encoder
     from model.query_interaction import build_query_interaction
@@ -253,9 +272,17 @@ def build_echotrack(cfg) -> EchoTrack:
         query_interaction=build_query_interaction(cfg),
         num_queries=cfg.transformer.num_queries,
         d_model=cfg.transformer.d_model,
-        box_descriptor=(BoxDescriptor(cfg.transformer.d_model, cfg.heads.refer_box_grid)
-                        if cfg.heads.refer_box_grid > 0 else None),
+        box_descriptor=(_box_descriptor(cfg) if cfg.heads.refer_box_grid > 0 else None),
+        box_descriptor_source=cfg.heads.refer_box_source,
     )
+
+
+def _box_descriptor(cfg):
+    from model.heads import BoxDescriptor
+
+    if cfg.heads.refer_box_source == "image":
+        return BoxDescriptor(cfg.transformer.d_model, cfg.heads.refer_box_grid, channels=3, spread=True)
+    return BoxDescriptor(cfg.transformer.d_model, cfg.heads.refer_box_grid)
 
 
 def parameter_counts(model: EchoTrack) -> dict[str, int]:

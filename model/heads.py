@@ -7,7 +7,8 @@
 - ``LinearReferHead`` -- the baseline refer head of TransRMOT: a linear layer on the query embedding
   (the query has seen the audio only through the fused encoder memory).
 - ``BoxDescriptor`` -- not in the paper, off unless ``heads.refer_box_grid > 0``: what lies inside each
-  query's box (a k x k grid of samples of the fused stride-8 map ``F'_v``, averaged, through an MLP whose
+  query's box (a k x k grid of samples of the fused stride-8 map ``F'_v``, or with ``heads.refer_box_source
+  = "image"`` of the normalised input frame's pixels with their variance, averaged, through an MLP whose
   last layer starts at zero), added to the unit-norm ``Q'_t``: ``Z_t = Norm(Norm(Q'_t) + D_t)`` in Eq. 13,
   which is the paper's ``Z_t`` while ``D_t = 0``. (Added to ``Q'_t`` itself, whose norm is ~12 in the edge
   model, the descriptor stayed at 2 % of it after 3,000 clips and the losses matched a run without it.)
@@ -66,25 +67,33 @@ class LinearReferHead(nn.Module):
 
 
 class BoxDescriptor(nn.Module):
-    """``forward(feature_map [B, d, H, W], boxes_cxcywh [B, Q, 4]) -> [B, Q, d]``.
+    """``forward(feature_map [B, c, H, W], boxes_cxcywh [B, Q, 4]) -> [B, Q, d]``.
 
     Samples ``grid x grid`` points spread over the central ``extent`` of each (normalised) box, bilinearly
     as the deformable attention does, averages them and maps the mean through a 2-layer MLP. The MLP's last
     layer is zero at initialisation, so a model fine-tuned with the descriptor starts as the one without.
+
+    ``channels`` is the map's ``c``: ``d_model`` for the fused stride-8 map (``heads.refer_box_source =
+    "fused"``), 3 for the normalised input image (``"image"``). ``spread=True`` also gives the MLP each
+    channel's variance over the samples (for the image: an object's colour is its mean, a striped or
+    occluded box has a large variance).
     """
 
-    def __init__(self, d_model: int, grid: int, extent: float = 0.6) -> None:
+    def __init__(self, d_model: int, grid: int, extent: float = 0.6, channels: int | None = None,
+                 spread: bool = False) -> None:
         super().__init__()
         if grid < 1:
             raise ValueError(f"grid must be >= 1, got {grid}")
         self.grid = grid
+        self.spread = spread
         self.register_buffer("offsets", box_offsets(grid, extent), persistent=False)
-        self.mlp = MLP(d_model, d_model, d_model, 2)
+        channels = d_model if channels is None else channels
+        self.mlp = MLP(channels * (2 if spread else 1), d_model, d_model, 2)
         nn.init.zeros_(self.mlp.layers[-1].weight)
         nn.init.zeros_(self.mlp.layers[-1].bias)
 
     def forward(self, feature_map: Tensor, boxes_cxcywh: Tensor) -> Tensor:
-        return self.mlp(pool_boxes(feature_map, boxes_cxcywh, self.offsets))
+        return self.mlp(pool_boxes(feature_map, boxes_cxcywh, self.offsets, variance=self.spread))
 
 
 def box_offsets(grid: int, extent: float = 0.6) -> Tensor:
@@ -92,9 +101,10 @@ def box_offsets(grid: int, extent: float = 0.6) -> Tensor:
     return ((torch.arange(grid) + 0.5) / grid - 0.5) * extent
 
 
-def pool_boxes(feature_map: Tensor, boxes_cxcywh: Tensor, offsets: Tensor) -> Tensor:
+def pool_boxes(feature_map: Tensor, boxes_cxcywh: Tensor, offsets: Tensor, variance: bool = False) -> Tensor:
     """The mean of ``k x k`` bilinear samples (``k = len(offsets)``) of ``feature_map [B, d, H, W]`` in each
-    normalised box of ``boxes_cxcywh [B, Q, 4]``: ``[B, Q, d]`` (:class:`BoxDescriptor` before its MLP)."""
+    normalised box of ``boxes_cxcywh [B, Q, 4]``: ``[B, Q, d]`` (:class:`BoxDescriptor` before its MLP);
+    with ``variance``, the samples' (biased) variance per channel follows: ``[B, Q, 2d]``."""
     batch_size, num_queries = boxes_cxcywh.shape[:2]
     cx, cy, w, h = boxes_cxcywh.unbind(-1)  # [B, Q] each
     xs = cx.unsqueeze(-1) + w.unsqueeze(-1) * offsets  # [B, Q, k]
@@ -103,7 +113,10 @@ def pool_boxes(feature_map: Tensor, boxes_cxcywh: Tensor, offsets: Tensor) -> Te
     grid = torch.stack([xs.unsqueeze(-2).expand(-1, -1, k, -1), ys.unsqueeze(-1).expand(-1, -1, -1, k)], dim=-1)
     grid = grid.reshape(batch_size, num_queries, k * k, 2) * 2 - 1  # grid_sample's (-1, 1) coordinates
     sampled = F.grid_sample(feature_map, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-    return sampled.mean(-1).transpose(1, 2)  # [B, d, Q, k*k] -> [B, Q, d]
+    mean = sampled.mean(-1)  # [B, d, Q, k*k] -> [B, d, Q]
+    if variance:
+        mean = torch.cat([mean, (sampled - mean.unsqueeze(-1)).pow(2).mean(-1)], dim=1)  # [B, 2d, Q]
+    return mean.transpose(1, 2)  # [B, Q, d or 2d]
 
 
 def make_class_embed(d_model: int, num_classes: int, prior_prob: float) -> nn.Linear:

@@ -61,10 +61,11 @@ class TorchTracker:
 
     @torch.inference_mode()
     def step(self, rgb: np.ndarray) -> dict[str, list[ReferredTrack]]:
-        features = self.model.encode_frame(self.preprocess(rgb))
+        image = self.preprocess(rgb)
+        features = self.model.encode_frame(image)
         results = {}
         for key, state in self.queries.items():
-            out = self.model(features, state.audio, state.audio_mask, state.tracks)
+            out = self.model(features, state.audio, state.audio_mask, state.tracks, image)
             decision = state.lifecycle.step_logits(out.pred_logits[-1, 0].numpy(),
                                                    out.refer_logits[-1, 0].numpy(), out.pred_boxes[-1, 0].numpy())
             state.tracks = out.carry(torch.from_numpy(decision.keep_query_idx))

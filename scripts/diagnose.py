@@ -56,9 +56,11 @@ def _frames(model, dataset, clips: int, seed: int):
         if len(targets["labels"]) == 0:
             continue
         audio, mask = model.encode_query(*query_inputs(model, item))
-        visual, spatial_shapes = model.flatten_frame(model.encode_frame(item["images"][:1]))
+        image = item["images"][:1]
+        visual, spatial_shapes = model.flatten_frame(model.encode_frame(image))
         fused_visual, fused_audio = model.fuse(visual, audio, mask)
-        out = model.decode(fused_visual, fused_audio, mask, TrackQueries.empty(1, model.d_model), spatial_shapes)
+        out = model.decode(fused_visual, fused_audio, mask, TrackQueries.empty(1, model.d_model), spatial_shapes,
+                           image)
         box_map = model.stride8_map(fused_visual, spatial_shapes)
         embeddings = {"query": out.hs[0], "box": pool_boxes(box_map, out.pred_boxes[-1], _BOX_OFFSETS)[0]}
         scores = out.pred_logits[-1, 0].sigmoid().max(-1).values  # [Q]

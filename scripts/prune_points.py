@@ -46,7 +46,8 @@ def mean_encoder_attention(model: EchoTrack, dataset, frames: int, seed: int = 0
         for index in order:
             item = dataset[index]
             audio, mask = model.encode_query(*query_inputs(model, item))
-            model(model.encode_frame(item["images"][:1]), audio, mask, TrackQueries.empty(1, model.d_model))
+            image = item["images"][:1]
+            model(model.encode_frame(image), audio, mask, TrackQueries.empty(1, model.d_model), image)
     finally:
         for h in hooks:
             h.remove()

@@ -44,7 +44,16 @@ import onnxruntime as ort
 from echotrack import text
 from echotrack.audio import AudioError, check_duration
 from echotrack.config import EchoTrackConfig
-from echotrack.model_format import FORMAT_VERSION, MANIFEST, QUERY_GRAPHS, file_sha256, graph_names, manifest_query
+from echotrack.model_format import (
+    DECODER_INPUTS,
+    FORMAT_VERSION,
+    MANIFEST,
+    QUERY_GRAPHS,
+    decoder_input_names,
+    file_sha256,
+    graph_names,
+    manifest_query,
+)
 from echotrack.preprocess import preprocess_rgb
 from echotrack.tracking import ReferredTrack, TrackLifecycle
 
@@ -53,8 +62,7 @@ GRAPHS = {  # name -> (inputs, outputs): the contract of export/onnx_export.py
     "text_encoder": (["token_ids", "token_padding_mask"], ["audio_features", "audio_padding_mask"]),
     "backbone": (["image"], ["visual_tokens"]),
     "fusion": (["visual_tokens", "audio_features", "audio_padding_mask"], ["fused_visual", "fused_audio"]),
-    "decoder": (["fused_visual", "fused_audio", "audio_padding_mask", "track_hs", "track_query_pos",
-                 "track_tgt", "track_boxes_cxcywh"],
+    "decoder": (list(DECODER_INPUTS),  # + "image" for a model that needs it (decoder_input_names)
                 ["pred_logits", "pred_boxes_cxcywh", "refer_logits", "hs", "query_pos", "tgt"]),
 }
 STATIC_SHAPE_GRAPHS = ("backbone", "fusion", "decoder")  # keep the memory arena (see the module docstring)
@@ -207,6 +215,8 @@ class Engine:
         except Exception as exc:  # ORT raises its own exception types for unreadable graphs
             raise EngineError(f"graph file {file} could not be loaded by ONNX Runtime: {exc}") from None
         inputs, outputs = GRAPHS[name]
+        if name == "decoder":
+            inputs = decoder_input_names(self.config.heads.needs_image)
         got_in = [i.name for i in session.get_inputs()]
         got_out = [o.name for o in session.get_outputs()]
         if got_in != inputs or got_out != outputs:
@@ -329,21 +339,22 @@ class StreamSession:
         t2 = time.perf_counter()
         timings["preprocess"], timings["backbone"] = 1e3 * (t1 - t0), 1e3 * (t2 - t1)
         results = {}
+        pixels = {"image": image} if self.engine.config.heads.needs_image else {}  # the decoder's refer head
         for key, state in self._queries.items():
-            results[key] = self._step_query(state, visual_tokens, timings)
+            results[key] = self._step_query(state, visual_tokens, timings, pixels)
         result = FrameResult(self.frame_index, results, timings)
         self.frame_index += 1
         return result
 
-    def _step_query(self, state: _QueryState, visual_tokens: np.ndarray,
-                    timings: dict[str, float]) -> list[ReferredTrack]:
+    def _step_query(self, state: _QueryState, visual_tokens: np.ndarray, timings: dict[str, float],
+                    pixels: dict[str, np.ndarray]) -> list[ReferredTrack]:
         audio = {"audio_features": state.query.features, "audio_padding_mask": state.query.padding_mask}
         t0 = time.perf_counter()
         fused_visual, fused_audio = self.engine.run("fusion", {"visual_tokens": visual_tokens, **audio})
         t1 = time.perf_counter()
         logits, boxes, refer, hs, query_pos, tgt = self.engine.run("decoder", {
             "fused_visual": fused_visual, "fused_audio": fused_audio,
-            "audio_padding_mask": state.query.padding_mask, **state.tracks})
+            "audio_padding_mask": state.query.padding_mask, **state.tracks, **pixels})
         t2 = time.perf_counter()
         decision = state.lifecycle.step_logits(logits[0], refer[0], boxes[0])  # [Q, C], [Q], [Q, 4]
         keep = decision.keep_query_idx  # [T_next]

@@ -116,10 +116,10 @@ def _decoder_feeds(fused_visual, fused_audio, mask, tracks: TrackQueries) -> dic
                zip(("hs", "query_pos", "tgt", "boxes_cxcywh"), tracks._fields())}}
 
 
-def _torch_decoder(model, spatial_shapes, fused_visual, fused_audio, mask, tracks):
+def _torch_decoder(model, spatial_shapes, fused_visual, fused_audio, mask, tracks, image=None):
     with torch.inference_mode():
         out = model.decode(torch.from_numpy(fused_visual), torch.from_numpy(fused_audio), torch.from_numpy(mask),
-                           tracks, spatial_shapes)
+                           tracks, spatial_shapes, None if image is None else torch.from_numpy(image))
     return out, [out.pred_logits[-1], out.pred_boxes[-1], out.refer_logits[-1], out.hs, out.query_pos, out.tgt]
 
 
@@ -156,29 +156,37 @@ def test_decoder_matches_pytorch_on_two_real_frames_with_carried_tracks(exported
     assert len(tracks) == 3
 
 
-def test_decoder_with_the_box_descriptor_matches_pytorch(exported, tmp_path):
-    """``heads.refer_box_grid``: the refer head's box samples (grid_sample on the fused stride-8 map at each
-    query's box, a dynamic number of boxes) export with the decoder."""
+@pytest.mark.parametrize("source", ["fused", "image"])
+def test_decoder_with_the_box_descriptor_matches_pytorch(exported, tmp_path, source):
+    """``heads.refer_box_grid``: the refer head's box samples (grid_sample on the fused stride-8 map, or on
+    the frame itself with ``refer_box_source = "image"``, at each query's box, a dynamic number of boxes)
+    export with the decoder; the image descriptor's graph takes the frame as its last input."""
     torch.manual_seed(1)
-    cfg = exported.cfg.replace(**{"heads.refer_box_grid": 2})
+    cfg = exported.cfg.replace(**{"heads.refer_box_grid": 2, "heads.refer_box_source": source})
     model = build_echotrack(cfg).eval()
     with torch.no_grad():  # a descriptor that has learned something (its last layer starts at zero)
         torch.nn.init.normal_(model.box_descriptor.mlp.layers[-1].weight, std=0.5)
     spec = next(s for s in onnx_export.graph_specs(model, cfg) if s.name == "decoder")
     path = onnx_export.export_graph(spec, tmp_path / spec.file)
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    assert [i.name for i in session.get_inputs()][-1] == ("image" if source == "image" else "track_boxes_cxcywh")
     audio, mask = (t.numpy() for t in _torch_audio(model, exported.wave))
-    visual, spatial_shapes = _torch_visual(model, exported.images[0])
+    image = exported.images[0]
+    visual, spatial_shapes = _torch_visual(model, image)
     with torch.inference_mode():
         fused_visual, fused_audio = (t.numpy() for t in model.fuse(visual, torch.from_numpy(audio),
                                                                    torch.from_numpy(mask)))
+    pixels = {"image": image} if source == "image" else {}
     for num_tracks in (0, 4):
         generator = torch.Generator().manual_seed(num_tracks)
         tracks = TrackQueries(*(torch.randn(1, num_tracks, 32, generator=generator) for _ in range(3)),
                               torch.rand(1, num_tracks, 4, generator=generator))
-        got = session.run(None, _decoder_feeds(fused_visual, fused_audio, mask, tracks))
-        out, want = _torch_decoder(model, spatial_shapes, fused_visual, fused_audio, mask, tracks)
+        got = session.run(None, {**_decoder_feeds(fused_visual, fused_audio, mask, tracks), **pixels})
+        out, want = _torch_decoder(model, spatial_shapes, fused_visual, fused_audio, mask, tracks, pixels.get("image"))
         _assert_close(got, want)
+    if source == "image":  # the graph reads the pixels: another frame, other refer logits
+        other = {**_decoder_feeds(fused_visual, fused_audio, mask, tracks), "image": exported.images[1]}
+        assert np.abs(session.run(None, other)[2] - got[2]).max() > 1e-4
     without = build_echotrack(exported.cfg).eval()
     without.load_state_dict(model.state_dict(), strict=False)
     _, plain = _torch_decoder(without, spatial_shapes, fused_visual, fused_audio, mask, tracks)

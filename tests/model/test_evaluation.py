@@ -280,3 +280,16 @@ def test_compare_evals_script_prints_the_interval(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "HOTA A 100.00" in out.stdout and "B higher in 0.0 %" in out.stdout
     assert json.loads((tmp_path / "r.json").read_text())["diff"] == -100.0
+    # two sets pooled (here the same one twice, under different prefixes): twice the sequences; B is the
+    # ground truth on the second, so it scores between 0 and 100 over the pool
+    pooled = subprocess.run([sys.executable, str(script), "--data", str(root), "--a", str(a), "--b", str(b),
+                             "--data", str(root), "--a", str(a), "--b", str(a), "--resamples", "20",
+                             "--json", str(tmp_path / "p.json")],
+                            capture_output=True, text=True, timeout=120, cwd=script.parents[1])
+    assert pooled.returncode == 0, pooled.stderr
+    result = json.loads((tmp_path / "p.json").read_text())
+    assert result["num_sequences"] == 2 * len(seqs) and result["a"] == 100.0 and 0 < result["b"] < 100
+    unpaired = subprocess.run([sys.executable, str(script), "--data", str(root), "--a", str(a), "--b", str(b),
+                               "--data", str(root), "--a", str(a)], capture_output=True, text=True, timeout=120,
+                              cwd=script.parents[1])
+    assert unpaired.returncode != 0 and "one --a and one --b per --data" in unpaired.stderr

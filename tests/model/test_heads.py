@@ -87,26 +87,53 @@ def test_box_descriptor_averages_the_samples_inside_each_box():
     assert torch.equal(out[..., 2:], torch.zeros(1, 3, 2))
 
 
-def test_box_descriptor_starts_as_the_paper_refer_head_and_then_learns(tiny_cfg):
-    """With ``heads.refer_box_grid`` the model's outputs at initialisation are those of the same weights
-    without it (the descriptor's last layer is zero), and the refer loss reaches the descriptor."""
+def test_pool_boxes_variance_is_the_variance_of_the_samples():
+    from model.heads import box_offsets, pool_boxes
+
+    generator = torch.Generator().manual_seed(0)
+    fmap = torch.randn(2, 3, 16, 24, generator=generator)
+    boxes = torch.tensor([[0.3, 0.4, 0.3, 0.5], [0.7, 0.6, 0.2, 0.2]]).expand(2, 2, 4)
+    offsets = box_offsets(3)
+    pooled = pool_boxes(fmap, boxes, offsets, variance=True)  # [B, Q, 2 * 3]
+    assert pooled.shape == (2, 2, 6)
+    torch.testing.assert_close(pooled[..., :3], pool_boxes(fmap, boxes, offsets))
+    for q in range(2):  # the 9 samples one by one, each a 1 x 1 "box" at its point
+        cx, cy, w, h = boxes[0, q].tolist()
+        points = torch.tensor([[[cx + w * ox, cy + h * oy, 1e-6, 1e-6] for oy in offsets for ox in offsets]])
+        samples = pool_boxes(fmap, points.expand(2, 9, 4), torch.zeros(1))  # [B, 9, 3]
+        torch.testing.assert_close(pooled[:, q, 3:], samples.var(1, unbiased=False), atol=1e-5, rtol=1e-4)
+    flat = pool_boxes(torch.ones(1, 3, 16, 24) * 0.7, boxes[:1], offsets, variance=True)
+    torch.testing.assert_close(flat, torch.tensor([0.7, 0.7, 0.7, 0.0, 0.0, 0.0]).expand(1, 2, 6))
+
+
+@pytest.mark.parametrize("source", ["fused", "image"])
+def test_box_descriptor_starts_as_the_paper_refer_head_and_then_learns(tiny_cfg, source):
+    """With ``heads.refer_box_grid`` (sampling the fused map or the frame's pixels) the model's outputs at
+    initialisation are those of the same weights without it (the descriptor's last layer is zero), and the
+    refer loss reaches the descriptor."""
     from model.echotrack import TrackQueries, build_echotrack
 
     torch.manual_seed(0)
     paper = build_echotrack(tiny_cfg).eval()
-    boxed = build_echotrack(tiny_cfg.replace(**{"heads.refer_box_grid": 2})).eval()
+    boxed = build_echotrack(tiny_cfg.replace(**{"heads.refer_box_grid": 2, "heads.refer_box_source": source})).eval()
+    assert boxed.needs_image == (source == "image") and not paper.needs_image
     missing, unexpected = boxed.load_state_dict(paper.state_dict(), strict=False)
     assert unexpected == [] and missing and all(k.startswith("box_descriptor.") for k in missing)
     audio, mask = paper.encode_query(torch.randn(1, 8000) * 0.1, None)
-    features = paper.encode_frame(torch.randn(1, 3, tiny_cfg.input.image_height, tiny_cfg.input.image_width))
+    image = torch.randn(1, 3, tiny_cfg.input.image_height, tiny_cfg.input.image_width)
+    features = paper.encode_frame(image)
     tracks = TrackQueries.empty(1, tiny_cfg.transformer.d_model)
     with torch.no_grad():
         want = paper(features, audio, mask, tracks)
-        got = boxed(features, audio, mask, tracks)
+        got = boxed(features, audio, mask, tracks, image)
     assert torch.equal(got.pred_boxes, want.pred_boxes)
     assert torch.allclose(got.refer_logits, want.refer_logits, atol=1e-5, rtol=0)  # Norm(Norm(x)) = Norm(x)
+    if source == "image":
+        assert boxed.box_descriptor.mlp.layers[0].in_features == 6  # mean and variance of R, G, B
+        with pytest.raises(ValueError, match="refer_box_source"):
+            boxed(features, audio, mask, tracks)  # the frame is needed
     boxed.train()
-    boxed(features, audio, mask, tracks).refer_logits.sum().backward()
+    boxed(features, audio, mask, tracks, image).refer_logits.sum().backward()
     last = boxed.box_descriptor.mlp.layers[-1]
     assert last.weight.grad is not None and last.weight.grad.abs().sum() > 0
     assert boxed.box_descriptor.mlp.layers[0].weight.grad.abs().sum() == 0  # behind the zero layer, first step
@@ -116,3 +143,7 @@ def test_refer_box_grid_is_validated(tiny_cfg):
     for bad in (-1, 9, 2.5, True):
         with pytest.raises(ValueError, match="heads.refer_box_grid"):
             tiny_cfg.replace(**{"heads.refer_box_grid": bad})
+    with pytest.raises(ValueError, match="heads.refer_box_source"):
+        tiny_cfg.replace(**{"heads.refer_box_source": "pixels"})
+    assert not tiny_cfg.replace(**{"heads.refer_box_source": "image"}).heads.needs_image  # grid 0: no descriptor
+    assert tiny_cfg.replace(**{"heads.refer_box_grid": 3, "heads.refer_box_source": "image"}).heads.needs_image

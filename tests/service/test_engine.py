@@ -90,6 +90,33 @@ def test_engine_tracks_equal_the_pytorch_tracker(setup):
     _assert_same_tracks(torch_tracker, stream, setup.frames, keys)
 
 
+def test_a_refer_head_on_the_pixels_tracks_like_the_pytorch_tracker(setup, tmp_path):
+    """``heads.refer_box_source = "image"``: the engine feeds the preprocessed frame to the decoder graph as
+    well, and its tracks equal PyTorch's; an engine that found no ``image`` input would refuse the graph."""
+    cfg = setup.cfg.replace(**{"heads.refer_box_grid": 3, "heads.refer_box_source": "image"})
+    torch.manual_seed(2)
+    model = build_echotrack(cfg).eval()
+    model.load_state_dict(setup.model.state_dict(), strict=False)
+    with torch.no_grad():  # a descriptor that has learned something (its last layer starts at zero)
+        torch.nn.init.normal_(model.box_descriptor.mlp.layers[-1].weight, std=0.5)
+    checkpoint = tmp_path / "model.pt"
+    torch.save({"config": cfg.to_dict(), "model": model.state_dict()}, checkpoint)
+    export_model(model, cfg, tmp_path / "onnx", source_checkpoint=checkpoint)
+    engine = Engine(tmp_path / "onnx", threads=2)
+    assert [i.name for i in engine.sessions["decoder"].get_inputs()][-1] == "image"
+    torch_tracker = TorchTracker(model, cfg)
+    stream = engine.new_stream()
+    torch_tracker.add_query("a", setup.waves[0])
+    stream.add_query("a", engine.encode_query(setup.waves[0]))
+    _assert_same_tracks(torch_tracker, stream, setup.frames, ["a"])
+    manifest = json.loads((tmp_path / "onnx" / "manifest.json").read_text())
+    plain = tmp_path / "plain"  # the graphs of a model without the input, under this config: refused
+    shutil.copytree(tmp_path / "onnx", plain)
+    shutil.copy(setup.dir / manifest["graphs"]["decoder"]["file"], plain / manifest["graphs"]["decoder"]["file"])
+    with pytest.raises(EngineError, match="image"):
+        Engine(plain, threads=1, verify=False)  # (the copied decoder's hash differs from the manifest's)
+
+
 @pytest.fixture(scope="module")
 def text_engine(tiny_text_export):
     return Engine(tiny_text_export.dir, threads=2)
