@@ -124,12 +124,26 @@ class QueryEncoderConfig:
     # stable_layer_norm puts LayerNorm before each transformer block -- both train much faster from scratch.
     feat_extract_norm: str = "group"
     stable_layer_norm: bool = False
+    # From-scratch HuBERT only: "conv" is HuBERT's feature extractor, a learned conv on the raw waveform;
+    # "logmel" replaces its first layer by a fixed log-mel filterbank on the same frames (window
+    # conv_kernel[0], hop conv_stride[0]) and a learned 1x1 conv to conv_dim[0] channels
+    # (model.query_encoder.LogMelLayer); the later conv layers and the transformer are HuBERT's.
+    frontend: str = "conv"
+    n_mels: int = 64  # frontend "logmel" only
     vocab_size: int = 30522  # text mode only (BERT's vocabulary size)
     max_text_tokens: int = 32  # text mode only
 
     def validate(self, prefix: str = "query_encoder") -> None:
         _choice(prefix, self, "kind", ("hubert", "text"))
         _choice(prefix, self, "feat_extract_norm", ("group", "layer"))
+        _choice(prefix, self, "frontend", ("conv", "logmel"))
+        _positive(prefix, self, "n_mels")
+        if self.frontend == "logmel" and self.pretrained_path is not None:
+            _fail(f"{prefix}.frontend", "'logmel' builds a HuBERT from scratch; a pretrained one keeps its own "
+                  "conv feature extractor (set pretrained_path null, or frontend 'conv')")
+        if self.frontend == "logmel" and self.conv_kernel and self.conv_kernel[0] < 2 * self.n_mels:
+            _fail(f"{prefix}.n_mels", f"{self.n_mels} mel bands need a window (conv_kernel[0]) of at least "
+                  f"{2 * self.n_mels} samples, got {self.conv_kernel[0]}")
         _positive(prefix, self, "hidden_size", "num_layers", "num_heads", "intermediate_size")
         if self.hidden_size % self.num_heads:
             _fail(f"{prefix}.num_heads", f"hidden_size {self.hidden_size} is not divisible by {self.num_heads}")

@@ -64,6 +64,56 @@ def conv_output_lengths(input_lengths: Tensor, kernels: Sequence[int], strides: 
     return lengths
 
 
+def mel_filterbank(n_mels: int, n_fft: int, sample_rate_hz: int, f_min: float = 20.0,
+                   f_max: float | None = None) -> Tensor:
+    """HTK mel filterbank: ``[n_mels, n_fft // 2 + 1]`` triangles, equally spaced on the mel scale
+    ``2595 log10(1 + f / 700)`` between ``f_min`` and ``f_max`` (default: Nyquist), peak 1."""
+    f_max = sample_rate_hz / 2 if f_max is None else f_max
+    to_mel = lambda f: 2595.0 * np.log10(1.0 + f / 700.0)  # noqa: E731
+    edges_mel = np.linspace(to_mel(f_min), to_mel(f_max), n_mels + 2)
+    edges_hz = 700.0 * (10.0 ** (edges_mel / 2595.0) - 1.0)  # [n_mels + 2]
+    bins_hz = np.linspace(0.0, sample_rate_hz / 2, n_fft // 2 + 1)  # [F]
+    lo, mid, hi = edges_hz[:-2, None], edges_hz[1:-1, None], edges_hz[2:, None]
+    rising, falling = (bins_hz - lo) / (mid - lo), (hi - bins_hz) / (hi - mid)
+    return torch.from_numpy(np.clip(np.minimum(rising, falling), 0.0, None).astype(np.float32))
+
+
+class LogMelLayer(nn.Module):
+    """The first layer of HuBERT's conv feature extractor for ``query_encoder.frontend = "logmel"``:
+    ``[B, 1, S] -> [B, out_channels, T]`` on the frames of the conv it replaces (``T = floor((S - window) /
+    hop) + 1``, so HuBERT's frame lengths and masks stay right).
+
+    A Hann-windowed DFT of each frame (a fixed ``Conv1d`` of cosines and sines: ONNX ``Conv``, not the slow
+    ``DFT`` op), power, a mel filterbank, ``log(. + 1e-6)``, then a learned 1x1 conv, LayerNorm and GELU as
+    HuBERT's conv layers have. Not HuBERT's: HuBERT-Base learns this layer from 960 h of speech; our
+    from-scratch encoder, trained on a few thousand synthetic sentences, learned it poorly (the colour words
+    stayed hard to hear, DEVELOPERS.md). The fixed basis is not stored in checkpoints.
+    """
+
+    def __init__(self, window: int, hop: int, out_channels: int, n_mels: int, sample_rate_hz: int = 16_000) -> None:
+        super().__init__()
+        self.hop = hop
+        bins = window // 2 + 1
+        n = torch.arange(window, dtype=torch.float64)
+        hann = 0.5 - 0.5 * torch.cos(2 * torch.pi * n / window)  # periodic Hann
+        angle = 2 * torch.pi * torch.arange(bins, dtype=torch.float64)[:, None] * n[None, :] / window  # [F, W]
+        basis = torch.cat([torch.cos(angle) * hann, -torch.sin(angle) * hann]).to(torch.float32)  # [2F, W]
+        self.register_buffer("dft", basis.unsqueeze(1), persistent=False)  # [2F, 1, W]
+        self.register_buffer("mel", mel_filterbank(n_mels, window, sample_rate_hz), persistent=False)  # [n_mels, F]
+        self.conv = nn.Conv1d(n_mels, out_channels, kernel_size=1)
+        self.layer_norm = nn.LayerNorm(out_channels)
+        self.activation = nn.GELU()
+
+    def log_mel(self, waveform: Tensor) -> Tensor:
+        """``[B, 1, S]`` -> log-mel energies ``[B, n_mels, T]``."""
+        real, imag = nn.functional.conv1d(waveform, self.dft, stride=self.hop).chunk(2, dim=1)  # [B, F, T] each
+        return torch.log(torch.matmul(self.mel, real * real + imag * imag) + 1e-6)
+
+    def forward(self, waveform: Tensor) -> Tensor:
+        hidden = self.conv(self.log_mel(waveform))  # [B, C, T]
+        return self.activation(self.layer_norm(hidden.transpose(-2, -1)).transpose(-2, -1))
+
+
 class AudioEncoder(nn.Module):
     """HuBERT + projection: 16 kHz waveform -> m audio tokens of ``d_model`` (paper Sec. 3.1).
 
@@ -173,7 +223,11 @@ def build_hubert(cfg: QueryEncoderConfig) -> transformers.HubertModel:
         activation_dropout=0.0,
         feat_proj_dropout=0.0,
     )
-    return transformers.HubertModel(config)
+    hubert = transformers.HubertModel(config)
+    if cfg.frontend == "logmel":
+        hubert.feature_extractor.conv_layers[0] = LogMelLayer(cfg.conv_kernel[0], cfg.conv_stride[0], cfg.conv_dim[0],
+                                                              cfg.n_mels)
+    return hubert
 
 
 def waveform_batch(waveforms: Sequence[np.ndarray | Tensor]) -> tuple[Tensor, Tensor]:

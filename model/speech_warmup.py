@@ -101,6 +101,7 @@ def warmup_speech_encoder(
     log_every: int = 20,
     speed_range: tuple[float, float] | None = None,
     pool: str = "mean",
+    score_utterances: int = 512,
 ) -> dict[str, float]:
     """Train ``encoder`` for ``steps`` AdamW steps of the bag-of-words loss (module docstring).
 
@@ -115,7 +116,9 @@ def warmup_speech_encoder(
 
     Returns:
         ``{"loss": mean loss of the last 10% of steps, "exact_word_sets": share of utterances whose
-        predicted word set (p > 0.5) equals the transcript's, "vocabulary": V, "seconds": wall time}``.
+        predicted word set (p > 0.5) equals the transcript's (on ``score_utterances`` of them drawn at
+        random, all when there are fewer: encoding a 16,000-utterance training set once more took 8 min),
+        "vocabulary": V, "seconds": wall time}``.
     """
     from tqdm import tqdm
 
@@ -163,13 +166,15 @@ def warmup_speech_encoder(
     bar.close()
     encoder.eval()
     exact = 0
+    scored = (range(len(utterances)) if len(utterances) <= score_utterances
+              else torch.randperm(len(utterances), generator=generator)[:score_utterances].tolist())
     with torch.no_grad():
-        for n, (wave, _) in enumerate(utterances):
-            audio, audio_mask = encoder(*waveform_batch([wave]))
+        for n in scored:
+            audio, audio_mask = encoder(*waveform_batch([utterances[n][0]]))
             predicted = head(audio, audio_mask)[0] > 0  # p > 0.5
             exact += bool(torch.equal(predicted, targets[n] > 0.5))
     encoder.train(was_training)
-    return {"loss": float(np.mean(recent)), "exact_word_sets": exact / len(utterances),
+    return {"loss": float(np.mean(recent)), "exact_word_sets": exact / len(scored),
             "vocabulary": float(len(vocab)), "seconds": time.perf_counter() - started}
 
 

@@ -87,6 +87,21 @@ def test_audio_encoder_matches_pytorch_for_any_length(exported):
         _assert_close(got, _torch_audio(exported.model, wave))
 
 
+def test_logmel_audio_encoder_exports_and_matches_pytorch(exported, tmp_path):
+    """``query_encoder.frontend = "logmel"``: the fixed DFT basis is a ``Conv`` (no ONNX ``DFT``), any length."""
+    cfg = exported.cfg.replace(**{"query_encoder.frontend": "logmel", "query_encoder.conv_kernel": [64, 8],
+                                  "query_encoder.conv_stride": [32, 4], "query_encoder.n_mels": 16})
+    torch.manual_seed(2)
+    model = build_echotrack(cfg).eval()
+    spec = next(s for s in onnx_export.graph_specs(model, cfg) if s.name == "audio_encoder")
+    path = onnx_export.export_graph(spec, tmp_path / spec.file)
+    assert "DFT" not in {node.op_type for node in onnx.load(str(path)).graph.node}
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(3)
+    for wave in (0.3 * rng.standard_normal(4100).astype(np.float32), exported.wave):
+        _assert_close(session.run(None, {"waveform_16k": wave[None]}), _torch_audio(model, wave))
+
+
 def test_backbone_matches_pytorch(exported):
     rng = np.random.default_rng(1)
     for image in [rng.standard_normal((1, 3, 64, 96)).astype(np.float32), exported.images[0]]:

@@ -175,3 +175,57 @@ def test_text_encoder_pretrained_and_frozen(tmp_path) -> None:
     with torch.no_grad():
         reference = original(input_ids=token_ids).last_hidden_state
     torch.testing.assert_close(encoder.norm(encoder.proj(reference)), features.detach())
+
+
+# ---- query_encoder.frontend = "logmel" ---------------------------------------------------------------
+LOGMEL = {"query_encoder.frontend": "logmel", "query_encoder.conv_kernel": [64, 8],
+          "query_encoder.conv_stride": [32, 4], "query_encoder.n_mels": 16}
+
+
+def test_mel_filterbank_triangles_rise_with_frequency():
+    from model.query_encoder import mel_filterbank
+
+    bank = mel_filterbank(16, 64, 16_000)  # [16, 33]
+    assert bank.shape == (16, 33) and (bank >= 0).all() and (bank.max(1).values <= 1).all()
+    peaks = bank.argmax(1)
+    assert (peaks[1:] >= peaks[:-1]).all() and peaks[-1] > peaks[0]  # low bands first
+    assert (bank.sum(1) > 0).all()  # no empty band at this resolution
+
+
+def test_log_mel_layer_is_a_windowed_power_spectrum_on_the_conv_frames():
+    """The fixed conv basis equals ``torch.stft`` (Hann, no centring, hop = stride) and the frames are
+    those of the conv it replaces, so HuBERT's frame lengths and padding masks stay right."""
+    from model.query_encoder import LogMelLayer, conv_output_lengths, mel_filterbank
+
+    layer = LogMelLayer(window=64, hop=32, out_channels=16, n_mels=16)
+    wave = torch.randn(2, 1000, generator=torch.Generator().manual_seed(0))
+    got = layer.log_mel(wave[:, None])  # [2, 16, T]
+    spec = torch.stft(wave, n_fft=64, hop_length=32, window=torch.hann_window(64), center=False,
+                      return_complex=True).abs().square()  # [2, 33, T]
+    want = torch.log(mel_filterbank(16, 64, 16_000) @ spec + 1e-6)
+    torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-4)
+    assert got.shape[-1] == int(conv_output_lengths(torch.tensor([1000]), [64], [32]))
+    assert layer(wave[:, None]).shape == (2, 16, got.shape[-1])
+    assert "dft" not in layer.state_dict() and "mel" not in layer.state_dict()  # rebuilt, never stored
+
+
+def test_logmel_audio_encoder_masks_padding_and_matches_the_utterance_alone():
+    cfg = load_config("tiny").replace(**{**LOGMEL, "query_encoder.feat_extract_norm": "layer"})
+    encoder = build_query_encoder(cfg).eval()
+    layer = encoder.hubert.feature_extractor.conv_layers[0]
+    assert type(layer).__name__ == "LogMelLayer"
+    rng = np.random.default_rng(0)
+    short, long = rng.standard_normal(3000).astype(np.float32), rng.standard_normal(5000).astype(np.float32)
+    waves, mask = waveform_batch([short, long])
+    with torch.no_grad():
+        features, padding = encoder(waves, mask)
+        alone, _ = encoder(torch.from_numpy(short)[None], None)
+    valid = int((~padding[0]).sum())
+    assert valid == alone.shape[1] == int(encoder.frame_lengths(torch.tensor([3000])))
+    torch.testing.assert_close(features[0, :valid], alone[0], atol=1e-4, rtol=1e-4)
+    with pytest.raises(ValueError, match="query_encoder.frontend"):
+        load_config("tiny").replace(**{**LOGMEL, "query_encoder.pretrained_path": "/somewhere"})
+    with pytest.raises(ValueError, match="query_encoder.n_mels"):
+        load_config("tiny").replace(**{"query_encoder.frontend": "logmel"})  # window 10 < 2 * 64 mel bands
+    with pytest.raises(ValueError, match="query_encoder.frontend"):
+        load_config("tiny").replace(**{"query_encoder.frontend": "mfcc"})

@@ -169,3 +169,18 @@ def test_word_auc_is_one_for_a_perfect_listener_and_half_for_a_deaf_one():
     warmup_speech_encoder(encoder, utterances, steps=60, lr=3e-3, head=head, vocab=vocab, batch_size=2,
                           progress=False)
     assert word_auc(encoder, head, vocab, utterances) == {"blue": 1.0, "red": 1.0}
+
+
+def test_warmup_scores_the_word_sets_on_a_sample_of_a_large_set():
+    """``score_utterances``: the closing exact-word-set score encodes at most that many utterances."""
+    torch.manual_seed(0)
+    encoder = build_echotrack(load_config("tiny")).query_encoder
+    t = np.arange(4000) / 16000
+    utterances = [(np.sin(2 * np.pi * f * t).astype(np.float32), "red car") for f in (200, 300, 400, 500, 600)]
+    calls = []
+    forward = encoder.forward
+    encoder.forward = lambda *a, **k: calls.append(encoder.training) or forward(*a, **k)
+    result = warmup_speech_encoder(encoder, utterances, steps=2, lr=1e-3, batch_size=1, progress=False,
+                                   score_utterances=3)
+    assert calls == [True, True, False, False, False]  # two training steps, three scored utterances
+    assert result["exact_word_sets"] in (0.0, 1 / 3, 2 / 3, 1.0)
