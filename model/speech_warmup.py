@@ -185,6 +185,16 @@ def speed_perturb(waveform: np.ndarray, factor: float) -> np.ndarray:
     return np.interp(np.linspace(0, len(waveform) - 1, n), np.arange(len(waveform)), waveform).astype(np.float32)
 
 
+FUNCTION_WORDS = frozenset({"the", "a", "that", "are", "is", "of", "on", "in", "to", "which", "who", "side", "road"})
+
+
+def content_word_auc(encoder: AudioEncoder, head: BagOfWordsHead, vocab: Sequence[str],
+                     utterances: Sequence[tuple[np.ndarray, str]]) -> tuple[float, dict[str, float]]:
+    """:func:`word_auc` without the :data:`FUNCTION_WORDS`: their mean and the per-word AUCs."""
+    auc = {w: a for w, a in word_auc(encoder, head, vocab, utterances).items() if w not in FUNCTION_WORDS}
+    return float(np.mean(list(auc.values()))), auc
+
+
 def word_auc(encoder: AudioEncoder, head: BagOfWordsHead, vocab: Sequence[str],
              utterances: Sequence[tuple[np.ndarray, str]]) -> dict[str, float]:
     """ROC AUC of each word's predicted presence over ``utterances`` (words present in some but not all);

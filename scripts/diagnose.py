@@ -37,8 +37,9 @@ from model.heads import box_offsets, pool_boxes
 from model.speech_warmup import roc_auc
 from model.train import load_trained, query_inputs
 
-PROBE_SOURCES = ("query", "box")
-PROBE_LABELS = {"query": "query embeddings", "box": "stride-8 map pooled in the box"}
+PROBE_SOURCES = ("query", "box", "pixels")
+PROBE_LABELS = {"query": "query embeddings", "box": "stride-8 map pooled in the box",
+                "pixels": "the frame's R, G, B in the box (mean and variance)"}
 _BOX_OFFSETS = box_offsets(3)  # the 3 x 3 samples of heads.refer_box_grid = 3
 
 
@@ -46,7 +47,9 @@ _BOX_OFFSETS = box_offsets(3)  # the 3 x 3 samples of heads.refer_box_grid = 3
 def _frames(model, dataset, clips: int, seed: int):
     """For ``clips`` sampled one-frame items with objects: ``(item, targets, scores [Q], refer [Q], embeddings,
     best)`` where ``best[g]`` is the detect query that localises object ``g`` (IoU > 0.5, highest class
-    score), or None, and ``embeddings`` holds ``[Q, d]`` per :data:`PROBE_SOURCES`: ``"query"``, the last
+    score), or None, and ``embeddings`` holds ``[Q, d]`` (``[Q, 6]`` for ``"pixels"``) per :data:`PROBE_SOURCES`:
+    ``"pixels"``, the normalised frame pooled in each query's box with its variance as
+    ``heads.refer_box_source = "image"`` pools it; ``"query"``, the last
     decoder layer's ``Q'_t``; ``"box"``, the fused stride-8 map pooled in each query's box as the refer
     head's box descriptor pools it (``model.heads.pool_boxes``, 3 x 3 samples)."""
     order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))[:clips].tolist()
@@ -62,7 +65,8 @@ def _frames(model, dataset, clips: int, seed: int):
         out = model.decode(fused_visual, fused_audio, mask, TrackQueries.empty(1, model.d_model), spatial_shapes,
                            image)
         box_map = model.stride8_map(fused_visual, spatial_shapes)
-        embeddings = {"query": out.hs[0], "box": pool_boxes(box_map, out.pred_boxes[-1], _BOX_OFFSETS)[0]}
+        embeddings = {"query": out.hs[0], "box": pool_boxes(box_map, out.pred_boxes[-1], _BOX_OFFSETS)[0],
+                      "pixels": pool_boxes(image, out.pred_boxes[-1], _BOX_OFFSETS, variance=True)[0]}
         scores = out.pred_logits[-1, 0].sigmoid().max(-1).values  # [Q]
         iou = box_iou(box_cxcywh_to_xyxy(out.pred_boxes[-1, 0]), box_cxcywh_to_xyxy(targets["boxes_cxcywh"]))[0]
         best = []
@@ -149,7 +153,8 @@ def _embeddings(model, dataset, clips: int, seed: int, source: str = "query"
                 for name in labels:
                     labels[name].append(int(targets[f"{name}_ids"][g]))
     if not rows:
-        return torch.zeros(0, model.d_model), {k: torch.zeros(0, dtype=torch.long) for k in labels}
+        width = 6 if source == "pixels" else model.d_model
+        return torch.zeros(0, width), {k: torch.zeros(0, dtype=torch.long) for k in labels}
     return torch.stack(rows), {k: torch.tensor(v) for k, v in labels.items()}
 
 

@@ -16,22 +16,17 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from echotrack.config import EchoTrackConfig
 from model.data.datasets import build_clip_dataset
 from model.echotrack import build_echotrack
-from model.speech_warmup import POOLS, warmup_speech_encoder, word_auc
+from model.speech_warmup import POOLS, content_word_auc, warmup_speech_encoder
 from model.train import CHECKPOINT, CONFIG, METRICS, SpeechAux, _MetricsLog, _save
-
-FUNCTION_WORDS = {"the", "a", "that", "are", "is", "of", "on", "in", "to", "which", "who", "side", "road"}
 
 
 def _content_auc(encoder, speech: SpeechAux, utterances) -> tuple[float, dict[str, float]]:
-    auc = {w: a for w, a in word_auc(encoder, speech.head, speech.vocab, utterances).items()
-           if w not in FUNCTION_WORDS}
-    return float(np.mean(list(auc.values()))), auc
+    return content_word_auc(encoder, speech.head, speech.vocab, utterances)
 
 
 def main() -> None:

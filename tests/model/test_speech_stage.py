@@ -36,3 +36,21 @@ def test_stage_updates_the_encoder_and_head_only_and_records_a_pool_change(synth
     assert len(stages) == 1 and stages[0]["pool"] == "max" and stages[0]["steps"] == 3
     assert 0.0 <= stages[0]["auc_after"] <= 1.0
     assert list(csv.DictReader((run / "metrics.csv").open()))[-1]["kind"] == "speech_warmup_done"
+
+
+def test_compare_speech_frontends_trains_each_front_end_and_reports_word_aucs(synth_data, tmp_path, monkeypatch):
+    spec = importlib.util.spec_from_file_location(
+        "compare_speech_frontends", Path(__file__).resolve().parents[2] / "scripts" / "compare_speech_frontends.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    out = tmp_path / "frontends.json"
+    monkeypatch.setattr(sys, "argv", [
+        "compare_speech_frontends.py", "--config", "tiny", "--data", str(synth_data), "--eval-data", str(synth_data),
+        "--steps", "2", "--set", "train.speech_warmup_batch=2", "--set", "query_encoder.conv_kernel=[64, 8]",
+        "--set", "query_encoder.conv_stride=[32, 4]", "--set", "query_encoder.n_mels=16", "--json", str(out)])
+    script.main()
+    report = json.loads(out.read_text())
+    assert report["steps"] == 2 and set(report) >= {"logmel", "conv"}
+    for frontend in ("logmel", "conv"):
+        assert 0.0 <= report[frontend]["content_word_auc"] <= 1.0 and report[frontend]["words"]
+        assert "the" not in report[frontend]["words"]  # function words are left out
