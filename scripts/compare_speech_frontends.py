@@ -9,7 +9,9 @@ of the content words on ``--eval-data``'s test utterances (unseen voices), the c
     python scripts/compare_speech_frontends.py --data data/echosynth-train-v48x3-720 \\
         --eval-data data/echosynth-test --steps 600 --json runs/frontends-600.json
 
-600 steps take ~10 min per front end on the 2 cores (DEVELOPERS.md has the result).
+600 steps take ~10 min per front end on the 2 cores (DEVELOPERS.md has the result). ``--weights MODEL.pt``
+instead scores a trained model's audio encoder and speech word head (e.g. the bundle's) on ``--eval-data``
+without training anything.
 """
 
 from __future__ import annotations
@@ -21,17 +23,37 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from echotrack.config import load_config
+from echotrack.config import EchoTrackConfig, load_config
 from model.data.datasets import ATTRIBUTE_COLOURS, build_clip_dataset
 from model.echotrack import build_echotrack
 from model.speech_warmup import content_word_auc, vocabulary, warmup_speech_encoder
 from model.train import SpeechAux, _parse_override
 
 
+def _print_aucs(name: str, mean_auc: float, auc: dict[str, float]) -> None:
+    print(f"{name}: content-word AUC {mean_auc:.3f}; lowest: "
+          + ", ".join(f"{w} {a:.2f}" for w, a in sorted(auc.items(), key=lambda item: item[1])[:8]))
+
+
+def _score_trained(weights: Path, eval_data: str) -> None:
+    state = torch.load(weights, map_location="cpu", weights_only=False)
+    if not state.get("speech"):
+        raise SystemExit(f"{weights}: no speech word head in this checkpoint")
+    cfg = EchoTrackConfig.from_dict(state["config"])
+    model = build_echotrack(cfg)
+    model.load_state_dict({k: v.float() for k, v in state["model"].items()})
+    speech = SpeechAux(cfg.transformer.d_model, state["speech"]["vocab"], cfg.train.speech_pool)
+    speech.load_state_dict(state["speech"])
+    test = build_clip_dataset(cfg, eval_data, "test").utterances()
+    _print_aucs(str(weights), *content_word_auc(model.query_encoder, speech.head, speech.vocab, test))
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="edge")
-    p.add_argument("--data", required=True, help="training set (its 'train' split's utterances)")
+    p.add_argument("--data", default=None, help="training set (its 'train' split's utterances)")
+    p.add_argument("--weights", type=Path, default=None,
+                   help="only score this model.pt's audio encoder and word head (no training, no --data)")
     p.add_argument("--eval-data", required=True, help="word AUC on this set's 'test' split")
     p.add_argument("--steps", type=int, default=600)
     p.add_argument("--frontends", default="logmel,conv", help="comma-separated query_encoder.frontend values")
@@ -43,6 +65,11 @@ def main() -> None:
     args = p.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.weights is not None:
+        _score_trained(args.weights, args.eval_data)
+        return
+    if args.data is None:
+        raise SystemExit("--data is required unless --weights is given")
     base = load_config(args.config).replace(**dict(_parse_override(item) for item in args.set))
     train = build_clip_dataset(base, args.data, "train").utterances()
     test = build_clip_dataset(base, args.eval_data, "test").utterances()

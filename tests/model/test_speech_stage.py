@@ -25,6 +25,10 @@ def test_stage_updates_the_encoder_and_head_only_and_records_a_pool_change(synth
     monkeypatch.setattr(sys, "argv", ["speech_stage.py", "--run", str(run), "--data", str(synth_data), "--steps", "3",
                                       "--pool", "max", "--eval-data", str(synth_data)])
     speech_stage.main()
+    frontends = _script("compare_speech_frontends")  # --weights: score a trained model's word head only
+    monkeypatch.setattr(sys, "argv", ["compare_speech_frontends.py", "--weights", str(run / "checkpoint.pt"),
+                                      "--eval-data", str(synth_data)])
+    frontends.main()
 
     after = torch.load(run / "checkpoint.pt", weights_only=False)
     changed = {k for k, v in before["model"].items() if not torch.equal(v, after["model"][k])}
@@ -38,11 +42,15 @@ def test_stage_updates_the_encoder_and_head_only_and_records_a_pool_change(synth
     assert list(csv.DictReader((run / "metrics.csv").open()))[-1]["kind"] == "speech_warmup_done"
 
 
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[2] / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def test_compare_speech_frontends_trains_each_front_end_and_reports_word_aucs(synth_data, tmp_path, monkeypatch):
-    spec = importlib.util.spec_from_file_location(
-        "compare_speech_frontends", Path(__file__).resolve().parents[2] / "scripts" / "compare_speech_frontends.py")
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = _script("compare_speech_frontends")
     out = tmp_path / "frontends.json"
     monkeypatch.setattr(sys, "argv", [
         "compare_speech_frontends.py", "--config", "tiny", "--data", str(synth_data), "--eval-data", str(synth_data),
