@@ -71,7 +71,7 @@ def test_probe_embeddings_of_an_untrained_model(synth_data, tmp_path):
         for v in r.values():  # nan when an untrained model localises nothing
             assert v["test"] != v["test"] or 0.0 <= v["test"] <= 1.0
     with pytest.raises(ValueError, match="source"):
-        diagnose_mod.probe_embeddings(str(tmp_path / "model.pt"), str(synth_data), str(synth_data), source="pixels")
+        diagnose_mod.probe_embeddings(str(tmp_path / "model.pt"), str(synth_data), str(synth_data), source="colours")
 
 
 def test_pairs_differing_in_one_attribute_only():
