@@ -113,10 +113,10 @@ def pool_boxes(feature_map: Tensor, boxes_cxcywh: Tensor, offsets: Tensor, varia
     grid = torch.stack([xs.unsqueeze(-2).expand(-1, -1, k, -1), ys.unsqueeze(-1).expand(-1, -1, -1, k)], dim=-1)
     grid = grid.reshape(batch_size, num_queries, k * k, 2) * 2 - 1  # grid_sample's (-1, 1) coordinates
     sampled = F.grid_sample(feature_map, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-    mean = sampled.mean(-1)  # [B, d, Q, k*k] -> [B, d, Q]
+    pooled = sampled.mean(-1)  # [B, d, Q, k*k] -> [B, d, Q]
     if variance:
-        mean = torch.cat([mean, (sampled - mean.unsqueeze(-1)).pow(2).mean(-1)], dim=1)  # [B, 2d, Q]
-    return mean.transpose(1, 2)  # [B, Q, d or 2d]
+        pooled = torch.cat([pooled, (sampled - pooled.unsqueeze(-1)).pow(2).mean(-1)], dim=1)  # [B, 2d, Q]
+    return pooled.transpose(1, 2)  # [B, Q, d or 2d]
 
 
 def make_class_embed(d_model: int, num_classes: int, prior_prob: float) -> nn.Linear:
