@@ -9,7 +9,7 @@ of the content words on ``--eval-data``'s test utterances (unseen voices), the c
     python scripts/compare_speech_frontends.py --data data/echosynth-train-v48x3-720 \\
         --eval-data data/echosynth-test --steps 600 --json runs/frontends-600.json
 
-600 steps take ~10 min per front end on the 2 cores (DEVELOPERS.md has the result). ``--weights MODEL.pt``
+600 steps take ~5.5 min per front end on the 2 cores (DEVELOPERS.md has the result). ``--weights MODEL.pt``
 instead scores a trained model's audio encoder and speech word head (e.g. the bundle's) on ``--eval-data``
 without training anything.
 """
