@@ -25,10 +25,6 @@ from model.speech_warmup import POOLS, content_word_auc, warmup_speech_encoder
 from model.train import CHECKPOINT, CONFIG, METRICS, SpeechAux, _MetricsLog, _save
 
 
-def _content_auc(encoder, speech: SpeechAux, utterances) -> tuple[float, dict[str, float]]:
-    return content_word_auc(encoder, speech.head, speech.vocab, utterances)
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run", type=Path, required=True)
@@ -59,7 +55,7 @@ def main() -> None:
     eval_utts = build_clip_dataset(cfg, args.eval_data, "test").utterances() if args.eval_data else None
     report: dict = {}
     if eval_utts:
-        report["auc_before"], _ = _content_auc(model.query_encoder, speech, eval_utts)
+        report["auc_before"], _ = content_word_auc(model.query_encoder, speech.head, speech.vocab, eval_utts)
         print(f"content-word AUC on {args.eval_data} before: {report['auc_before']:.3f}")
     result = warmup_speech_encoder(
         model.query_encoder, train_set.utterances(), args.steps, args.lr or cfg.train.speech_warmup_lr,
@@ -68,7 +64,8 @@ def main() -> None:
     )
     report.update(result)
     if eval_utts:
-        report["auc_after"], report["auc_words"] = _content_auc(model.query_encoder, speech, eval_utts)
+        report["auc_after"], report["auc_words"] = content_word_auc(model.query_encoder, speech.head, speech.vocab,
+                                                                    eval_utts)
         print(f"content-word AUC after: {report['auc_after']:.3f}  {report['auc_words']}")
     state["model"] = model.state_dict()
     state["speech"] = speech.state_dict()
