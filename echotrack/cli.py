@@ -92,7 +92,8 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
                         "or a plain string)")
     p.add_argument("--speech-init", default=None, metavar="RUN",
                    help="start the audio encoder (and its word head) from another run's checkpoint instead of "
-                        "running the speech warm-up (runs that differ only elsewhere share one warm-up)")
+                        "running the speech warm-up (runs that differ only elsewhere share one warm-up); with "
+                        "--init-from, it replaces that run's encoder and word head")
     p.add_argument("--init-from", default=None, metavar="RUN",
                    help="start every weight whose name and shape match from another run (fine-tuning)")
     p.add_argument("--init-skip", action="append", default=[], metavar="PREFIX",

@@ -280,13 +280,11 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.train.lr_drop_epoch, gamma=0.1)
     noise_rng = torch.Generator().manual_seed(cfg.train.seed + rank)
     start_epoch, start_step, global_step = 0, 0, 0
-    if options.speech_init is not None and options.init_from is not None:
-        raise ValueError("--speech-init and --init-from both set the audio encoder; give one")
-    if options.speech_init is not None and not options.resume:
-        _load_speech_init(model, speech, Path(options.speech_init))
     if options.init_from is not None and not options.resume:
         _load_init(model, speech, Path(options.init_from), options.init_skip, verbose=options.progress or rank == 0,
                    attributes=attributes)
+    if options.speech_init is not None and not options.resume:  # after --init-from: its encoder replaces that one
+        _load_speech_init(model, speech, Path(options.speech_init))
     partial: dict = {}
     if options.resume:
         state = torch.load(ckpt_path, map_location="cpu", weights_only=False)

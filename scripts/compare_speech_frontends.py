@@ -11,7 +11,9 @@ of the content words on ``--eval-data``'s test utterances (unseen voices), the c
 
 600 steps take ~5.5 min per front end on the 2 cores (DEVELOPERS.md has the result). ``--weights MODEL.pt``
 instead scores a trained model's audio encoder and speech word head (e.g. the bundle's) on ``--eval-data``
-without training anything.
+without training anything. ``--save DIR`` writes each trained encoder and word head as ``DIR/FRONTEND.pt``,
+which ``echotrack train --init-from echotrack/models/default/model.pt --speech-init DIR/logmel.pt --set
+query_encoder.frontend=logmel ...`` puts into a trained tracker (the rest of the model from ``--init-from``).
 """
 
 from __future__ import annotations
@@ -48,6 +50,16 @@ def _score_trained(weights: Path, eval_data: str) -> None:
     _print_aucs(str(weights), *content_word_auc(model.query_encoder, speech.head, speech.vocab, test))
 
 
+def save_encoder(path: Path, encoder: torch.nn.Module, speech: SpeechAux, cfg: EchoTrackConfig,
+                 result: dict) -> None:
+    """A checkpoint that ``echotrack train --speech-init`` reads: the encoder under ``query_encoder.``, the
+    word head, the config it was built from and the warm-up's figures."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"model": {f"query_encoder.{k}": v for k, v in encoder.state_dict().items()},
+                "speech": speech.state_dict(), "config": cfg.to_dict(), "speech_warmup": result}, path)
+    print(f"wrote {path}")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="edge")
@@ -62,6 +74,8 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--save", type=Path, default=None, metavar="DIR",
+                   help="write each trained audio encoder and word head to DIR/FRONTEND.pt (for --speech-init)")
     args = p.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -85,6 +99,8 @@ def main() -> None:
                                        vocab=vocab, batch_size=cfg.train.speech_warmup_batch, seed=args.seed,
                                        progress=True, speed_range=(0.6, 1.5))
         mean_auc, auc = content_word_auc(encoder, speech.head, vocab, test)
+        if args.save is not None:
+            save_encoder(args.save / f"{frontend}.pt", encoder, speech, cfg, result)
         colours = {w: a for w, a in auc.items() if w in ATTRIBUTE_COLOURS}
         report[frontend] = {**result, "content_word_auc": mean_auc,
                             "colour_word_auc": float(np.mean(list(colours.values()))) if colours else None,

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import torch
 
-from echotrack.config import load_config
+import model.train as train_mod
+from echotrack.config import EchoTrackConfig, load_config
 from model.train import TrainOptions, train
 
 _spec = importlib.util.spec_from_file_location(
@@ -55,10 +56,37 @@ def test_compare_speech_frontends_trains_each_front_end_and_reports_word_aucs(sy
     monkeypatch.setattr(sys, "argv", [
         "compare_speech_frontends.py", "--config", "tiny", "--data", str(synth_data), "--eval-data", str(synth_data),
         "--steps", "2", "--set", "train.speech_warmup_batch=2", "--set", "query_encoder.conv_kernel=[64, 8]",
-        "--set", "query_encoder.conv_stride=[32, 4]", "--set", "query_encoder.n_mels=16", "--json", str(out)])
+        "--set", "query_encoder.conv_stride=[32, 4]", "--set", "query_encoder.n_mels=16", "--json", str(out),
+        "--save", str(tmp_path / "encoders")])
     script.main()
     report = json.loads(out.read_text())
     assert report["steps"] == 2 and set(report) >= {"logmel", "conv"}
     for frontend in ("logmel", "conv"):
         assert 0.0 <= report[frontend]["content_word_auc"] <= 1.0 and report[frontend]["words"]
         assert "the" not in report[frontend]["words"]  # function words are left out
+
+    # A saved encoder goes into a trained tracker: --init-from gives the rest, --speech-init the encoder.
+    saved = torch.load(tmp_path / "encoders" / "logmel.pt", weights_only=False)
+    assert saved["config"]["query_encoder"]["frontend"] == "logmel"
+    cfg = EchoTrackConfig.from_dict(saved["config"]).replace(**{"train.epochs": 1, "train.speech_aux_weight": 0.5})
+    tracker = train(cfg.replace(**{"query_encoder.frontend": "conv", "train.speech_warmup_steps": 1}),
+                    TrainOptions(data_dir=synth_data, out_dir=tmp_path / "tracker", clips_per_epoch=1, progress=False))
+    grafted = {}
+    real_load = train_mod._load_speech_init
+
+    def spy(model, speech, path):  # the weights right after loading, before the training step changes them
+        real_load(model, speech, path)
+        grafted.update({k: v.clone() for k, v in model.state_dict().items()})
+        grafted["speech"] = speech.head.linear.weight.detach().clone()
+
+    monkeypatch.setattr(train_mod, "_load_speech_init", spy)
+    train(cfg, TrainOptions(data_dir=synth_data, out_dir=tmp_path / "grafted", clips_per_epoch=1, progress=False,
+                            init_from=tracker, speech_init=tmp_path / "encoders" / "logmel.pt"))
+    source = torch.load(tracker / "checkpoint.pt", weights_only=False)["model"]
+    for name, value in grafted.items():
+        if name == "speech":
+            assert torch.equal(value, saved["speech"]["head"]["linear.weight"])
+        elif name.startswith("query_encoder."):
+            assert torch.equal(value, saved["model"][name]), name
+        else:
+            assert torch.equal(value, source[name]), name
