@@ -80,7 +80,8 @@ def _previous_card(path: Path) -> dict:
         raise SystemExit(f"--continues-card {path}: not a card this script wrote (history, reproduce block or "
                          "loss table not found)")
     return {"runs": int(hours.group(1)), "hours": float(hours.group(2)), "reproduce": block.group(1),
-            "lines": [line for line in card.splitlines() if line.startswith(("- speech warm-up", "- speech stage"))],
+            "lines": [line for line in card.splitlines()
+                      if line.startswith(("- speech warm-up", "- speech stage", "- speech encoder"))],
             "rows": rows}
 
 
@@ -136,6 +137,10 @@ def main() -> None:
     p.add_argument("--train-command")
     p.add_argument("--eval-command")
     p.add_argument("--eval-note", default="", help="what the evaluated model was, if not the bundled export")
+    p.add_argument("--speech-encoder", type=Path, default=None, metavar="FILE",
+                   help="the audio encoder the run took with train --speech-init, trained alone "
+                        "(scripts/compare_speech_frontends.py --save): its steps, time and word AUCs go into the card")
+    p.add_argument("--speech-encoder-command", default=None, help="the command that trained --speech-encoder")
     p.add_argument("--out", type=Path, default=DEFAULT_DIR)
     args = p.parse_args()
     if args.retune:
@@ -174,7 +179,22 @@ def main() -> None:
         stages += [{**st, "run": number} for st in json.loads(stages_path.read_text())] if stages_path.exists() else []
     hours = (sum(float(r["seconds"] or 0) for r in epochs + warmups) + sum(st["seconds"] for st in stages)) / 3600
     hours += previous["hours"]
-    stage_line = "".join(f"\n{line}" for line in previous["lines"]) + "".join(
+    encoder_line = ""
+    if args.speech_encoder is not None:
+        trained = torch.load(args.speech_encoder, map_location="cpu", weights_only=False).get("speech_warmup")
+        if not trained or "steps" not in trained:
+            raise SystemExit(f"--speech-encoder {args.speech_encoder}: no 'speech_warmup' record with its steps "
+                             "(write it with scripts/compare_speech_frontends.py --save)")
+        hours += trained["seconds"] / 3600
+        frontend = torch.load(args.speech_encoder, map_location="cpu", weights_only=False)["config"][
+            "query_encoder"].get("frontend", "conv")
+        encoder_line = (f"\n- speech encoder trained alone before run {previous['runs'] + 1} "
+                        f"(`scripts/compare_speech_frontends.py`, {frontend} front end, then `train --speech-init`): "
+                        f"{trained['steps']} steps from scratch, {trained['seconds'] / 60:.1f} min, final "
+                        f"bag-of-words loss {trained['loss']:.3f}, content-word AUC on the test voices "
+                        f"{trained['content_word_auc']:.3f} (colour words {trained['colour_word_auc']:.3f}); it "
+                        "replaced the audio encoder and word head of the model it continued")
+    stage_line = "".join(f"\n{line}" for line in previous["lines"]) + encoder_line + "".join(
         f"\n- speech stage {_stage_position(st)} of run {st['run']} (`scripts/speech_stage.py`"
         f"{', max-pooled word head' if st.get('pool') == 'max' else ''}): "
         f"{st['steps']} steps, {st['seconds'] / 60:.1f} min, content-word AUC on the test voices "
@@ -194,7 +214,8 @@ def main() -> None:
     params = sum(v.numel() for v in state["model"].values())
     num_epochs, num_runs = len(epochs) + len(previous["rows"]), previous["runs"] + len(args.history) + 1
     reproduce = "\n".join(c for c in (previous["reproduce"], args.data_command, args.test_command, args.val_command,
-                                       args.train_command, args.tune_command, args.eval_command) if c)
+                                       args.speech_encoder_command, args.train_command, args.tune_command,
+                                       args.eval_command) if c)
     card = f"""# Default model: EchoTrack `edge`, trained on Echo-Synth
 
 Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `echotrack eval`'s

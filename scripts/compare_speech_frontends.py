@@ -53,7 +53,8 @@ def _score_trained(weights: Path, eval_data: str) -> None:
 def save_encoder(path: Path, encoder: torch.nn.Module, speech: SpeechAux, cfg: EchoTrackConfig,
                  result: dict) -> None:
     """A checkpoint that ``echotrack train --speech-init`` reads: the encoder under ``query_encoder.``, the
-    word head, the config it was built from and the warm-up's figures."""
+    word head, the config it was built from and the warm-up's figures (``speech_warmup``: steps, seconds, loss,
+    word AUCs on the eval set; ``scripts/bundle_default_model.py --speech-encoder`` writes them into the card)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     torch.save({"model": {f"query_encoder.{k}": v for k, v in encoder.state_dict().items()},
                 "speech": speech.state_dict(), "config": cfg.to_dict(), "speech_warmup": result}, path)
@@ -99,12 +100,13 @@ def main() -> None:
                                        vocab=vocab, batch_size=cfg.train.speech_warmup_batch, seed=args.seed,
                                        progress=True, speed_range=(0.6, 1.5))
         mean_auc, auc = content_word_auc(encoder, speech.head, vocab, test)
-        if args.save is not None:
-            save_encoder(args.save / f"{frontend}.pt", encoder, speech, cfg, result)
         colours = {w: a for w, a in auc.items() if w in ATTRIBUTE_COLOURS}
         report[frontend] = {**result, "content_word_auc": mean_auc,
                             "colour_word_auc": float(np.mean(list(colours.values()))) if colours else None,
                             "words": auc}
+        if args.save is not None:
+            save_encoder(args.save / f"{frontend}.pt", encoder, speech, cfg,
+                         {"steps": args.steps, "seed": args.seed, "eval_data": args.eval_data, **report[frontend]})
         print(f"{frontend}: loss {result['loss']:.3f}, content-word AUC {report[frontend]['content_word_auc']:.3f}, "
               f"colours " + ", ".join(f"{w} {a:.2f}" for w, a in sorted(colours.items())) +
               f" ({result['seconds']:.0f} s)")

@@ -82,12 +82,32 @@ def test_a_run_bundled_on_a_card_whose_runs_are_gone_keeps_its_history(tmp_path)
     _bundle("--run", str(first), "--eval", str(_metrics(tmp_path / "m1.json", 30.0)), "--out", str(out),
             "--data-command", "SYNTH-TRAIN", "--test-command", "SYNTH-TEST", "--train-command", "TRAIN-1",
             "--eval-command", "EVAL-1")
+    encoder = tmp_path / "logmel.pt"  # an encoder trained alone (compare_speech_frontends.py --save), 12 min
+    torch.save({"model": {}, "config": {**cfg.to_dict(), "query_encoder": {"frontend": "logmel"}},
+                "speech_warmup": {"steps": 400, "seconds": 720, "loss": 0.05, "content_word_auc": 0.97,
+                                  "colour_word_auc": 0.87}}, encoder)
     _bundle("--run", str(second), "--continues-card", str(out / "MODEL_CARD.md"), "--out", str(out),
             "--eval", str(_metrics(tmp_path / "m2.json", 35.0)), "--train-command", "TRAIN-2",
-            "--eval-command", "EVAL-2")
+            "--eval-command", "EVAL-2", "--speech-encoder", str(encoder), "--speech-encoder-command", "SPEECH-2")
     card = (out / "MODEL_CARD.md").read_text()
-    assert "trained for 2 epochs in 2 run(s), 1.67 h of wall time" in card  # 1 h + 10 min stage, then 0.5 h
+    assert "trained for 2 epochs in 2 run(s), 1.87 h of wall time" in card  # 1 h + 10 min stage, 12 min, 0.5 h
     assert "| 1 | 1 | 3.500 |" in card and "| 2 | 1 | 2.500 |" in card
     assert "speech stage after epoch 1 of run 1" in card and card.count("speech stage") == 1
-    assert card.index("SYNTH-TRAIN") < card.index("TRAIN-1") < card.index("EVAL-1") < card.index("TRAIN-2")
+    line = ("- speech encoder trained alone before run 2 (`scripts/compare_speech_frontends.py`, logmel front end, "
+            "then `train --speech-init`): 400 steps from scratch, 12.0 min, final bag-of-words loss 0.050, "
+            "content-word AUC on the test voices 0.970 (colour words 0.870)")
+    assert line in card
+    assert (card.index("SYNTH-TRAIN") < card.index("TRAIN-1") < card.index("EVAL-1") < card.index("SPEECH-2")
+            < card.index("TRAIN-2"))
     assert "(HOTA 35.00)" in card and "(HOTA 30.00)" not in card
+    _bundle("--run", str(second), "--continues-card", str(out / "MODEL_CARD.md"), "--out", str(out),
+            "--eval", str(_metrics(tmp_path / "m3.json", 36.0)), "--train-command", "TRAIN-3",
+            "--eval-command", "EVAL-3")
+    assert line in (out / "MODEL_CARD.md").read_text()  # the encoder's line carries over to later bundles
+    torch.save({"model": {}, "config": cfg.to_dict()}, tmp_path / "bare.pt")
+    failed = subprocess.run(
+        [sys.executable, str(SCRIPT), "--run", str(second), "--continues-card", str(out / "MODEL_CARD.md"),
+         "--out", str(tmp_path / "b2"), "--eval", str(tmp_path / "m3.json"), "--train-command", "T",
+         "--eval-command", "E", "--speech-encoder", str(tmp_path / "bare.pt")],
+        capture_output=True, text=True, timeout=300, cwd=SCRIPT.parents[1])
+    assert failed.returncode != 0 and "no 'speech_warmup' record" in failed.stderr
