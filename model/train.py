@@ -115,7 +115,9 @@ class SpeechAux:
 
     def load_state_dict(self, state: dict) -> None:
         if state["vocab"] != self.vocab:
-            raise ValueError("--resume: the training split's vocabulary differs from the checkpoint's")
+            raise ValueError(f"the checkpoint's speech word head has a vocabulary of {len(state['vocab'])} words "
+                             f"that differs from the training split's {len(self.vocab)} (--resume and "
+                             "--speech-init need the training set the head was trained on)")
         self.head.load_state_dict(state["head"])
 
     def loss(self, sentence: str, weight: float):

@@ -184,3 +184,13 @@ def test_warmup_scores_the_word_sets_on_a_sample_of_a_large_set():
                                    score_utterances=3)
     assert calls == [True, True, False, False, False]  # two training steps, three scored utterances
     assert result["exact_word_sets"] in (0.0, 1 / 3, 2 / 3, 1.0)
+
+
+def test_a_word_head_of_another_vocabulary_is_refused_with_both_sizes():
+    source = train_mod.SpeechAux(16, ["blue", "cars", "red"])
+    other = train_mod.SpeechAux(16, ["blue", "red"])
+    with pytest.raises(ValueError, match="vocabulary of 3 words that differs from the training split's 2"):
+        other.load_state_dict(source.state_dict())
+    same = train_mod.SpeechAux(16, ["blue", "cars", "red"])
+    same.load_state_dict(source.state_dict())
+    assert torch.equal(same.head.linear.weight, source.head.linear.weight)
