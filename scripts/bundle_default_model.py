@@ -181,13 +181,13 @@ def main() -> None:
     hours += previous["hours"]
     encoder_line = ""
     if args.speech_encoder is not None:
-        trained = torch.load(args.speech_encoder, map_location="cpu", weights_only=False).get("speech_warmup")
+        encoder = torch.load(args.speech_encoder, map_location="cpu", weights_only=False)
+        trained = encoder.get("speech_warmup")
         if not trained or "steps" not in trained:
             raise SystemExit(f"--speech-encoder {args.speech_encoder}: no 'speech_warmup' record with its steps "
                              "(write it with scripts/compare_speech_frontends.py --save)")
         hours += trained["seconds"] / 3600
-        frontend = torch.load(args.speech_encoder, map_location="cpu", weights_only=False)["config"][
-            "query_encoder"].get("frontend", "conv")
+        frontend = encoder["config"]["query_encoder"].get("frontend", "conv")
         encoder_line = (f"\n- speech encoder trained alone before run {previous['runs'] + 1} "
                         f"(`scripts/compare_speech_frontends.py`, {frontend} front end, then `train --speech-init`): "
                         f"{trained['steps']} steps from scratch, {trained['seconds'] / 60:.1f} min, final "
