@@ -1,0 +1,229 @@
+"""How much HOTA the tracker loses to referring, and how much to finding and following the objects.
+
+``scripts/diagnose.py`` reads referring apart from detection on single frames; this script does it on
+whole tracks. The model tracks a split once (``model.inference.predict_split`` with ``record``: every
+frame's live tracks with their class score, refer score and box, before the reporting rule), and the same
+live tracks are then reported under several rules and scored with TrackEval:
+
+- ``rule``: the run's own reporting rule (``echotrack.tracking.ReferFilter`` with its tuned thresholds);
+  equal to ``echotrack eval``'s torch score;
+- ``oracle refer``: the same class-score gate, but the refer decision taken from the ground truth: a live
+  track is reported in a frame when it overlaps one of that frame's referred objects (IoU >= 0.5, one
+  track per object, Hungarian). The HOTA a perfect refer head would reach with this detector and tracker;
+- ``oracle refer, no gate``: the same without the class-score gate (every live track may be reported):
+  what the report threshold costs when referring is perfect;
+- ``oracle detection``: the run's rule, but only tracks that overlap *some* object of the frame (referred
+  or not) may be reported: what the false detections (ghosts, duplicates) cost;
+- ``no refer``: every gated track reported, the sentence ignored: the precision floor.
+
+Also printed: the share of referred (frame, object) pairs that no live track overlaps (the detector or the
+tracker missed them), and that only an ungated track overlaps.
+
+    python scripts/oracle_refer.py --run echotrack/models/default/model.pt --data data/echosynth-val-20 \
+        --out runs/oracle-bundle
+
+The recorded tracks are kept in ``--out/recorded.pkl``; a second call with the same ``--out`` re-scores
+them without running the model (``--rescore``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pickle
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from echotrack.tracking import ReferFilter, ReferredTrack, TrackObservation, replay
+from model.data.datasets import detect_layout, labels_to_boxes_cxcywh, list_sequences, read_labels
+from model.evaluation import evaluate_predictions_dir, write_mot
+from model.inference import mot_rows
+
+IOU_MATCH = 0.5
+
+
+def _xyxy(cxcywh: np.ndarray) -> np.ndarray:
+    b = np.asarray(cxcywh, dtype=np.float64).reshape(-1, 4)
+    return np.concatenate([b[:, :2] - b[:, 2:] / 2, b[:, :2] + b[:, 2:] / 2], axis=1)
+
+
+def iou_matrix(a_cxcywh: np.ndarray, b_cxcywh: np.ndarray) -> np.ndarray:
+    """``[A, B]`` IoU of normalised ``cxcywh`` boxes."""
+    a, b = _xyxy(a_cxcywh), _xyxy(b_cxcywh)
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.prod(np.clip(rb - lt, 0, None), axis=2)
+    area_a = np.prod(a[:, 2:] - a[:, :2], axis=1)
+    area_b = np.prod(b[:, 2:] - b[:, :2], axis=1)
+    return inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-12)
+
+
+def matched(observations: list[TrackObservation], gt_boxes: np.ndarray, return_objects: bool = False) -> set[int]:
+    """Track ids of ``observations`` assigned one-to-one to ``gt_boxes`` (Hungarian on IoU, IoU >= 0.5); with
+    ``return_objects``, the indices of the boxes they cover instead."""
+    if not observations or len(gt_boxes) == 0:
+        return set()
+    iou = iou_matrix(np.stack([o.box_cxcywh for o in observations]), gt_boxes)
+    rows, cols = linear_sum_assignment(-iou)
+    pairs = [(r, c) for r, c in zip(rows, cols) if iou[r, c] >= IOU_MATCH]
+    return {int(c) for _, c in pairs} if return_objects else {observations[r].track_id for r, _ in pairs}
+
+
+def frame_truth(root, split: str) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
+    """Per sequence, per frame: ``(referred boxes [R, 4], all boxes [K, 4])``, normalised ``cxcywh``."""
+    layout = detect_layout(root)
+    cache: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
+    out = {}
+    for seq in list_sequences(root, split):
+        frames = []
+        for k in range(seq.num_frames):
+            if (seq.video, k) not in cache:
+                labels = read_labels(layout.label_path(seq.video, k))
+                boxes, keep = labels_to_boxes_cxcywh(labels)
+                cache[seq.video, k] = (labels[keep, 1].astype(np.int64), boxes)
+            ids, boxes = cache[seq.video, k]
+            wanted = np.isin(ids, seq.referred_ids.get(k, []))
+            frames.append((boxes[wanted], boxes))
+        out[seq.seq_name] = frames
+    return out
+
+
+def report(recorded: dict[str, dict], truth, rule: str, refer_filter_args: tuple[float, float, float]):
+    """``{sequence: [[ReferredTrack, ...] per frame]}`` under ``rule`` (see the module docstring)."""
+    report_threshold = refer_filter_args[0]
+    out = {}
+    for key, rec in recorded.items():
+        frames = rec["frames"]
+        truth_frames = truth[key]
+        if rule in ("rule", "oracle detection"):
+            if rule == "oracle detection":
+                frames = [[o for o in obs if o.track_id in matched(obs, all_boxes)]
+                          for obs, (_, all_boxes) in zip(frames, truth_frames)]
+            out[key] = replay(frames, ReferFilter(*refer_filter_args))
+            continue
+        per_frame = []
+        for obs, (referred_boxes, _) in zip(frames, truth_frames):
+            gated = obs if rule == "oracle refer, no gate" else [o for o in obs if o.score > report_threshold]
+            if rule == "no refer":
+                chosen = {o.track_id for o in gated}
+            else:
+                chosen = matched(gated, referred_boxes)
+            per_frame.append([ReferredTrack(o.track_id, o.box_cxcywh, o.score, o.refer_raw)
+                              for o in gated if o.track_id in chosen])
+        out[key] = per_frame
+    return out
+
+
+AREA_BINS_PX = (0, 200, 400, 800, float("inf"))  # referred boxes by area in pixels of the frame
+
+
+def coverage(recorded: dict[str, dict], truth, report_threshold: float) -> dict:
+    """Shares of referred (frame, object) pairs overlapped (IoU >= 0.5, one-to-one) by a gated live track, by
+    an ungated one only, and by none; and the gated share by the object's box area (:data:`AREA_BINS_PX`)."""
+    total = gated = ungated = 0
+    bins = len(AREA_BINS_PX) - 1
+    per_bin, per_bin_gated = np.zeros(bins), np.zeros(bins)
+    for key, rec in recorded.items():
+        w, h = rec["image_wh"]
+        for obs, (referred_boxes, _) in zip(rec["frames"], truth[key]):
+            total += len(referred_boxes)
+            live = [o for o in obs if o.score > report_threshold]
+            hit = matched(live, referred_boxes, return_objects=True)
+            n_all = len(matched(obs, referred_boxes))
+            gated += len(hit)
+            ungated += n_all - len(hit)
+            area = referred_boxes[:, 2] * referred_boxes[:, 3] * w * h
+            b = np.clip(np.searchsorted(AREA_BINS_PX, area, side="right") - 1, 0, bins - 1)
+            np.add.at(per_bin, b, 1)
+            if hit:
+                np.add.at(per_bin_gated, b[sorted(hit)], 1)
+    total = max(total, 1)
+    by_area = {f"{AREA_BINS_PX[i]:g}-{AREA_BINS_PX[i + 1]:g} px": {
+        "pairs": int(per_bin[i]), "gated": float(per_bin_gated[i] / per_bin[i]) if per_bin[i] else None}
+        for i in range(bins)}
+    return {"referred_pairs": total, "gated": gated / total, "ungated_only": ungated / total,
+            "missed": 1 - (gated + ungated) / total, "gated_by_area": by_area}
+
+
+RULES = ("rule", "oracle refer", "oracle refer, no gate", "oracle detection", "no refer")
+KEYS = ("HOTA", "DetA", "AssA", "DetRe", "DetPr", "MOTA", "IDF1")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--run", type=Path, help="a run directory or model.pt (not needed with --rescore)")
+    p.add_argument("--data", required=True)
+    p.add_argument("--split", default="test")
+    p.add_argument("--out", type=Path, required=True, help="folder for recorded.pkl and oracle.json")
+    p.add_argument("--rescore", action="store_true", help="reuse --out/recorded.pkl instead of tracking")
+    p.add_argument("--det", type=float, default=None,
+                   help="track with this birth threshold (keep threshold det - 0.1, as tune_thresholds.py) instead "
+                        "of the run's; the reporting rule keeps the run's refer threshold and momentum, its report "
+                        "threshold raised to the keep threshold if below")
+    p.add_argument("--threads", type=int, default=2)
+    args = p.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    cache = args.out / "recorded.pkl"
+    if args.rescore:
+        if not cache.is_file():
+            raise SystemExit(f"--rescore: {cache} not found; run once without --rescore")
+        saved = pickle.loads(cache.read_bytes())
+    else:
+        if args.run is None:
+            raise SystemExit("--run is required unless --rescore")
+        import torch
+
+        from model.inference import TorchTracker, predict_split
+        from model.train import load_trained
+
+        torch.set_num_threads(args.threads)
+        model, cfg = load_trained(args.run)
+        if args.det is not None:
+            keep = round(max(args.det - 0.1, 0.0), 3)
+            report_at = cfg.tracker.report_threshold
+            cfg = cfg.replace(**{"tracker.det_threshold": args.det, "tracker.keep_threshold": keep,
+                                 "tracker.report_threshold": None if report_at is None else max(report_at, keep)})
+        recorded: dict[str, dict] = {}
+        t0 = time.perf_counter()
+        with tempfile.TemporaryDirectory() as tmp:
+            predict_split(TorchTracker(model, cfg), args.data, args.split, tmp, record=recorded)
+        t = cfg.tracker
+        saved = {"run": str(args.run), "data": args.data, "split": args.split, "recorded": recorded,
+                 "filter": (t.report_threshold if t.report_threshold is not None else t.det_threshold,
+                            t.refer_threshold, t.refer_momentum)}
+        cache.write_bytes(pickle.dumps(saved))
+        print(f"tracked {len(recorded)} sequences in {time.perf_counter() - t0:.0f} s")
+    recorded, filter_args = saved["recorded"], tuple(saved["filter"])
+    truth = frame_truth(args.data, args.split)
+    results = {"run": saved["run"], "data": args.data, "split": args.split,
+               "report_threshold": filter_args[0], "refer_threshold": filter_args[1],
+               "refer_momentum": filter_args[2], "coverage": coverage(recorded, truth, filter_args[0]), "rules": {}}
+    for rule in RULES:
+        with tempfile.TemporaryDirectory() as tmp:
+            for key, frames in report(recorded, truth, rule, filter_args).items():
+                rows = []
+                for frame, referred in enumerate(frames):
+                    rows += mot_rows(frame + 1, referred, recorded[key]["image_wh"])
+                write_mot(Path(tmp) / f"{key}.txt", rows)
+            combined = evaluate_predictions_dir(args.data, args.split, tmp)["combined"]
+        results["rules"][rule] = {k: float(combined[k]) for k in KEYS}
+    (args.out / "oracle.json").write_text(json.dumps(results, indent=2))
+    c = results["coverage"]
+    print(f"{saved['run']} on {args.data} ({args.split}); report > {filter_args[0]}, refer > {filter_args[1]}, "
+          f"momentum {filter_args[2]}")
+    print(f"referred (frame, object) pairs: {c['referred_pairs']}; overlapped by a reported-class track "
+          f"{c['gated']:.1%}, only by a lower-scored live track {c['ungated_only']:.1%}, by none {c['missed']:.1%}")
+    print("  by box area: " + ", ".join(f"{k} {v['gated']:.0%} of {v['pairs']}" for k, v in c["gated_by_area"].items()
+                                        if v["pairs"]))
+    print("| rule | " + " | ".join(KEYS) + " |")
+    print("|---|" + "---:|" * len(KEYS))
+    for rule, m in results["rules"].items():
+        print(f"| {rule} | " + " | ".join(f"{m[k]:.2f}" for k in KEYS) + " |")
+
+
+if __name__ == "__main__":
+    main()
