@@ -24,6 +24,7 @@ import math
 import os
 import signal
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -284,7 +285,7 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
     start_epoch, start_step, global_step = 0, 0, 0
     if options.init_from is not None and not options.resume:
         _load_init(model, speech, Path(options.init_from), options.init_skip, verbose=options.progress or rank == 0,
-                   attributes=attributes)
+                   attributes=attributes, cfg=cfg)
     if options.speech_init is not None and not options.resume:  # after --init-from: its encoder replaces that one
         _load_speech_init(model, speech, Path(options.speech_init))
     partial: dict = {}
@@ -441,11 +442,39 @@ def _load_speech_init(model: EchoTrack, speech: SpeechAux | None, source: Path) 
         speech.load_state_dict(state["speech"])
 
 
+_ARCHITECTURE_SECTIONS = ("backbone", "query_encoder", "fusion", "transformer", "heads")
+_NOT_ARCHITECTURE = {"backbone.weights_path", "backbone.train_backbone", "backbone.lr_multiplier",
+                     "query_encoder.pretrained_path", "query_encoder.freeze", "transformer.dropout",
+                     "heads.prior_prob", "heads.actl_init_temperature"}
+
+
+def architecture_differences(source: dict, target: dict) -> list[str]:
+    """``"field (there X, here Y)"`` for each model-shaping config field (dotted) on which the config dicts
+    ``source`` and ``target`` differ: the layers those fields shape cannot be loaded from the source."""
+    def flat(d: dict, prefix: str = "") -> dict:
+        out = {}
+        for k, v in d.items():
+            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+        return out
+
+    a = flat({k: source.get(k, {}) for k in _ARCHITECTURE_SECTIONS})
+    b = flat({k: target.get(k, {}) for k in _ARCHITECTURE_SECTIONS})
+    return [f"{k} (there {a.get(k)!r}, here {b.get(k)!r})" for k in sorted(set(a) | set(b))
+            if k not in _NOT_ARCHITECTURE and a.get(k) != b.get(k)]
+
+
 def _load_init(model: EchoTrack, speech: SpeechAux | None, source: Path, skip: tuple[str, ...],
-               verbose: bool, attributes: AttributeAux | None = None) -> None:
+               verbose: bool, attributes: AttributeAux | None = None, cfg: EchoTrackConfig | None = None) -> None:
     """Every weight of another run whose name and shape match, except the ``skip`` prefixes (fine-tuning
-    protocol of ``scripts/ablation.py``: a shared trained model, the ablated parts freshly initialised)."""
+    protocol of ``scripts/ablation.py``: a shared trained model, the ablated parts freshly initialised).
+    Warns when the source's config shapes the model differently from ``cfg`` (e.g. a forgotten ``--set``)."""
     path, state = read_source(source, "--init-from")
+    if cfg is not None and isinstance(state.get("config"), dict):
+        differences = architecture_differences(state["config"], cfg.to_dict())
+        if differences:
+            warnings.warn(f"--init-from {path} was trained with another architecture in {'; '.join(differences)}: "
+                          "the layers these fields shape start fresh unless --speech-init replaces them "
+                          "(pass --set FIELD=VALUE to match)", stacklevel=2)
     own = model.state_dict()
     loaded = {k: v for k, v in state["model"].items()
               if k in own and v.shape == own[k].shape and not k.startswith(tuple(skip))}

@@ -164,6 +164,9 @@ def main() -> None:
                    help="track with this birth threshold (keep threshold det - 0.1, as tune_thresholds.py) instead "
                         "of the run's; the reporting rule keeps the run's refer threshold and momentum, its report "
                         "threshold raised to the keep threshold if below")
+    p.add_argument("--input-size", default=None, metavar="HxW",
+                   help="feed the model frames resized to this size instead of the run's input size (the boxes are "
+                        "normalised, so the scoring is unchanged): does a finer input find the small objects?")
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -182,6 +185,9 @@ def main() -> None:
 
         torch.set_num_threads(args.threads)
         model, cfg = load_trained(args.run)
+        if args.input_size is not None:
+            height, width = (int(v) for v in args.input_size.lower().split("x"))
+            cfg = cfg.replace(**{"input.image_height": height, "input.image_width": width})
         if args.det is not None:
             keep = round(max(args.det - 0.1, 0.0), 3)
             report_at = cfg.tracker.report_threshold
@@ -192,7 +198,8 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             predict_split(TorchTracker(model, cfg), args.data, args.split, tmp, record=recorded)
         t = cfg.tracker
-        saved = {"run": str(args.run), "data": args.data, "split": args.split, "recorded": recorded,
+        run_label = str(args.run) + (f" at {args.input_size}" if args.input_size else "")
+        saved = {"run": run_label, "data": args.data, "split": args.split, "recorded": recorded,
                  "filter": (t.report_threshold if t.report_threshold is not None else t.det_threshold,
                             t.refer_threshold, t.refer_momentum)}
         cache.write_bytes(pickle.dumps(saved))

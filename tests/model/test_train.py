@@ -4,6 +4,7 @@ import os
 import socket
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -138,6 +139,21 @@ def test_init_from_loads_matching_weights_and_keeps_skipped_prefixes_fresh(synth
             assert torch.equal(value, trained[key]), key
     with pytest.raises(FileNotFoundError, match="--init-from"):
         train(cfg, TrainOptions(out_dir=tmp_path / "bad", init_from=tmp_path / "nowhere", **opts))
+
+
+def test_init_from_warns_when_the_source_has_another_architecture(synth_data, tmp_path):
+    """Continuing the bundle without its ``--set query_encoder.frontend=logmel`` must not pass silently."""
+    opts = dict(data_dir=synth_data, epochs=1, clips_per_epoch=1, progress=False)
+    source = train(_cfg(), TrainOptions(out_dir=tmp_path / "src", **opts))
+    with pytest.warns(UserWarning, match=r"query_encoder\.frontend \(there 'conv', here 'logmel'\)"):
+        train(_cfg().replace(**{"query_encoder.frontend": "logmel", "query_encoder.n_mels": 4}),
+              TrainOptions(out_dir=tmp_path / "logmel", init_from=source, **opts))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)  # the same architecture: no warning
+        train(_cfg().replace(**{"train.lr": 1e-5}), TrainOptions(out_dir=tmp_path / "same", init_from=source, **opts))
+    assert train_mod.architecture_differences({"heads": {"refer_box_grid": 0, "prior_prob": 0.01}},
+                                              {"heads": {"refer_box_grid": 3, "prior_prob": 0.1}}) == [
+        "heads.refer_box_grid (there 0, here 3)"]
 
 
 def test_attribute_aux_trains_its_heads_and_resumes(synth_data, tmp_path):
