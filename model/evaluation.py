@@ -64,7 +64,7 @@ __all__ = [
 
 METRIC_NAMES = ("HOTA", "DetA", "AssA", "MOTA", "IDF1", "DetRe", "DetPr", "AssRe", "AssPr", "LocA")
 _HOTA_FIELDS = ("HOTA", "DetA", "AssA", "DetRe", "DetPr", "AssRe", "AssPr", "LocA")
-BREAKDOWN_KEYS = ("gender", "speed", "snr_db", "condition", "length")
+BREAKDOWN_KEYS = ("gender", "speed", "snr_db", "condition", "length", "motion")
 
 
 def _metrics() -> dict[str, Any]:
@@ -328,12 +328,20 @@ def evaluate_predictions_dir(root: str | Path, split: str, pred_dir: str | Path,
     out = {
         "combined": results["combined"],
         "per_sequence": results["per_sequence"],
-        "breakdown": breakdown(results["raw"], {s.seq_name: s.metadata for s in sequences}),
+        "breakdown": breakdown(results["raw"], {s.seq_name: _breakdown_metadata(s) for s in sequences}),
         "num_sequences": len(sequences),
     }
     if include_raw:
         out["raw"] = results["raw"]
     return out
+
+
+def _breakdown_metadata(sequence: ExpressionSequence) -> dict[str, Any]:
+    """The expression's metadata plus ``motion``, the movement its sentence names (``sentence_motion``),
+    unless the expression file has its own."""
+    from model.data.synth import sentence_motion
+
+    return {"motion": sentence_motion(sequence.sentence), **sequence.metadata}
 
 
 def _image_wh(path: Path) -> tuple[int, int]:

@@ -476,6 +476,20 @@ def sentence_attributes(sentence: str) -> frozenset[str]:
     return frozenset(k for k, options in phrases.items() if any(f" {o} " in text for o in options))
 
 
+def sentence_motion(sentence: str) -> str:
+    """The movement an Echo-Synth sentence names, for evaluation breakdowns: ``turning`` (left or right),
+    ``stopped``, ``oncoming``, ``same-direction``, ``walking``, ``standing``, or ``none``.
+
+    Read from the phrase tables that build the sentences, so on other datasets it only finds those phrases.
+    Turning is the one movement that lasts part of a video (an object counts as turning only while it turns).
+    """
+    text = " " + " ".join(re.findall(r"[a-z]+", sentence.lower())) + " "
+    for label, short in _SHORT_MOTION.items():
+        if any(f" {phrase} " in text for phrase in (*short, _LONG_MOTION[label]) if phrase):
+            return "turning" if label.startswith("turning") else label
+    return "none"
+
+
 @dataclass(frozen=True)
 class _Query:
     noun: str  # a class or "vehicle"

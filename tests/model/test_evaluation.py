@@ -182,6 +182,8 @@ def test_evaluate_predictions_dir(tmp_path):
     assert 0 < results["combined"]["HOTA"] < 100
     assert results["breakdown"]["gender"]["female"]["HOTA"] == pytest.approx(100.0)
     assert results["breakdown"]["speed"] == {"fast": results["breakdown"]["speed"]["fast"]}
+    # the movement the sentence names (model.data.synth.sentence_motion): these two name none
+    assert results["breakdown"]["motion"] == {"none": {**results["combined"], "num_sequences": 2}}
     table = format_table(results, per_sequence=True)
     lines = table.splitlines()
     assert lines[0].startswith("| rows | n | HOTA | DetA | AssA | MOTA | IDF1")

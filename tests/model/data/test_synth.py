@@ -256,6 +256,19 @@ def test_sentence_attributes_read_back_what_built_the_sentence():
                         assert synth.sentence_attributes(q.sentence(length)) == named, q.sentence(length)
 
 
+def test_sentence_motion_reads_back_the_movement_of_the_sentence():
+    """Every query, at both lengths: the movement found is the one it names (turning left or right: "turning")."""
+    for noun in (*synth.CLASSES, "vehicle"):
+        for colour in (None, *synth.COLOURS):
+            for position in (None, *synth.POSITIONS):
+                for motion in (None, *synth.MOTIONS):
+                    q = synth._Query(noun, colour, position, motion)
+                    expected = "none" if motion is None else "turning" if motion.startswith("turning") else motion
+                    for length in ("short", "long"):
+                        assert synth.sentence_motion(q.sentence(length)) == expected, q.sentence(length)
+    assert synth.sentence_motion("the cars that are not moving") == "none"
+
+
 def test_attribute_files_agree_with_labels_and_are_redrawn_exactly(dataset: Path, tmp_path: Path):
     """Each object's colour and per-frame motion: what the expressions that name them refer to; and
     ``write_attribute_files`` (for datasets written before the files existed) reproduces them byte for byte."""
