@@ -227,6 +227,10 @@ class HeadsConfig:
     # What the box descriptor samples: "fused" (the stride-8 map of F'_v) or "image" (the normalised input
     # frame; the mean and variance of its pixels in the box, so the refer head sees the object's colour).
     refer_box_source: str = "fused"
+    # True: the refer head also sees how each track query's box moved since the previous frame (an MLP of
+    # the shift and scale change, zero for detect queries; model.heads.MotionDescriptor), added like the box
+    # descriptor. Not in the paper: for movements that come and go ("turning"). False: Eq. 13 as it is.
+    refer_motion: bool = False
 
     @property
     def needs_image(self) -> bool:
@@ -240,6 +244,8 @@ class HeadsConfig:
             _fail(f"{prefix}.refer_box_grid", f"must be an integer in 0..8, got {self.refer_box_grid!r}")
         _choice(prefix, self, "refer_head", ("actl", "linear"))
         _choice(prefix, self, "refer_box_source", ("fused", "image"))
+        if not isinstance(self.refer_motion, bool):
+            _fail(f"{prefix}.refer_motion", f"must be true or false, got {self.refer_motion!r}")
         if self.actl_init_temperature <= 0:
             _fail(f"{prefix}.actl_init_temperature", "must be > 0")
         if not 0 < self.prior_prob < 1:

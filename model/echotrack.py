@@ -103,6 +103,7 @@ class EchoTrack(nn.Module):
         d_model: int,
         box_descriptor: nn.Module | None = None,
         box_descriptor_source: str = "fused",
+        motion_descriptor: nn.Module | None = None,
     ) -> None:
         super().__init__()
         self.backbone = backbone
@@ -117,6 +118,7 @@ class EchoTrack(nn.Module):
         self.query_interaction = query_interaction
         self.box_descriptor = box_descriptor  # heads.refer_box_grid > 0; None: the paper's refer head
         self.box_descriptor_source = box_descriptor_source  # heads.refer_box_source: "fused" or "image"
+        self.motion_descriptor = motion_descriptor  # heads.refer_motion; None: the paper's refer head
         self.num_queries = num_queries
         self.d_model = d_model
         # Detect queries (Deformable DETR): a positional and a content half per query.
@@ -204,8 +206,12 @@ class EchoTrack(nn.Module):
         for layer, (h, ref) in enumerate(zip(hs, references)):
             logits.append(self.class_embed[layer](h))  # [B, Q, C]
             boxes.append((self.bbox_embed[layer](h) + inverse_sigmoid(ref)).sigmoid())  # [B, Q, 4]
-            if box_map is not None:  # Norm(Q'_t) plus what lies inside the query's box (model.heads.BoxDescriptor)
-                h = F.normalize(h, dim=-1) + self.box_descriptor(box_map, boxes[-1].detach())
+            if box_map is not None or self.motion_descriptor is not None:
+                h = F.normalize(h, dim=-1)  # Norm(Q'_t), plus descriptors of the query's box (model.heads)
+            if box_map is not None:  # what lies inside the box (BoxDescriptor)
+                h = h + self.box_descriptor(box_map, boxes[-1].detach())
+            if self.motion_descriptor is not None:  # how a track's box moved since the last frame
+                h = h + self.motion_descriptor(boxes[-1].detach(), tracks.boxes_cxcywh)
             refer.append(self.refer_embed[layer](h, fused_audio, audio_padding_mask))  # [B, Q]
         return FrameOutput(
             pred_logits=torch.stack(logits),
@@ -274,7 +280,14 @@ def build_echotrack(cfg) -> EchoTrack:
         d_model=cfg.transformer.d_model,
         box_descriptor=(_box_descriptor(cfg) if cfg.heads.refer_box_grid > 0 else None),
         box_descriptor_source=cfg.heads.refer_box_source,
+        motion_descriptor=_motion_descriptor(cfg) if cfg.heads.refer_motion else None,
     )
+
+
+def _motion_descriptor(cfg):
+    from model.heads import MotionDescriptor
+
+    return MotionDescriptor(cfg.transformer.d_model)
 
 
 def _box_descriptor(cfg):

@@ -96,6 +96,37 @@ class BoxDescriptor(nn.Module):
         return self.mlp(pool_boxes(feature_map, boxes_cxcywh, self.offsets, variance=self.spread))
 
 
+class MotionDescriptor(nn.Module):
+    """``forward(boxes_cxcywh [B, Q, 4], previous_cxcywh [B, T, 4]) -> [B, Q, d]``: how each of the first ``T``
+    queries' (the track queries') box moved since the previous frame, through a 2-layer MLP.
+
+    The motion of track ``i`` is ``(dcx / w, dcy / h, log(w / w'), log(h / h'))`` of its box now against
+    its box ``'`` in the previous frame (the reference box it started from), times ``scale`` so that a few
+    pixels count, plus a 1 marking a track; the ``Q - T`` detect queries have no past and get zeros. The
+    last layer is zero at initialisation, so a model fine-tuned with it starts as the one without.
+    """
+
+    FEATURES = 5
+
+    def __init__(self, d_model: int, scale: float = 10.0) -> None:
+        super().__init__()
+        self.scale = scale
+        self.mlp = MLP(self.FEATURES, d_model, d_model, 2)
+        nn.init.zeros_(self.mlp.layers[-1].weight)
+        nn.init.zeros_(self.mlp.layers[-1].bias)
+
+    def forward(self, boxes_cxcywh: Tensor, previous_cxcywh: Tensor) -> Tensor:
+        num_tracks = previous_cxcywh.shape[1]
+        now = boxes_cxcywh[:, :num_tracks]
+        before = previous_cxcywh.clamp(min=1e-4)
+        shift = (now[..., :2] - before[..., :2]) / before[..., 2:]
+        size = torch.log(now[..., 2:].clamp(min=1e-4) / before[..., 2:])
+        track = torch.ones_like(shift[..., :1])
+        motion = torch.cat([shift * self.scale, size * self.scale, track], dim=-1)  # [B, T, 5]
+        detect = boxes_cxcywh.new_zeros(boxes_cxcywh.shape[0], boxes_cxcywh.shape[1] - num_tracks, self.FEATURES)
+        return self.mlp(torch.cat([motion, detect], dim=1))  # [B, Q, d]
+
+
 def box_offsets(grid: int, extent: float = 0.6) -> Tensor:
     """Where :func:`pool_boxes` samples along each box side, as fractions of it around the centre: ``[grid]``."""
     return ((torch.arange(grid) + 0.5) / grid - 0.5) * extent

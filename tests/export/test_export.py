@@ -208,6 +208,35 @@ def test_decoder_with_the_box_descriptor_matches_pytorch(exported, tmp_path, sou
     assert np.abs(got[2] - plain[2].numpy()).max() > 1e-3  # the descriptor changes the refer logits
 
 
+def test_decoder_with_the_motion_descriptor_matches_pytorch(exported, tmp_path):
+    """``heads.refer_motion``: each track box's movement since the last frame (the track boxes are a decoder
+    input already) exports with the decoder, for 0 and several tracks."""
+    torch.manual_seed(2)
+    cfg = exported.cfg.replace(**{"heads.refer_motion": True})
+    model = build_echotrack(cfg).eval()
+    with torch.no_grad():  # a descriptor that has learned something (its last layer starts at zero)
+        torch.nn.init.normal_(model.motion_descriptor.mlp.layers[-1].weight, std=0.5)
+    spec = next(s for s in onnx_export.graph_specs(model, cfg) if s.name == "decoder")
+    session = ort.InferenceSession(str(onnx_export.export_graph(spec, tmp_path / spec.file)),
+                                   providers=["CPUExecutionProvider"])
+    audio, mask = (t.numpy() for t in _torch_audio(model, exported.wave))
+    visual, spatial_shapes = _torch_visual(model, exported.images[0])
+    with torch.inference_mode():
+        fused_visual, fused_audio = (t.numpy() for t in model.fuse(visual, torch.from_numpy(audio),
+                                                                   torch.from_numpy(mask)))
+    for num_tracks in (0, 3):
+        generator = torch.Generator().manual_seed(num_tracks)
+        tracks = TrackQueries(*(torch.randn(1, num_tracks, 32, generator=generator) for _ in range(3)),
+                              torch.rand(1, num_tracks, 4, generator=generator) * 0.5 + 0.2)
+        got = session.run(None, _decoder_feeds(fused_visual, fused_audio, mask, tracks))
+        _, want = _torch_decoder(model, spatial_shapes, fused_visual, fused_audio, mask, tracks)
+        _assert_close(got, want)
+    without = build_echotrack(exported.cfg).eval()
+    without.load_state_dict(model.state_dict(), strict=False)
+    _, plain = _torch_decoder(without, spatial_shapes, fused_visual, fused_audio, mask, tracks)
+    assert np.abs(got[2] - plain[2].numpy()).max() > 1e-3  # the descriptor changes the refer logits
+
+
 def test_graphs_pass_the_full_checker_and_the_manifest_describes_them(exported):
     manifest = exported.manifest
     assert manifest["format_version"] == 1 and manifest["opset"] == OPSET >= 18

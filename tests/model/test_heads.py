@@ -139,6 +139,47 @@ def test_box_descriptor_starts_as_the_paper_refer_head_and_then_learns(tiny_cfg,
     assert boxed.box_descriptor.mlp.layers[0].weight.grad.abs().sum() == 0  # behind the zero layer, first step
 
 
+def test_motion_descriptor_sees_how_track_boxes_moved(tiny_cfg):
+    """``heads.refer_motion``: zero at initialisation (the paper's refer logits), each track's box shift and
+    scale change since the last frame (zero for detect queries), and the refer loss reaches it."""
+    from model.echotrack import TrackQueries, build_echotrack
+    from model.heads import MotionDescriptor
+
+    descriptor = MotionDescriptor(8)
+    torch.nn.init.normal_(descriptor.mlp.layers[-1].weight)
+    boxes = torch.tensor([[[0.52, 0.5, 0.1, 0.2], [0.3, 0.3, 0.2, 0.2], [0.7, 0.7, 0.1, 0.1]]])
+    before = torch.tensor([[[0.5, 0.5, 0.1, 0.2], [0.3, 0.3, 0.2, 0.2]]])  # the first track moved right
+    still = before.clone()
+    still[0, 0, 0] = 0.52  # now neither moved
+    with torch.no_grad():
+        out = descriptor(boxes, before)
+        unmoved = descriptor(boxes, still)
+    assert out.shape == (1, 3, 8)
+    assert torch.equal(out[0, 1], unmoved[0, 1]) and torch.allclose(unmoved[0, 0], unmoved[0, 1])  # both still
+    assert not torch.allclose(out[0, 0], unmoved[0, 0])  # the move is seen
+    with torch.no_grad():
+        assert torch.allclose(out[0, 2], descriptor.mlp(torch.zeros(5)))  # a detect query has no past
+    torch.manual_seed(0)
+    paper = build_echotrack(tiny_cfg).eval()
+    moving = build_echotrack(tiny_cfg.replace(**{"heads.refer_motion": True})).eval()
+    missing, unexpected = moving.load_state_dict(paper.state_dict(), strict=False)
+    assert unexpected == [] and missing and all(k.startswith("motion_descriptor.") for k in missing)
+    audio, mask = paper.encode_query(torch.randn(1, 8000) * 0.1, None)
+    features = paper.encode_frame(torch.randn(1, 3, tiny_cfg.input.image_height, tiny_cfg.input.image_width))
+    d = tiny_cfg.transformer.d_model
+    tracks = TrackQueries(torch.randn(1, 2, d), torch.randn(1, 2, d), torch.randn(1, 2, d), before)
+    with torch.no_grad():
+        want = paper(features, audio, mask, tracks)
+        got = moving(features, audio, mask, tracks)
+    assert torch.equal(got.pred_boxes, want.pred_boxes)
+    assert torch.allclose(got.refer_logits, want.refer_logits, atol=1e-5, rtol=0)
+    moving.train()
+    moving(features, audio, mask, tracks).refer_logits.sum().backward()
+    assert moving.motion_descriptor.mlp.layers[-1].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="heads.refer_motion"):
+        tiny_cfg.replace(**{"heads.refer_motion": 1})
+
+
 def test_refer_box_grid_is_validated(tiny_cfg):
     for bad in (-1, 9, 2.5, True):
         with pytest.raises(ValueError, match="heads.refer_box_grid"):
