@@ -450,15 +450,17 @@ _NOT_ARCHITECTURE = {"backbone.weights_path", "backbone.train_backbone", "backbo
 
 def architecture_differences(source: dict, target: dict) -> list[str]:
     """``"field (there X, here Y)"`` for each model-shaping config field (dotted) on which the config dicts
-    ``source`` and ``target`` differ: the layers those fields shape cannot be loaded from the source."""
+    ``source`` and ``target`` differ: the layers those fields shape cannot be loaded from the source.
+    A field that one of them lacks (a config written before the field existed) counts as its default."""
     def flat(d: dict, prefix: str = "") -> dict:
         out = {}
         for k, v in d.items():
             out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
         return out
 
-    a = flat({k: source.get(k, {}) for k in _ARCHITECTURE_SECTIONS})
-    b = flat({k: target.get(k, {}) for k in _ARCHITECTURE_SECTIONS})
+    defaults = flat({k: v for k, v in EchoTrackConfig().to_dict().items() if k in _ARCHITECTURE_SECTIONS})
+    a = {**defaults, **flat({k: source.get(k, {}) for k in _ARCHITECTURE_SECTIONS})}
+    b = {**defaults, **flat({k: target.get(k, {}) for k in _ARCHITECTURE_SECTIONS})}
     return [f"{k} (there {a.get(k)!r}, here {b.get(k)!r})" for k in sorted(set(a) | set(b))
             if k not in _NOT_ARCHITECTURE and a.get(k) != b.get(k)]
 

@@ -154,6 +154,10 @@ def test_init_from_warns_when_the_source_has_another_architecture(synth_data, tm
     assert train_mod.architecture_differences({"heads": {"refer_box_grid": 0, "prior_prob": 0.01}},
                                               {"heads": {"refer_box_grid": 3, "prior_prob": 0.1}}) == [
         "heads.refer_box_grid (there 0, here 3)"]
+    # a field the source's config predates counts as its default (the bundle's config has no heads.refer_motion)
+    assert train_mod.architecture_differences({"heads": {}}, {"heads": {"refer_motion": False}}) == []
+    assert train_mod.architecture_differences({"heads": {}}, {"heads": {"refer_motion": True}}) == [
+        "heads.refer_motion (there False, here True)"]
 
 
 def test_attribute_aux_trains_its_heads_and_resumes(synth_data, tmp_path):
