@@ -238,7 +238,10 @@ def main(argv: list[str] | None = None) -> int:
             if n == 1 and "bare_engine_ms" in reports:
                 bare = reports["bare_engine_ms"]
                 report["overhead_pct"] = round(100 * (report["client_latency_ms"]["p50"] - bare) / bare, 1)
-            reports[f"streams_{n}"] = report
+            key, repeat = f"streams_{n}", 2  # a count repeated (--streams 8,8): streams_8, streams_8_run2, ...
+            while key in reports:
+                key, repeat = f"streams_{n}_run{repeat}", repeat + 1
+            reports[key] = report
             brief = {k: v for k, v in report.items() if k != "rss_mb"}
             brief["rss_mb"] = {k: v for k, v in report.get("rss_mb", {}).items() if k != "samples"}
             print(json.dumps(brief))

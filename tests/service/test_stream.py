@@ -146,6 +146,24 @@ def test_load_script_against_a_live_server():
     assert report["rss_mb"]["samples"] and report["rss_mb"]["peak"] > 0
 
 
+def test_load_script_keeps_every_run_of_a_repeated_stream_count(tmp_path):
+    """``--streams 1,1`` (the memory check runs 8,8): both runs' reports are in ``--out``, none overwritten."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "scripts" / "load_test.py"
+    spec = importlib.util.spec_from_file_location("load_test", path)
+    load_test = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(load_test)
+    out = tmp_path / "load.json"
+    assert load_test.main(["--fake", "--streams", "1,1,2", "--frames", "3", "--size", "32x48",
+                           "--fake-delay-s", "0", "--out", str(out)]) == 0
+    reports = json.loads(out.read_text())
+    assert [k for k in reports if k.startswith("streams_")] == ["streams_1", "streams_1_run2", "streams_2"]
+    assert [reports[k]["processed"] for k in ("streams_1", "streams_1_run2", "streams_2")] == [3, 3, 6]
+
+
 # ---- end to end on a real exported (untrained, tiny) model --------------------------------------------
 @pytest.fixture(scope="module")
 def tiny_export(tmp_path_factory):
