@@ -79,7 +79,9 @@ def _previous_card(path: Path) -> dict:
     if not (hours and block and rows):
         raise SystemExit(f"--continues-card {path}: not a card this script wrote (history, reproduce block or "
                          "loss table not found)")
-    return {"runs": int(hours.group(1)), "hours": float(hours.group(2)), "reproduce": block.group(1),
+    # the old card's "(this bundle)" marks what is now an earlier stage
+    reproduce = block.group(1).replace(" (this bundle)", "")
+    return {"runs": int(hours.group(1)), "hours": float(hours.group(2)), "reproduce": reproduce,
             "lines": [line for line in card.splitlines()
                       if line.startswith(("- speech warm-up", "- speech stage", "- speech encoder"))],
             "rows": rows}

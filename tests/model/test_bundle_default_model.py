@@ -80,14 +80,15 @@ def test_a_run_bundled_on_a_card_whose_runs_are_gone_keeps_its_history(tmp_path)
     (first / "speech_stages.json").write_text(json.dumps([{"epoch": 1, "step_in_epoch": 0, "steps": 100,
                                                           "seconds": 600, "auc_before": 0.5, "auc_after": 0.9}]))
     _bundle("--run", str(first), "--eval", str(_metrics(tmp_path / "m1.json", 30.0)), "--out", str(out),
-            "--data-command", "SYNTH-TRAIN", "--test-command", "SYNTH-TEST", "--train-command", "TRAIN-1",
+            "--data-command", "SYNTH-TRAIN", "--test-command", "SYNTH-TEST",
+            "--train-command", "# stage 1 (this bundle)\nTRAIN-1",
             "--eval-command", "EVAL-1")
     encoder = tmp_path / "logmel.pt"  # an encoder trained alone (compare_speech_frontends.py --save), 12 min
     torch.save({"model": {}, "config": {**cfg.to_dict(), "query_encoder": {"frontend": "logmel"}},
                 "speech_warmup": {"steps": 400, "seconds": 720, "loss": 0.05, "content_word_auc": 0.97,
                                   "colour_word_auc": 0.87}}, encoder)
     _bundle("--run", str(second), "--continues-card", str(out / "MODEL_CARD.md"), "--out", str(out),
-            "--eval", str(_metrics(tmp_path / "m2.json", 35.0)), "--train-command", "TRAIN-2",
+            "--eval", str(_metrics(tmp_path / "m2.json", 35.0)), "--train-command", "# stage 2 (this bundle)\nTRAIN-2",
             "--eval-command", "EVAL-2", "--speech-encoder", str(encoder), "--speech-encoder-command", "SPEECH-2")
     card = (out / "MODEL_CARD.md").read_text()
     assert "trained for 2 epochs in 2 run(s), 1.87 h of wall time" in card  # 1 h + 10 min stage, 12 min, 0.5 h
@@ -100,6 +101,8 @@ def test_a_run_bundled_on_a_card_whose_runs_are_gone_keeps_its_history(tmp_path)
     assert (card.index("SYNTH-TRAIN") < card.index("TRAIN-1") < card.index("EVAL-1") < card.index("SPEECH-2")
             < card.index("TRAIN-2"))
     assert "(HOTA 35.00)" in card and "(HOTA 30.00)" not in card
+    # only the newest stage is "this bundle"
+    assert "# stage 1\nTRAIN-1" in card and card.count("(this bundle)") == 1 and "# stage 2 (this bundle)" in card
     _bundle("--run", str(second), "--continues-card", str(out / "MODEL_CARD.md"), "--out", str(out),
             "--eval", str(_metrics(tmp_path / "m3.json", 36.0)), "--train-command", "TRAIN-3",
             "--eval-command", "EVAL-3")
