@@ -244,28 +244,29 @@ def test_add_noise_reaches_the_requested_snr(kind: str, snr_db: float):
     assert np.array_equal(add_noise(clean, None, rng), clean)
 
 
-def test_sentence_attributes_read_back_what_built_the_sentence():
-    """Every query of every attribute combination, at both lengths: the attributes found are those it names."""
+def _every_query():
+    """Every query of every attribute combination."""
     for noun in (*synth.CLASSES, "vehicle"):
         for colour in (None, *synth.COLOURS):
             for position in (None, *synth.POSITIONS):
                 for motion in (None, *synth.MOTIONS):
-                    q = synth._Query(noun, colour, position, motion)
-                    named = {k for k, v in (("colour", colour), ("position", position), ("motion", motion)) if v}
-                    for length in ("short", "long"):
-                        assert synth.sentence_attributes(q.sentence(length)) == named, q.sentence(length)
+                    yield synth._Query(noun, colour, position, motion)
+
+
+def test_sentence_attributes_read_back_what_built_the_sentence():
+    """Every query of every attribute combination, at both lengths: the attributes found are those it names."""
+    for q in _every_query():
+        named = {k for k, v in (("colour", q.colour), ("position", q.position), ("motion", q.motion)) if v}
+        for length in ("short", "long"):
+            assert synth.sentence_attributes(q.sentence(length)) == named, q.sentence(length)
 
 
 def test_sentence_motion_reads_back_the_movement_of_the_sentence():
     """Every query, at both lengths: the movement found is the one it names (turning left or right: "turning")."""
-    for noun in (*synth.CLASSES, "vehicle"):
-        for colour in (None, *synth.COLOURS):
-            for position in (None, *synth.POSITIONS):
-                for motion in (None, *synth.MOTIONS):
-                    q = synth._Query(noun, colour, position, motion)
-                    expected = "none" if motion is None else "turning" if motion.startswith("turning") else motion
-                    for length in ("short", "long"):
-                        assert synth.sentence_motion(q.sentence(length)) == expected, q.sentence(length)
+    for q in _every_query():
+        expected = "none" if q.motion is None else "turning" if q.motion.startswith("turning") else q.motion
+        for length in ("short", "long"):
+            assert synth.sentence_motion(q.sentence(length)) == expected, q.sentence(length)
     assert synth.sentence_motion("the cars that are not moving") == "none"
 
 
