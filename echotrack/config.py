@@ -231,6 +231,9 @@ class HeadsConfig:
     # the shift and scale change, zero for detect queries; model.heads.MotionDescriptor), added like the box
     # descriptor. Not in the paper: for movements that come and go ("turning"). False: Eq. 13 as it is.
     refer_motion: bool = False
+    # True (with refer_motion): the motion descriptor also sees the sideways shift that approaching or
+    # receding does not explain (a turning car, not an oncoming one in the next lane). Not in the paper.
+    refer_motion_lateral: bool = False
 
     @property
     def needs_image(self) -> bool:
@@ -244,8 +247,11 @@ class HeadsConfig:
             _fail(f"{prefix}.refer_box_grid", f"must be an integer in 0..8, got {self.refer_box_grid!r}")
         _choice(prefix, self, "refer_head", ("actl", "linear"))
         _choice(prefix, self, "refer_box_source", ("fused", "image"))
-        if not isinstance(self.refer_motion, bool):
-            _fail(f"{prefix}.refer_motion", f"must be true or false, got {self.refer_motion!r}")
+        for name in ("refer_motion", "refer_motion_lateral"):
+            if not isinstance(getattr(self, name), bool):
+                _fail(f"{prefix}.{name}", f"must be true or false, got {getattr(self, name)!r}")
+        if self.refer_motion_lateral and not self.refer_motion:
+            _fail(f"{prefix}.refer_motion_lateral", "needs heads.refer_motion = true")
         if self.actl_init_temperature <= 0:
             _fail(f"{prefix}.actl_init_temperature", "must be > 0")
         if not 0 < self.prior_prob < 1:

@@ -287,7 +287,7 @@ def build_echotrack(cfg) -> EchoTrack:
 def _motion_descriptor(cfg):
     from model.heads import MotionDescriptor
 
-    return MotionDescriptor(cfg.transformer.d_model)
+    return MotionDescriptor(cfg.transformer.d_model, lateral=cfg.heads.refer_motion_lateral)
 
 
 def _box_descriptor(cfg):

@@ -104,16 +104,27 @@ class MotionDescriptor(nn.Module):
     its box ``'`` in the previous frame (the reference box it started from), times ``scale`` so that a few
     pixels count, plus a 1 marking a track; the ``Q - T`` detect queries have no past and get zeros. The
     last layer is zero at initialisation, so a model fine-tuned with it starts as the one without.
+
+    With ``lateral`` (``heads.refer_motion_lateral``), a sixth input is the sideways shift that approaching
+    or receding does not explain. Seen from a forward camera, an object at a fixed road offset drifts away
+    from the image centre as it grows: ``cx - 1/2 = (cx' - 1/2) w / w'`` (``u = c + f X / Z`` and
+    ``w = f W / Z``, the vanishing point in the centre column). An oncoming car in the next lane drifts
+    sideways in the image as fast as a turning one, and only its position tells the two apart. The
+    residual is ``(dcx - (cx' - 1/2) (w / w' - 1)) / w'``, times ``scale``: zero for an object that keeps
+    its road offset.
+    It enters the first layer through its own zero-initialised weights (``lateral_weight``), so the
+    descriptor of a model trained without it loads unchanged and starts as it was.
     """
 
     FEATURES = 5
 
-    def __init__(self, d_model: int, scale: float = 10.0) -> None:
+    def __init__(self, d_model: int, scale: float = 10.0, lateral: bool = False) -> None:
         super().__init__()
         self.scale = scale
         self.mlp = MLP(self.FEATURES, d_model, d_model, 2)
         nn.init.zeros_(self.mlp.layers[-1].weight)
         nn.init.zeros_(self.mlp.layers[-1].bias)
+        self.lateral_weight = nn.Parameter(torch.zeros(d_model)) if lateral else None
 
     def forward(self, boxes_cxcywh: Tensor, previous_cxcywh: Tensor) -> Tensor:
         num_tracks = previous_cxcywh.shape[1]
@@ -124,7 +135,15 @@ class MotionDescriptor(nn.Module):
         track = torch.ones_like(shift[..., :1])
         motion = torch.cat([shift * self.scale, size * self.scale, track], dim=-1)  # [B, T, 5]
         detect = boxes_cxcywh.new_zeros(boxes_cxcywh.shape[0], boxes_cxcywh.shape[1] - num_tracks, self.FEATURES)
-        return self.mlp(torch.cat([motion, detect], dim=1))  # [B, Q, d]
+        x = torch.cat([motion, detect], dim=1)  # [B, Q, 5]
+        if self.lateral_weight is None:
+            return self.mlp(x)
+        growth = now[..., 2:3].clamp(min=1e-4) / before[..., 2:3] - 1
+        expected = (before[..., :1] - 0.5) * growth  # the drift of an object that keeps its road offset
+        residual = (now[..., :1] - before[..., :1] - expected) / before[..., 2:3] * self.scale  # [B, T, 1]
+        residual = torch.cat([residual, detect[..., :1]], dim=1)  # [B, Q, 1]
+        first, second = self.mlp.layers
+        return second(F.relu(first(x) + residual * self.lateral_weight))
 
 
 def box_offsets(grid: int, extent: float = 0.6) -> Tensor:

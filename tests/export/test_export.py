@@ -208,14 +208,18 @@ def test_decoder_with_the_box_descriptor_matches_pytorch(exported, tmp_path, sou
     assert np.abs(got[2] - plain[2].numpy()).max() > 1e-3  # the descriptor changes the refer logits
 
 
-def test_decoder_with_the_motion_descriptor_matches_pytorch(exported, tmp_path):
+@pytest.mark.parametrize("lateral", [False, True])
+def test_decoder_with_the_motion_descriptor_matches_pytorch(exported, tmp_path, lateral):
     """``heads.refer_motion``: each track box's movement since the last frame (the track boxes are a decoder
-    input already) exports with the decoder, for 0 and several tracks."""
+    input already) exports with the decoder, for 0 and several tracks; with ``refer_motion_lateral``
+    too (the sideways shift that perspective does not explain)."""
     torch.manual_seed(2)
-    cfg = exported.cfg.replace(**{"heads.refer_motion": True})
+    cfg = exported.cfg.replace(**{"heads.refer_motion": True, "heads.refer_motion_lateral": lateral})
     model = build_echotrack(cfg).eval()
     with torch.no_grad():  # a descriptor that has learned something (its last layer starts at zero)
         torch.nn.init.normal_(model.motion_descriptor.mlp.layers[-1].weight, std=0.5)
+        if lateral:
+            torch.nn.init.normal_(model.motion_descriptor.lateral_weight)
     spec = next(s for s in onnx_export.graph_specs(model, cfg) if s.name == "decoder")
     session = ort.InferenceSession(str(onnx_export.export_graph(spec, tmp_path / spec.file)),
                                    providers=["CPUExecutionProvider"])

@@ -180,6 +180,36 @@ def test_motion_descriptor_sees_how_track_boxes_moved(tiny_cfg):
         tiny_cfg.replace(**{"heads.refer_motion": 1})
 
 
+def test_lateral_motion_is_the_sideways_shift_that_perspective_does_not_explain(tiny_cfg):
+    """``heads.refer_motion_lateral``: an object that keeps its road offset drifts from the image centre as it
+    grows, and that drift gives no lateral signal; the same growth with a sideways move does. The lateral
+    weights start at zero, so a descriptor trained without them loads and starts unchanged."""
+    from model.echotrack import build_echotrack
+    from model.heads import MotionDescriptor
+
+    torch.manual_seed(0)
+    plain, lateral = MotionDescriptor(8), MotionDescriptor(8, lateral=True)
+    torch.nn.init.normal_(plain.mlp.layers[-1].weight)
+    missing, unexpected = lateral.load_state_dict(plain.state_dict(), strict=False)
+    assert missing == ["lateral_weight"] and unexpected == []
+    before = torch.tensor([[[0.7, 0.6, 0.1, 0.2], [0.3, 0.6, 0.1, 0.2]]])
+    # both grow by 10 %: the first keeps its road offset (0.2 right of centre -> 0.22), the second turns
+    boxes = torch.tensor([[[0.72, 0.6, 0.11, 0.22], [0.33, 0.6, 0.11, 0.22], [0.5, 0.5, 0.1, 0.1]]])
+    with torch.no_grad():
+        assert torch.equal(lateral(boxes, before), plain(boxes, before))  # zero lateral weights
+        lateral.lateral_weight.normal_()
+        out, want = lateral(boxes, before), plain(boxes, before)
+    assert torch.allclose(out[0, 0], want[0, 0], atol=1e-5)  # perspective drift: no lateral signal
+    assert not torch.allclose(out[0, 1], want[0, 1], atol=1e-3)  # the sideways move is seen
+    assert torch.equal(out[0, 2], want[0, 2])  # a detect query has no past
+    moving = build_echotrack(tiny_cfg.replace(**{"heads.refer_motion": True, "heads.refer_motion_lateral": True}))
+    assert moving.motion_descriptor.lateral_weight is not None
+    with pytest.raises(ValueError, match="heads.refer_motion_lateral"):
+        tiny_cfg.replace(**{"heads.refer_motion_lateral": True})  # needs refer_motion
+    with pytest.raises(ValueError, match="heads.refer_motion_lateral"):
+        tiny_cfg.replace(**{"heads.refer_motion": True, "heads.refer_motion_lateral": 1})
+
+
 def test_refer_box_grid_is_validated(tiny_cfg):
     for bad in (-1, 9, 2.5, True):
         with pytest.raises(ValueError, match="heads.refer_box_grid"):
