@@ -149,6 +149,42 @@ def coverage(recorded: dict[str, dict], truth, report_threshold: float) -> dict:
             "missed": 1 - (gated + ungated) / total, "gated_by_area": by_area}
 
 
+def refer_by_motion(recorded: dict[str, dict], truth, sentences: dict[str, str], report_threshold: float,
+                    refer_threshold: float) -> dict:
+    """By the movement each sentence names (``model.data.synth.sentence_motion``): how many referred (frame,
+    object) pairs there are, the share a gated live track overlaps, and how the raw (unsmoothed) refer scores
+    of the gated tracks on referred objects compare with those on other objects: their means, the shares
+    above ``refer_threshold``, and the ROC AUC between the two (is a movement missed because the refer head
+    ranks it wrongly, or because its scores sit under the threshold?)."""
+    from model.data.synth import sentence_motion
+
+    groups: dict[str, dict] = {}
+    for key, rec in recorded.items():
+        g = groups.setdefault(sentence_motion(sentences[key]), {"pairs": 0, "tracked": 0, "referred": [], "other": []})
+        for obs, (referred_boxes, all_boxes) in zip(rec["frames"], truth[key]):
+            live = [o for o in obs if o.score > report_threshold]
+            g["pairs"] += len(referred_boxes)
+            g["tracked"] += len(matched(live, referred_boxes))
+            on_object = matched(live, all_boxes)  # track ids, one per object
+            on_referred = matched([o for o in live if o.track_id in on_object], referred_boxes)
+            for o in live:
+                if o.track_id in on_object:
+                    g["referred" if o.track_id in on_referred else "other"].append(o.refer_raw)
+    out = {}
+    for motion, g in sorted(groups.items()):
+        pos, neg = np.asarray(g["referred"]), np.asarray(g["other"])
+        auc = None
+        if len(pos) and len(neg):
+            auc = float((pos[:, None] > neg[None, :]).mean() + 0.5 * (pos[:, None] == neg[None, :]).mean())
+        out[motion] = {"referred_pairs": g["pairs"], "tracked": g["tracked"] / max(g["pairs"], 1),
+                       "refer_mean_referred": float(pos.mean()) if len(pos) else None,
+                       "refer_mean_other": float(neg.mean()) if len(neg) else None,
+                       "above_threshold_referred": float((pos > refer_threshold).mean()) if len(pos) else None,
+                       "above_threshold_other": float((neg > refer_threshold).mean()) if len(neg) else None,
+                       "auc": auc}
+    return out
+
+
 RULES = ("rule", "oracle refer", "oracle refer, no gate", "oracle detection", "no refer")
 KEYS = ("HOTA", "DetA", "AssA", "DetRe", "DetPr", "MOTA", "IDF1")
 
@@ -208,7 +244,9 @@ def main() -> None:
     truth = frame_truth(args.data, args.split)
     results = {"run": saved["run"], "data": args.data, "split": args.split,
                "report_threshold": filter_args[0], "refer_threshold": filter_args[1],
-               "refer_momentum": filter_args[2], "coverage": coverage(recorded, truth, filter_args[0]), "rules": {}}
+               "refer_momentum": filter_args[2], "coverage": coverage(recorded, truth, filter_args[0]),
+               "by_motion": refer_by_motion(recorded, truth, {s.seq_name: s.sentence for s in list_sequences(
+                   args.data, args.split)}, filter_args[0], filter_args[1]), "rules": {}}
     for rule in RULES:
         with tempfile.TemporaryDirectory() as tmp:
             for key, frames in report(recorded, truth, rule, filter_args).items():
@@ -226,6 +264,15 @@ def main() -> None:
           f"{c['gated']:.1%}, only by a lower-scored live track {c['ungated_only']:.1%}, by none {c['missed']:.1%}")
     print("  by box area: " + ", ".join(f"{k} {v['gated']:.0%} of {v['pairs']}" for k, v in c["gated_by_area"].items()
                                         if v["pairs"]))
+    print("by the movement the sentence names: referred pairs tracked; raw refer score of the tracks on referred "
+          "objects and on others (mean, share above the threshold); AUC between them")
+    for motion, m in results["by_motion"].items():
+        if m["auc"] is None:
+            print(f"  {motion:15s} {m['referred_pairs']:5d} pairs, {m['tracked']:.0%} tracked")
+            continue
+        print(f"  {motion:15s} {m['referred_pairs']:5d} pairs, {m['tracked']:.0%} tracked; referred "
+              f"{m['refer_mean_referred']:.3f} ({m['above_threshold_referred']:.0%}), "
+              f"other {m['refer_mean_other']:.3f} ({m['above_threshold_other']:.0%}); AUC {m['auc']:.3f}")
     print("| rule | " + " | ".join(KEYS) + " |")
     print("|---|" + "---:|" * len(KEYS))
     for rule, m in results["rules"].items():

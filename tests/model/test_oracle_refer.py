@@ -76,6 +76,12 @@ def test_rules_on_recorded_tracks(synth_data, tmp_path):
     assert sum(b["pairs"] for b in by_area) == coverage["referred_pairs"]
     assert all(b["gated"] == 1.0 for b in by_area if b["pairs"])
     assert "| oracle refer |" in printed.stdout
+    by_motion = result["by_motion"]
+    assert sum(m["referred_pairs"] for m in by_motion.values()) == coverage["referred_pairs"]
+    for m in by_motion.values():  # referred objects score 0.9 but the first (0.1), like every other object
+        assert m["tracked"] == 1.0 and abs(m["refer_mean_other"] - 0.1) < 1e-9 and m["above_threshold_other"] == 0.0
+        assert 0.1 <= m["refer_mean_referred"] <= 0.9 and m["auc"] >= 0.5  # 0.5: only the first one referred
+    assert max(m["auc"] for m in by_motion.values()) > 0.5
 
 
 def test_rescore_needs_a_recording(synth_data, tmp_path):
