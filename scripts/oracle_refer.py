@@ -157,6 +157,7 @@ def refer_by_motion(recorded: dict[str, dict], truth, sentences: dict[str, str],
     above ``refer_threshold``, and the ROC AUC between the two (is a movement missed because the refer head
     ranks it wrongly, or because its scores sit under the threshold?)."""
     from model.data.synth import sentence_motion
+    from model.speech_warmup import roc_auc
 
     groups: dict[str, dict] = {}
     for key, rec in recorded.items():
@@ -173,9 +174,7 @@ def refer_by_motion(recorded: dict[str, dict], truth, sentences: dict[str, str],
     out = {}
     for motion, g in sorted(groups.items()):
         pos, neg = np.asarray(g["referred"]), np.asarray(g["other"])
-        auc = None
-        if len(pos) and len(neg):
-            auc = float((pos[:, None] > neg[None, :]).mean() + 0.5 * (pos[:, None] == neg[None, :]).mean())
+        auc = roc_auc(pos, neg) if len(pos) and len(neg) else None  # None, not NaN: the JSON stays valid
         out[motion] = {"referred_pairs": g["pairs"], "tracked": g["tracked"] / max(g["pairs"], 1),
                        "refer_mean_referred": float(pos.mean()) if len(pos) else None,
                        "refer_mean_other": float(neg.mean()) if len(neg) else None,
