@@ -35,6 +35,7 @@ import sys
 from pathlib import Path
 
 import torch
+
 from diagnose import diagnose  # scripts/diagnose.py, beside this script
 
 VARIANTS = {

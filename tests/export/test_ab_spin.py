@@ -1,12 +1,6 @@
 """scripts/ab_spin.py: both engines stream the demo clip every round and the medians summarise them."""
 
-import importlib.util
-from pathlib import Path
-
-_spec = importlib.util.spec_from_file_location(
-    "ab_spin", Path(__file__).resolve().parents[2] / "scripts" / "ab_spin.py")
-ab_spin = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(ab_spin)
+import ab_spin
 
 
 def test_alternating_rounds_time_both_settings(capsys):

@@ -1,16 +1,10 @@
 """scripts/profile_graph.py: it records the real inputs of a graph and profiles it per op type."""
 
-import importlib.util
-from pathlib import Path
 
 import onnx
 
+import profile_graph
 from echotrack.models import DEFAULT_DIR
-
-_spec = importlib.util.spec_from_file_location(
-    "profile_graph", Path(__file__).resolve().parents[2] / "scripts" / "profile_graph.py")
-profile_graph = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(profile_graph)
 
 
 def test_records_the_graph_inputs_of_each_frame_and_profiles_its_op_types():

@@ -1,19 +1,13 @@
 """scripts/diagnose.py: the ROC AUC against closed forms, and a run on a tiny untrained model."""
 
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+import diagnose as diagnose_mod
 from echotrack.config import load_config
 from model.echotrack import build_echotrack
-
-_spec = importlib.util.spec_from_file_location(
-    "diagnose", Path(__file__).resolve().parents[2] / "scripts" / "diagnose.py")
-diagnose_mod = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(diagnose_mod)
 
 
 def test_roc_auc_closed_forms():

@@ -1,6 +1,5 @@
 """scripts/oracle_refer.py: each reporting rule scored on hand-made recorded tracks of a tiny Echo-Synth set."""
 
-import importlib.util
 import json
 import pickle
 import subprocess
@@ -9,13 +8,11 @@ from pathlib import Path
 
 import numpy as np
 
+import oracle_refer as oracle
 from echotrack.tracking import TrackObservation
 from model.data.datasets import detect_layout, labels_to_boxes_cxcywh, list_sequences, read_labels
 
 SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "oracle_refer.py"
-_spec = importlib.util.spec_from_file_location("oracle_refer", SCRIPT)
-oracle = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(oracle)
 
 
 def test_iou_and_one_to_one_matching():

@@ -1,20 +1,14 @@
 """scripts/prune_points.py: pruning points that carry no attention leaves the model's output unchanged."""
 
-import importlib.util
-from pathlib import Path
 
 import pytest
 import torch
 
+import prune_points as prune
 from echotrack.config import load_config
 from model.data.datasets import build_clip_dataset
 from model.echotrack import TrackQueries, build_echotrack
 from model.train import query_inputs
-
-_spec = importlib.util.spec_from_file_location(
-    "prune_points", Path(__file__).resolve().parents[2] / "scripts" / "prune_points.py")
-prune = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(prune)
 
 
 def _outputs(model, item):

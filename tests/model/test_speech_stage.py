@@ -1,21 +1,16 @@
 """scripts/speech_stage.py: a second speech stage trains only the audio encoder and its word head, in place."""
 
 import csv
-import importlib.util
 import json
 import sys
-from pathlib import Path
 
 import torch
 
+import compare_speech_frontends
 import model.train as train_mod
+import speech_stage
 from echotrack.config import EchoTrackConfig, load_config
 from model.train import TrainOptions, train
-
-_spec = importlib.util.spec_from_file_location(
-    "speech_stage", Path(__file__).resolve().parents[2] / "scripts" / "speech_stage.py")
-speech_stage = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(speech_stage)
 
 
 def test_stage_updates_the_encoder_and_head_only_and_records_a_pool_change(synth_data, tmp_path, monkeypatch):
@@ -26,10 +21,10 @@ def test_stage_updates_the_encoder_and_head_only_and_records_a_pool_change(synth
     monkeypatch.setattr(sys, "argv", ["speech_stage.py", "--run", str(run), "--data", str(synth_data), "--steps", "3",
                                       "--pool", "max", "--eval-data", str(synth_data)])
     speech_stage.main()
-    frontends = _script("compare_speech_frontends")  # --weights: score a trained model's word head only
+    # --weights: score a trained model's word head only
     monkeypatch.setattr(sys, "argv", ["compare_speech_frontends.py", "--weights", str(run / "checkpoint.pt"),
                                       "--eval-data", str(synth_data)])
-    frontends.main()
+    compare_speech_frontends.main()
 
     after = torch.load(run / "checkpoint.pt", weights_only=False)
     changed = {k for k, v in before["model"].items() if not torch.equal(v, after["model"][k])}
@@ -43,22 +38,14 @@ def test_stage_updates_the_encoder_and_head_only_and_records_a_pool_change(synth
     assert list(csv.DictReader((run / "metrics.csv").open()))[-1]["kind"] == "speech_warmup_done"
 
 
-def _script(name: str):
-    spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[2] / "scripts" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_compare_speech_frontends_trains_each_front_end_and_reports_word_aucs(synth_data, tmp_path, monkeypatch):
-    script = _script("compare_speech_frontends")
     out = tmp_path / "frontends.json"
     monkeypatch.setattr(sys, "argv", [
         "compare_speech_frontends.py", "--config", "tiny", "--data", str(synth_data), "--eval-data", str(synth_data),
         "--steps", "2", "--set", "train.speech_warmup_batch=2", "--set", "query_encoder.conv_kernel=[64, 8]",
         "--set", "query_encoder.conv_stride=[32, 4]", "--set", "query_encoder.n_mels=16", "--json", str(out),
         "--save", str(tmp_path / "encoders")])
-    script.main()
+    compare_speech_frontends.main()
     report = json.loads(out.read_text())
     assert report["steps"] == 2 and set(report) >= {"logmel", "conv"}
     for frontend in ("logmel", "conv"):

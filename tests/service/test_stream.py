@@ -121,27 +121,15 @@ def test_backpressure_drops_old_frames_and_keeps_the_newest(make_client, post_qu
     assert f"echotrack_dropped_frames_total {len(dropped)}" in metrics
 
 
-def _load_test_script():
-    """``scripts/load_test.py`` as a module (scripts/ is not a package)."""
-    import importlib.util
-    from pathlib import Path
-
-    spec = importlib.util.spec_from_file_location("load_test", Path(__file__).resolve().parents[2] / "scripts"
-                                                  / "load_test.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_load_script_against_a_live_server():
     """scripts/load_test.py for a few seconds against uvicorn on a free loopback port."""
+    import asyncio
+    import os
+
+    import load_test  # scripts/load_test.py
     from service.app import create_app
     from service.settings import Settings
     from service.testing import FakeEngine, serve_in_thread
-
-    load_test = _load_test_script()
-    import asyncio
-    import os
 
     with serve_in_thread(create_app(Settings(max_streams=4), engine=FakeEngine(delay_s=0.005))) as url:
         report = asyncio.run(load_test.run_load(url, wav_bytes(1.0), streams=2, frames=15, timeout_s=10,
@@ -156,7 +144,8 @@ def test_load_script_keeps_every_run_of_a_repeated_stream_count(tmp_path):
     """``--streams 1,1`` (the memory check runs 8,8): both runs' reports are in ``--out``, none overwritten."""
     import json
 
-    load_test = _load_test_script()
+    import load_test  # scripts/load_test.py
+
     out = tmp_path / "load.json"
     assert load_test.main(["--fake", "--streams", "1,1,2", "--frames", "3", "--size", "32x48",
                            "--fake-delay-s", "0", "--out", str(out)]) == 0
