@@ -1,6 +1,5 @@
 """scripts/profile_graph.py: it records the real inputs of a graph and profiles it per op type."""
 
-
 import onnx
 
 import profile_graph

@@ -1,6 +1,5 @@
 """scripts/diagnose.py: the ROC AUC against closed forms, and a run on a tiny untrained model."""
 
-
 import numpy as np
 import pytest
 import torch

@@ -1,6 +1,5 @@
 """scripts/prune_points.py: pruning points that carry no attention leaves the model's output unchanged."""
 
-
 import pytest
 import torch
 
