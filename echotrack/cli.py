@@ -85,7 +85,8 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="run directory (checkpoints, config, metrics)")
     p.add_argument("--epochs", type=int, default=None, help="total epochs (default: the config's)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
-    p.add_argument("--clips-per-epoch", type=int, default=None, help="clips sampled per epoch (default: all)")
+    p.add_argument("--clips-per-epoch", type=int, default=None,
+                   help="clips sampled per epoch (default: all; --resume keeps the run's)")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a config field, e.g. --set fusion.kind=xattn (repeatable; VALUE is JSON "

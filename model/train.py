@@ -236,6 +236,19 @@ def _save(path: Path, state: dict) -> None:
     tmp.replace(path)  # atomic: an interrupted save never corrupts the last good checkpoint
 
 
+def _resumed_clips_per_epoch(state: dict, given: int | None, ckpt_path: Path) -> int | None:
+    """The epoch size a resumed run goes on with: the checkpoint's, so that ``--resume`` alone continues
+    exactly; a different ``--clips-per-epoch`` would change which clips the rest of the run sees."""
+    if "clips_per_epoch" not in state:  # a checkpoint written before the epoch size was saved in it
+        return given
+    saved = state["clips_per_epoch"]
+    if given is not None and given != saved:
+        raise ValueError(f"--clips-per-epoch {given}: {ckpt_path} was trained with "
+                         f"{'every clip' if saved is None else saved} per epoch; --resume continues with that "
+                         "(leave --clips-per-epoch out, or start a new run)")
+    return saved
+
+
 def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
     """Train ``cfg`` into ``options.out_dir``, or resume the run there (``cfg`` then comes from the run's
     ``config.json`` and may be None). Returns the run directory."""
@@ -289,8 +302,10 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
     if options.speech_init is not None and not options.resume:  # after --init-from: its encoder replaces that one
         _load_speech_init(model, speech, Path(options.speech_init))
     partial: dict = {}
+    clips_per_epoch = options.clips_per_epoch
     if options.resume:
         state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        clips_per_epoch = _resumed_clips_per_epoch(state, clips_per_epoch, ckpt_path)
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         if speech is not None:
@@ -330,7 +345,7 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
             "world_size": world_size, "config": cfg.to_dict(),
             "speech": speech.state_dict() if speech is not None else None,
             "attributes": attributes.state_dict() if attributes is not None else None,
-            "epoch_partial": epoch_partial,
+            "epoch_partial": epoch_partial, "clips_per_epoch": clips_per_epoch,
         })
 
     def on_signal(signum, frame):  # noqa: ARG001
@@ -345,7 +360,7 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
     started, sums = None, {}
     try:
         for epoch in range(start_epoch, epochs):
-            order = _epoch_order(len(dataset), epoch, cfg.train.seed, options.clips_per_epoch)
+            order = _epoch_order(len(dataset), epoch, cfg.train.seed, clips_per_epoch)
             shard = order[rank::world_size]
             first = start_step if epoch == start_epoch else 0
             bar = tqdm(total=len(shard), initial=first, desc=f"epoch {epoch + 1}/{epochs}",

@@ -50,7 +50,10 @@ def test_resume_after_interrupt_continues_exactly(synth_data, tmp_path, monkeypa
     monkeypatch.setattr(train_mod, "train_step", real_step)
     with pytest.raises(ValueError, match="--resume"):
         train(_cfg(), TrainOptions(out_dir=tmp_path / "resumed", **opts))
-    resumed = train(None, TrainOptions(out_dir=tmp_path / "resumed", resume=True, **opts))
+    with pytest.raises(ValueError, match="--clips-per-epoch 3"):  # the checkpoint keeps the epoch size
+        train(None, TrainOptions(out_dir=tmp_path / "resumed", resume=True, **{**opts, "clips_per_epoch": 3}))
+    without_size = {k: v for k, v in opts.items() if k != "clips_per_epoch"}  # --resume alone continues exactly
+    resumed = train(None, TrainOptions(out_dir=tmp_path / "resumed", resume=True, **without_size))
 
     a, b = _weights(straight), _weights(resumed)
     assert a.keys() == b.keys()
