@@ -593,7 +593,7 @@ def load_bench_model(weights: str | None = None, config: str | None = None,
     ``config`` preset (latency does not depend on the weights), or an exported ``model_dir`` (its
     source checkpoint, when the manifest names one that exists, for the eager and re-exported backends)."""
     from model.echotrack import build_echotrack
-    from model.train import WEIGHTS, load_trained
+    from model.train import load_trained, weights_file
 
     if config is not None:
         from echotrack.config import load_config
@@ -621,7 +621,7 @@ def load_bench_model(weights: str | None = None, config: str | None = None,
 
     path = resolve_weights(weights)
     model, cfg = load_trained(path)
-    return BenchModel(model, cfg, str(path / WEIGHTS if path.is_dir() else path))
+    return BenchModel(model, cfg, str(weights_file(path)))
 
 
 def _int_list(text: str, name: str) -> tuple[int, ...]:

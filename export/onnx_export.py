@@ -321,11 +321,11 @@ def export_from_args(args: argparse.Namespace) -> dict[str, Any]:
         model, checkpoint = build_echotrack(cfg).eval(), None
     else:
         from echotrack.models import resolve_weights
-        from model.train import WEIGHTS, load_trained
+        from model.train import load_trained, weights_file
 
         weights = resolve_weights(args.weights)
         model, cfg = load_trained(weights)
-        checkpoint = weights / WEIGHTS if weights.is_dir() else weights
+        checkpoint = weights_file(weights)
     manifest_path = export_model(model, cfg, args.out, source_checkpoint=checkpoint, int8=args.int8)
     manifest = json.loads(manifest_path.read_text())
     sizes = {name: (manifest_path.parent / g["file"]).stat().st_size for name, g in manifest["graphs"].items()}

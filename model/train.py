@@ -551,13 +551,18 @@ class _MetricsLog:
             csv.DictWriter(f, self.fields, extrasaction="ignore").writerow(row)
 
 
-def load_trained(run_or_weights: str | Path, map_location: str = "cpu") -> tuple[EchoTrack, EchoTrackConfig]:
-    """A trained model from a run directory or a ``model.pt`` file, in eval mode."""
+def weights_file(run_or_weights: str | Path) -> Path:
+    """A run directory's ``model.pt``, or the given file; a clear error when it is not there."""
     path = Path(run_or_weights)
     weights = path / WEIGHTS if path.is_dir() else path
     if not weights.exists():
         raise FileNotFoundError(f"no trained weights at {weights}")
-    state = torch.load(weights, map_location=map_location, weights_only=False)
+    return weights
+
+
+def load_trained(run_or_weights: str | Path, map_location: str = "cpu") -> tuple[EchoTrack, EchoTrackConfig]:
+    """A trained model from a run directory or a ``model.pt`` file, in eval mode."""
+    state = torch.load(weights_file(run_or_weights), map_location=map_location, weights_only=False)
     cfg = EchoTrackConfig.from_dict(state["config"])
     model = build_echotrack(cfg)
     model.load_state_dict(state["model"])

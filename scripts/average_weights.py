@@ -23,16 +23,9 @@ import torch
 
 from echotrack.config import EchoTrackConfig
 from model.echotrack import build_echotrack
-from model.train import CONFIG, WEIGHTS
+from model.train import CONFIG, WEIGHTS, weights_file
 
 IGNORED_SECTIONS = ("train", "tracker")  # how a run was trained, and its reporting thresholds: may differ
-
-
-def _weights_path(run: Path) -> Path:
-    path = run / WEIGHTS if run.is_dir() else run
-    if not path.exists():
-        raise FileNotFoundError(f"no trained weights at {path}")
-    return path
 
 
 def config_differences(first: dict, other: dict, prefix: str = "") -> list[str]:
@@ -92,7 +85,7 @@ def main(argv: list[str] | None = None) -> Path:
         raise SystemExit("--runs: give at least two runs")
     if (args.out / WEIGHTS).exists():
         raise SystemExit(f"--out: {args.out / WEIGHTS} exists; choose a new directory")
-    sources = [torch.load(_weights_path(r), map_location="cpu", weights_only=False) for r in args.runs]
+    sources = [torch.load(weights_file(r), map_location="cpu", weights_only=False) for r in args.runs]
     for run, source in zip(args.runs[1:], sources[1:], strict=True):
         for line in config_differences(sources[0]["config"], source["config"]):
             print(f"note: {run} differs in {line}")
