@@ -23,24 +23,7 @@ import torch
 
 from echotrack.config import EchoTrackConfig
 from model.echotrack import build_echotrack
-from model.train import CONFIG, WEIGHTS, weights_file
-
-IGNORED_SECTIONS = ("train", "tracker")  # how a run was trained, and its reporting thresholds: may differ
-
-
-def config_differences(first: dict, other: dict, prefix: str = "") -> list[str]:
-    """The dotted config fields, outside ``train`` and ``tracker``, where ``other`` differs from ``first``."""
-    out = []
-    for key in sorted(set(first) | set(other)):
-        name = f"{prefix}{key}"
-        if not prefix and key in IGNORED_SECTIONS:
-            continue
-        a, b = first.get(key), other.get(key)
-        if isinstance(a, dict) and isinstance(b, dict):
-            out += config_differences(a, b, f"{name}.")
-        elif a != b:
-            out.append(f"{name}: {a!r} -> {b!r}")
-    return out
+from model.train import CONFIG, WEIGHTS, architecture_differences, weights_file
 
 
 def average_states(states: list[dict[str, torch.Tensor]], missing_as_zero: bool = False) -> dict[str, torch.Tensor]:
@@ -87,8 +70,8 @@ def main(argv: list[str] | None = None) -> Path:
         raise SystemExit(f"--out: {args.out / WEIGHTS} exists; choose a new directory")
     sources = [torch.load(weights_file(r), map_location="cpu", weights_only=False) for r in args.runs]
     for run, source in zip(args.runs[1:], sources[1:], strict=True):
-        for line in config_differences(sources[0]["config"], source["config"]):
-            print(f"note: {run} differs in {line}")
+        for line in architecture_differences(source["config"], sources[0]["config"]):
+            print(f"note: {run} differs from {args.runs[0]} in {line}")
     try:
         state = average_states([s["model"] for s in sources], args.missing_as_zero)
     except ValueError as exc:
@@ -97,8 +80,7 @@ def main(argv: list[str] | None = None) -> Path:
     build_echotrack(cfg).load_state_dict(state)  # the soup fits the first run's architecture
     args.out.mkdir(parents=True, exist_ok=True)
     cfg.to_json(args.out / CONFIG)
-    torch.save({"model": state, "config": cfg.to_dict(), "epoch": sources[0].get("epoch"),
-                "soup": [str(r) for r in args.runs]}, args.out / WEIGHTS)
+    torch.save({"model": state, "config": cfg.to_dict(), "epoch": sources[0].get("epoch")}, args.out / WEIGHTS)
     (args.out / "soup.json").write_text(json.dumps({"runs": [str(r) for r in args.runs],
                                                     "missing_as_zero": args.missing_as_zero}, indent=2) + "\n")
     print(f"wrote {args.out / WEIGHTS}: the mean of {len(args.runs)} runs")

@@ -17,11 +17,12 @@ def _save_run(path, cfg, seed):
     return model.state_dict()
 
 
-def test_the_soup_is_the_mean_of_the_runs_and_loads_as_a_run(tmp_path):
+def test_the_soup_is_the_mean_of_the_runs_and_loads_as_a_run(tmp_path, capsys):
     cfg = load_config("tiny")
     a = _save_run(tmp_path / "a", cfg, 0)
     b = _save_run(tmp_path / "b", cfg.replace(**{"tracker.refer_threshold": 0.3, "train.lr": 1e-5}), 1)
     out = average_weights.main(["--runs", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "soup")])
+    assert "note:" not in capsys.readouterr().out  # train and tracker settings are not the architecture
     model, soup_cfg = load_trained(out)
     state = model.state_dict()
     floats = [k for k, v in a.items() if v.is_floating_point() and not torch.equal(v, b[k])]
@@ -33,7 +34,7 @@ def test_the_soup_is_the_mean_of_the_runs_and_loads_as_a_run(tmp_path):
         average_weights.main(["--runs", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)])
 
 
-def test_a_zero_initialised_switch_is_averaged_with_zeros_only_when_asked(tmp_path):
+def test_a_zero_initialised_switch_is_averaged_with_zeros_only_when_asked(tmp_path, capsys):
     cfg = load_config("tiny").replace(**{"heads.refer_motion": True})
     lateral = cfg.replace(**{"heads.refer_motion_lateral": True})
     a = _save_run(tmp_path / "lateral", lateral, 0)
@@ -50,8 +51,13 @@ def test_a_zero_initialised_switch_is_averaged_with_zeros_only_when_asked(tmp_pa
     with pytest.raises(SystemExit, match="lacks"):  # the run with the extra tensor must come first
         average_weights.main(["--runs", str(tmp_path / "plain"), str(tmp_path / "lateral"), "--out",
                               str(tmp_path / "s2"), "--missing-as-zero"])
+    capsys.readouterr()
     out = average_weights.main(["--runs", str(tmp_path / "lateral"), str(tmp_path / "plain"), "--out",
                                 str(tmp_path / "s3"), "--missing-as-zero"])
+    notes = capsys.readouterr().out.splitlines()
+    assert [n for n in notes if n.startswith("note:")] == [  # the architecture's difference is named
+        f"note: {tmp_path / 'plain'} differs from {tmp_path / 'lateral'} in heads.refer_motion_lateral "
+        "(there False, here True)"]
     model, soup_cfg = load_trained(out)
     assert soup_cfg.heads.refer_motion_lateral
     torch.testing.assert_close(model.state_dict()[key], torch.full_like(a[key], 0.25))
@@ -63,5 +69,3 @@ def test_runs_of_another_shape_are_refused():
         average_weights.average_states([small, {"w": torch.ones(3, 3)}])
     with pytest.raises(ValueError, match="no weights"):
         average_weights.average_states([])
-    assert average_weights.config_differences({"a": {"b": 1}, "train": {"lr": 1}},
-                                              {"a": {"b": 2}, "train": {"lr": 2}}) == ["a.b: 1 -> 2"]
