@@ -200,6 +200,11 @@ class TransformerConfig:
     num_feature_levels: int = 4  # backbone stages 2-4 plus one stride-2 conv
     enc_points: int = 4
     dec_points: int = 4
+    # True: every decoder layer also samples a stride-4 map (backbone layer1, its own 1x1 projection) through
+    # a second deformable attention whose output is added with a learned, zero-initialised per-channel gate,
+    # so that the smallest objects are localised on a finer grid than stride 8. The encoder and Bi-FCFM do
+    # not see the map (no cost there). Not in the paper; False (the paper's decoder) leaves it out.
+    fine_level: bool = False
 
     def validate(self, prefix: str = "transformer") -> None:
         _positive(prefix, self, "d_model", "num_heads", "enc_layers", "dec_layers", "dim_feedforward",

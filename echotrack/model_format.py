@@ -22,12 +22,20 @@ QUERY_GRAPHS = {"hubert": "audio_encoder", "text": "text_encoder"}  # query_enco
 FRAME_GRAPHS = ("backbone", "fusion", "decoder")  # every model has these
 DECODER_INPUTS = ("fused_visual", "fused_audio", "audio_padding_mask", "track_hs", "track_query_pos", "track_tgt",
                   "track_boxes_cxcywh")
+BACKBONE_OUTPUTS = ("visual_tokens",)
+FINE_MAP = "fine_map"  # the stride-4 map [1, d, H/4, W/4] of a transformer.fine_level model: backbone -> decoder
 
 
-def decoder_input_names(needs_image: bool) -> list[str]:
-    """The decoder graph's inputs; a model whose refer head samples the frame's pixels
-    (``heads.refer_box_source = "image"``, ``HeadsConfig.needs_image``) also takes the normalised ``image``."""
-    return [*DECODER_INPUTS, *(("image",) if needs_image else ())]
+def backbone_output_names(fine_level: bool) -> list[str]:
+    """The backbone graph's outputs; a ``transformer.fine_level`` model also gives its stride-4 map."""
+    return [*BACKBONE_OUTPUTS, *((FINE_MAP,) if fine_level else ())]
+
+
+def decoder_input_names(needs_image: bool, fine_level: bool = False) -> list[str]:
+    """The decoder graph's inputs; a ``transformer.fine_level`` model also takes the backbone's stride-4
+    ``fine_map``, and a model whose refer head samples the frame's pixels (``heads.refer_box_source =
+    "image"``, ``HeadsConfig.needs_image``) the normalised ``image`` last."""
+    return [*DECODER_INPUTS, *((FINE_MAP,) if fine_level else ()), *(("image",) if needs_image else ())]
 
 
 def graph_names(query_kind: str) -> tuple[str, ...]:

@@ -166,7 +166,9 @@ def stage_flops(model: EchoTrack, cfg: EchoTrackConfig, rgb: np.ndarray, query_1
     wave = torch.from_numpy(query_16k)[None]  # [1, S]
     with torch.no_grad():
         audio, audio_mask = model.encode_query(wave, None)  # [1, M, d], [1, M]
-        visual, shapes = model.flatten_frame(model.encode_frame(image))  # [1, N, d]
+        features = model.encode_frame(image)
+        visual, shapes = model.flatten_frame(features)  # [1, N, d]
+        fine = model.fine_map(features)  # [1, d, H/4, W/4] or None
         fused_visual, fused_audio = model.fuse(visual, audio, audio_mask)
     generator = torch.Generator().manual_seed(0)
     tracks = TrackQueries(*(torch.randn(1, num_tracks, d, generator=generator) for _ in range(3)),
@@ -176,7 +178,8 @@ def stage_flops(model: EchoTrack, cfg: EchoTrackConfig, rgb: np.ndarray, query_1
         "preprocess": 0,
         "backbone": _count_flops(lambda: model.flatten_frame(model.encode_frame(image))),
         "fusion": _count_flops(lambda: model.fuse(visual, audio, audio_mask)),
-        "decoder": _count_flops(lambda: model.decode(fused_visual, fused_audio, audio_mask, tracks, shapes, image)),
+        "decoder": _count_flops(lambda: model.decode(fused_visual, fused_audio, audio_mask, tracks, shapes, image,
+                                                     fine)),
         "lifecycle": 0,
     }
 
@@ -207,11 +210,13 @@ class TorchStream:
         image = torch.from_numpy(preprocess_rgb(rgb, (i.image_height, i.image_width), i.pixel_mean,
                                                 i.pixel_std)).unsqueeze(0)  # [1, 3, H, W]
         t1 = time.perf_counter()
-        visual, shapes = self.model.flatten_frame(self.model.encode_frame(image))  # [1, N, d]
+        features = self.model.encode_frame(image)
+        visual, shapes = self.model.flatten_frame(features)  # [1, N, d]
+        fine = self.model.fine_map(features)
         t2 = time.perf_counter()
         fused_visual, fused_audio = self.model.fuse(visual, self.audio, self.audio_mask)
         t3 = time.perf_counter()
-        out = self.model.decode(fused_visual, fused_audio, self.audio_mask, self.tracks, shapes, image)
+        out = self.model.decode(fused_visual, fused_audio, self.audio_mask, self.tracks, shapes, image, fine)
         t4 = time.perf_counter()
         decision = self.lifecycle.step_logits(out.pred_logits[-1, 0].numpy(), out.refer_logits[-1, 0].numpy(),
                                               out.pred_boxes[-1, 0].numpy())
@@ -310,11 +315,10 @@ def scale_tracks(engine, rgb: np.ndarray, query_16k: np.ndarray, options: BenchO
     query = engine.encode_query(query_16k)
     audio = {"audio_features": query.features, "audio_padding_mask": query.padding_mask}
     image = engine.preprocess(rgb)
-    (visual,) = engine.run("backbone", {"image": image})
+    visual, frame_feeds = engine.run_backbone(image)
     fused_visual, fused_audio = engine.run("fusion", {"visual_tokens": visual, **audio})
     stream_inputs = {"fused_visual": fused_visual, "fused_audio": fused_audio,
-                     "audio_padding_mask": query.padding_mask,
-                     **({"image": image} if engine.config.heads.needs_image else {})}
+                     "audio_padding_mask": query.padding_mask, **frame_feeds}
     d = engine.config.transformer.d_model
     empty = {name: np.zeros((1, 0, 4 if name == "track_boxes_cxcywh" else d), dtype=np.float32)
              for name in ("track_hs", "track_query_pos", "track_tgt", "track_boxes_cxcywh")}  # T = 0

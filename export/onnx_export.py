@@ -44,7 +44,7 @@ from torch import Tensor, nn
 
 from echotrack import text
 from echotrack.config import EchoTrackConfig
-from echotrack.model_format import decoder_input_names, query_entry
+from echotrack.model_format import backbone_output_names, decoder_input_names, query_entry
 from export.manifest import build_manifest, file_sha256, write_manifest
 from model.echotrack import EchoTrack, TrackQueries
 from model.query_encoder import ByteTokenizer
@@ -79,15 +79,18 @@ class TextEncoderGraph(nn.Module):
 
 
 class BackboneGraph(nn.Module):
-    """``image [1, 3, H, W]`` (normalised) -> ``visual_tokens [1, N, d]`` (levels flattened, concatenated)."""
+    """``image [1, 3, H, W]`` (normalised) -> ``visual_tokens [1, N, d]`` (levels flattened, concatenated)
+    and, for a ``transformer.fine_level`` model, ``fine_map [1, d, H/4, W/4]`` (the decoder's stride-4 map)."""
 
     def __init__(self, model: EchoTrack) -> None:
         super().__init__()
         self.model = model
 
-    def forward(self, image: Tensor) -> Tensor:
-        visual_tokens, _ = self.model.flatten_frame(self.model.encode_frame(image))
-        return visual_tokens
+    def forward(self, image: Tensor) -> Tensor | tuple[Tensor, Tensor]:
+        features = self.model.encode_frame(image)
+        visual_tokens, _ = self.model.flatten_frame(features)
+        fine = self.model.fine_map(features)
+        return visual_tokens if fine is None else (visual_tokens, fine)
 
 
 class FusionGraph(nn.Module):
@@ -107,9 +110,10 @@ class DecoderGraph(nn.Module):
 
     Inputs: ``fused_visual [1, N, d]``, ``fused_audio [1, M, d]``, ``audio_padding_mask [1, M]`` and the
     track queries ``track_hs``, ``track_query_pos``, ``track_tgt`` ``[1, T, d]``,
-    ``track_boxes_cxcywh [1, T, 4]``, and for a model whose refer head samples the frame's pixels
+    ``track_boxes_cxcywh [1, T, 4]``, then for a ``transformer.fine_level`` model the backbone's
+    ``fine_map [1, d, H/4, W/4]``, and for a model whose refer head samples the frame's pixels
     (``heads.refer_box_source = "image"``, ``EchoTrack.needs_image``) the normalised ``image [1, 3, H, W]``
-    last. Outputs: the last layer's ``pred_logits [1, Q, C]``,
+    last (``echotrack.model_format.decoder_input_names``). Outputs: the last layer's ``pred_logits [1, Q, C]``,
     ``pred_boxes_cxcywh [1, Q, 4]``, ``refer_logits [1, Q]``, then ``hs``, ``query_pos``, ``tgt`` ``[1, Q, d]``.
     """
 
@@ -120,9 +124,15 @@ class DecoderGraph(nn.Module):
 
     def forward(self, fused_visual: Tensor, fused_audio: Tensor, audio_padding_mask: Tensor,
                 track_hs: Tensor, track_query_pos: Tensor, track_tgt: Tensor,
-                track_boxes_cxcywh: Tensor, image: Tensor | None = None) -> tuple[Tensor, ...]:
+                track_boxes_cxcywh: Tensor, extra_0: Tensor | None = None,
+                extra_1: Tensor | None = None) -> tuple[Tensor, ...]:
         tracks = TrackQueries(track_hs, track_query_pos, track_tgt, track_boxes_cxcywh)
-        out = self.model.decode(fused_visual, fused_audio, audio_padding_mask, tracks, self.spatial_shapes, image)
+        # the optional inputs in decoder_input_names' order (torch.export takes no *args with dynamic shapes)
+        extras = [t for t in (extra_0, extra_1) if t is not None]
+        fine = extras[0] if self.model.fine_proj is not None else None
+        image = extras[-1] if self.model.needs_image else None
+        out = self.model.decode(fused_visual, fused_audio, audio_padding_mask, tracks, self.spatial_shapes, image,
+                                fine)
         return out.pred_logits[-1], out.pred_boxes[-1], out.refer_logits[-1], out.hs, out.query_pos, out.tgt
 
 
@@ -185,24 +195,28 @@ def graph_specs(model: EchoTrack, cfg: EchoTrackConfig, example_tracks: int = 3)
     query = _query_graph(model, cfg, generator)
     image = torch.randn(1, 3, height, width, generator=generator)
     with torch.no_grad():
-        visual, spatial_shapes = model.flatten_frame(model.encode_frame(image))  # [1, N, d]
+        features = model.encode_frame(image)
+        visual, spatial_shapes = model.flatten_frame(features)  # [1, N, d]
+        fine = model.fine_map(features)  # [1, d, H/4, W/4] or None
         audio, audio_mask = model.encode_query(*query.example_inputs)  # [1, M, d], [1, M]
     tracks = [torch.randn(1, example_tracks, d, generator=generator) for _ in range(3)]
     boxes = torch.rand(1, example_tracks, 4, generator=generator)
     audio_axes = {1: "M"}
     track_axes = {1: "T"}
-    decoder_inputs = decoder_input_names(model.needs_image)
-    decoder_examples = (visual, audio, audio_mask, *tracks, boxes) + ((image,) if model.needs_image else ())
+    fine_level = fine is not None
+    decoder_inputs = decoder_input_names(model.needs_image, fine_level)
+    extras = ((fine,) if fine_level else ()) + ((image,) if model.needs_image else ())
+    decoder_examples = (visual, audio, audio_mask, *tracks, boxes, *extras)
     return [
         query,
-        GraphSpec("backbone", BackboneGraph(model), (image,), ["image"], ["visual_tokens"], [{}]),
+        GraphSpec("backbone", BackboneGraph(model), (image,), ["image"], backbone_output_names(fine_level), [{}]),
         GraphSpec("fusion", FusionGraph(model), (visual, audio, audio_mask),
                   ["visual_tokens", "audio_features", "audio_padding_mask"], ["fused_visual", "fused_audio"],
                   [{}, audio_axes, audio_axes]),
         GraphSpec("decoder", DecoderGraph(model, spatial_shapes), decoder_examples, decoder_inputs,
                   ["pred_logits", "pred_boxes_cxcywh", "refer_logits", "hs", "query_pos", "tgt"],
                   [{}, audio_axes, audio_axes, track_axes, track_axes, track_axes, track_axes]
-                  + ([{}] if model.needs_image else [])),
+                  + [{}] * len(extras)),
     ]
 
 

@@ -104,10 +104,12 @@ class EchoTrack(nn.Module):
         box_descriptor: nn.Module | None = None,
         box_descriptor_source: str = "fused",
         motion_descriptor: nn.Module | None = None,
+        fine_proj: nn.Module | None = None,
     ) -> None:
         super().__init__()
         self.backbone = backbone
         self.input_proj = input_proj
+        self.fine_proj = fine_proj  # transformer.fine_level: layer1 (stride 4) -> d for the decoder; else None
         self.position_encoding = position_encoding
         self.query_encoder = query_encoder
         self.fusion = fusion
@@ -139,13 +141,29 @@ class EchoTrack(nn.Module):
 
     # ---- stage 2: the frame, once per frame ------------------------------------------------------
     def encode_frame(self, images: Tensor) -> list[Tensor]:
-        """``images [B, 3, H, W]`` (normalised) -> projected multi-scale maps, each ``[B, d, H_l, W_l]``."""
-        return self.input_proj(self.backbone(images))
+        """``images [B, 3, H, W]`` (normalised) -> projected multi-scale maps, each ``[B, d, H_l, W_l]``:
+        the ``transformer.num_feature_levels`` levels of the encoder, then, with ``transformer.fine_level``,
+        the stride-4 map that only the decoder samples (:meth:`fine_map`)."""
+        if self.fine_proj is None:
+            return self.input_proj(self.backbone(images))
+        stride4, *maps = self.backbone.stages(images)
+        return [*self.input_proj(maps), self.fine_proj(stride4)]
 
     def flatten_frame(self, features: list[Tensor]) -> tuple[Tensor, list[tuple[int, int]]]:
-        """Projected maps -> visual tokens ``[B, N, d]`` (levels concatenated) and their ``(H_l, W_l)``."""
-        src, _, spatial_shapes = self.transformer.flatten(features, features)
+        """Projected maps -> visual tokens ``[B, N, d]`` (the encoder's levels concatenated) and their
+        ``(H_l, W_l)``."""
+        levels = features[: self.transformer.num_levels]
+        src, _, spatial_shapes = self.transformer.flatten(levels, levels)
         return src, spatial_shapes
+
+    def fine_map(self, features: list[Tensor]) -> Tensor | None:
+        """The stride-4 map ``[B, d, H/4, W/4]`` of ``encode_frame``'s output, or None without ``fine_level``."""
+        if self.fine_proj is None:
+            return None
+        if len(features) != self.transformer.num_levels + 1:
+            raise ValueError(f"expected {self.transformer.num_levels} levels and the stride-4 map from "
+                             f"encode_frame, got {len(features)} maps")
+        return features[-1]
 
     # ---- stage 3: fusion, transformer, heads, once per (frame, query) ----------------------------
     def forward(
@@ -161,7 +179,8 @@ class EchoTrack(nn.Module):
         the image, :attr:`needs_image`)."""
         src, spatial_shapes = self.flatten_frame(features)  # [B, N, d]
         fused_visual, fused_audio = self.fuse(src, audio, audio_padding_mask)
-        return self.decode(fused_visual, fused_audio, audio_padding_mask, tracks, spatial_shapes, image)
+        return self.decode(fused_visual, fused_audio, audio_padding_mask, tracks, spatial_shapes, image,
+                           self.fine_map(features))
 
     def fuse(self, visual: Tensor, audio: Tensor, audio_padding_mask: Tensor | None) -> tuple[Tensor, Tensor]:
         """Audio-visual fusion, Eq. 1-10: ``[B, N, d]``, ``[B, M, d]`` -> ``F'_v [B, N, d]``, ``F'_a [B, M, d]``."""
@@ -182,8 +201,14 @@ class EchoTrack(nn.Module):
         tracks: TrackQueries,
         spatial_shapes: list[tuple[int, int]],
         image: Tensor | None = None,
+        fine: Tensor | None = None,
     ) -> FrameOutput:
-        """Deformable encoder, QIM on the carried tracks, decoder and heads. ``image``: as in ``forward``."""
+        """Deformable encoder, QIM on the carried tracks, decoder and heads. ``image``: as in ``forward``;
+        ``fine``: the stride-4 map (:meth:`fine_map`), required with ``transformer.fine_level``."""
+        if (fine is None) != (self.fine_proj is None):
+            raise ValueError("this model's decoder samples a stride-4 map (transformer.fine_level): pass "
+                             "fine=model.fine_map(features)" if fine is None else
+                             "fine= was given, but this model has no stride-4 level (transformer.fine_level)")
         batch_size = fused_visual.shape[0]
         pos_flat = self.positions(spatial_shapes, batch_size, fused_visual.device)
         memory = self.transformer.encode(fused_visual, pos_flat, spatial_shapes)  # [B, N, d]
@@ -199,7 +224,8 @@ class EchoTrack(nn.Module):
             tgt = torch.cat([track_tgt, tgt], dim=1)
             reference_boxes = torch.cat([track_ref, reference_boxes], dim=1)  # [B, T + D, 4]
 
-        hs, references = self.transformer.decode(tgt, reference_boxes, query_pos, memory, spatial_shapes)
+        hs, references = self.transformer.decode(tgt, reference_boxes, query_pos, memory, spatial_shapes,
+                                                 fine=fine)
         # hs, references: [L, B, Q, d], [L, B, Q, 4] (references before each layer's refinement)
         logits, boxes, refer = [], [], []
         box_map = self._box_descriptor_map(fused_visual, spatial_shapes, image)
@@ -255,7 +281,7 @@ class EchoTrack(nn.Module):
 
 def build_echotrack(cfg) -> EchoTrack:
     """The model for an ``EchoTrackConfig``. Reads the config; the parts' constructors do not."""
-    from model.backbone import build_backbone, build_input_projection
+    from model.backbone import build_backbone, build_fine_projection, build_input_projection
     from model.deformable_transformer import build_deformable_transformer
     from model.fusion import build_fusion
     from model.heads import build_heads
@@ -281,6 +307,7 @@ def build_echotrack(cfg) -> EchoTrack:
         box_descriptor=(_box_descriptor(cfg) if cfg.heads.refer_box_grid > 0 else None),
         box_descriptor_source=cfg.heads.refer_box_source,
         motion_descriptor=_motion_descriptor(cfg) if cfg.heads.refer_motion else None,
+        fine_proj=build_fine_projection(cfg, backbone),
     )
 
 
@@ -301,7 +328,7 @@ def _box_descriptor(cfg):
 def parameter_counts(model: EchoTrack) -> dict[str, int]:
     """Parameters per component (``echotrack info``): backbone, audio encoder, fusion, transformer, heads."""
     groups = {
-        "backbone": [model.backbone, model.input_proj],
+        "backbone": [model.backbone, model.input_proj, *([model.fine_proj] if model.fine_proj is not None else [])],
         "audio_encoder": [model.query_encoder],
         "fusion": [model.fusion],
         "transformer": [model.transformer, model.query_interaction],

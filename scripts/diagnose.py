@@ -60,10 +60,11 @@ def _frames(model, dataset, clips: int, seed: int):
             continue
         audio, mask = model.encode_query(*query_inputs(model, item))
         image = item["images"][:1]
-        visual, spatial_shapes = model.flatten_frame(model.encode_frame(image))
+        features = model.encode_frame(image)
+        visual, spatial_shapes = model.flatten_frame(features)
         fused_visual, fused_audio = model.fuse(visual, audio, mask)
         out = model.decode(fused_visual, fused_audio, mask, TrackQueries.empty(1, model.d_model), spatial_shapes,
-                           image)
+                           image, model.fine_map(features))
         box_map = model.stride8_map(fused_visual, spatial_shapes)
         embeddings = {"query": out.hs[0], "box": pool_boxes(box_map, out.pred_boxes[-1], _BOX_OFFSETS)[0],
                       "pixels": pool_boxes(image, out.pred_boxes[-1], _BOX_OFFSETS, variance=True)[0]}

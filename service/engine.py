@@ -45,10 +45,13 @@ from echotrack import text
 from echotrack.audio import AudioError, check_duration
 from echotrack.config import EchoTrackConfig
 from echotrack.model_format import (
+    BACKBONE_OUTPUTS,
     DECODER_INPUTS,
+    FINE_MAP,
     FORMAT_VERSION,
     MANIFEST,
     QUERY_GRAPHS,
+    backbone_output_names,
     decoder_input_names,
     file_sha256,
     graph_names,
@@ -60,7 +63,7 @@ from echotrack.tracking import ReferredTrack, TrackLifecycle
 GRAPHS = {  # name -> (inputs, outputs): the contract of export/onnx_export.py
     "audio_encoder": (["waveform_16k"], ["audio_features", "audio_padding_mask"]),
     "text_encoder": (["token_ids", "token_padding_mask"], ["audio_features", "audio_padding_mask"]),
-    "backbone": (["image"], ["visual_tokens"]),
+    "backbone": (["image"], list(BACKBONE_OUTPUTS)),  # + "fine_map" for a fine_level model
     "fusion": (["visual_tokens", "audio_features", "audio_padding_mask"], ["fused_visual", "fused_audio"]),
     "decoder": (list(DECODER_INPUTS),  # + "image" for a model that needs it (decoder_input_names)
                 ["pred_logits", "pred_boxes_cxcywh", "refer_logits", "hs", "query_pos", "tgt"]),
@@ -215,8 +218,11 @@ class Engine:
         except Exception as exc:  # ORT raises its own exception types for unreadable graphs
             raise EngineError(f"graph file {file} could not be loaded by ONNX Runtime: {exc}") from None
         inputs, outputs = GRAPHS[name]
+        fine_level = self.config.transformer.fine_level
+        if name == "backbone":
+            outputs = backbone_output_names(fine_level)
         if name == "decoder":
-            inputs = decoder_input_names(self.config.heads.needs_image)
+            inputs = decoder_input_names(self.config.heads.needs_image, fine_level)
         got_in = [i.name for i in session.get_inputs()]
         got_out = [o.name for o in session.get_outputs()]
         if got_in != inputs or got_out != outputs:
@@ -228,6 +234,16 @@ class Engine:
         """Run graph ``name`` (``audio_encoder`` or ``text_encoder``, ``backbone``, ``fusion``, ``decoder``);
         outputs in order."""
         return self.sessions[name].run(None, feeds)
+
+    def run_backbone(self, image: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """``image [1, 3, H, W]`` (from :meth:`preprocess`) -> ``visual_tokens [1, N, d]`` and the decoder's
+        other per-frame feeds, shared by every query: the stride-4 ``fine_map`` of a ``transformer.fine_level``
+        model and the ``image`` itself for a refer head that samples its pixels (``heads.needs_image``)."""
+        visual_tokens, *fine = self.run("backbone", {"image": image})
+        frame_feeds = {FINE_MAP: fine[0]} if fine else {}
+        if self.config.heads.needs_image:
+            frame_feeds["image"] = image
+        return visual_tokens, frame_feeds
 
     def encode_query(self, waveform_16k: np.ndarray) -> EncodedQuery:
         """A 16 kHz mono waveform ``[S]`` (or ``[1, S]``) in ``[-1, 1]`` -> its :class:`EncodedQuery`.
@@ -334,27 +350,26 @@ class StreamSession:
         t0 = time.perf_counter()
         image = self.engine.preprocess(rgb)
         t1 = time.perf_counter()
-        (visual_tokens,) = self.engine.run("backbone", {"image": image})
+        visual_tokens, frame_feeds = self.engine.run_backbone(image)
         self.backbone_runs += 1
         t2 = time.perf_counter()
         timings["preprocess"], timings["backbone"] = 1e3 * (t1 - t0), 1e3 * (t2 - t1)
         results = {}
-        pixels = {"image": image} if self.engine.config.heads.needs_image else {}  # the decoder's refer head
         for key, state in self._queries.items():
-            results[key] = self._step_query(state, visual_tokens, timings, pixels)
+            results[key] = self._step_query(state, visual_tokens, timings, frame_feeds)
         result = FrameResult(self.frame_index, results, timings)
         self.frame_index += 1
         return result
 
     def _step_query(self, state: _QueryState, visual_tokens: np.ndarray, timings: dict[str, float],
-                    pixels: dict[str, np.ndarray]) -> list[ReferredTrack]:
+                    frame_feeds: dict[str, np.ndarray]) -> list[ReferredTrack]:
         audio = {"audio_features": state.query.features, "audio_padding_mask": state.query.padding_mask}
         t0 = time.perf_counter()
         fused_visual, fused_audio = self.engine.run("fusion", {"visual_tokens": visual_tokens, **audio})
         t1 = time.perf_counter()
         logits, boxes, refer, hs, query_pos, tgt = self.engine.run("decoder", {
             "fused_visual": fused_visual, "fused_audio": fused_audio,
-            "audio_padding_mask": state.query.padding_mask, **state.tracks, **pixels})
+            "audio_padding_mask": state.query.padding_mask, **state.tracks, **frame_feeds})
         t2 = time.perf_counter()
         decision = state.lifecycle.step_logits(logits[0], refer[0], boxes[0])  # [Q, C], [Q], [Q, 4]
         keep = decision.keep_query_idx  # [T_next]

@@ -117,6 +117,36 @@ def test_a_refer_head_on_the_pixels_tracks_like_the_pytorch_tracker(setup, tmp_p
         Engine(plain, threads=1, verify=False)  # (the copied decoder's hash differs from the manifest's)
 
 
+def test_a_stride_4_decoder_level_tracks_like_the_pytorch_tracker(setup, tmp_path):
+    """``transformer.fine_level``: the backbone graph also gives the stride-4 ``fine_map``, the engine feeds it
+    to every query's decoder, and the tracks equal PyTorch's; a backbone graph without it is refused."""
+    cfg = setup.cfg.replace(**{"transformer.fine_level": True})
+    torch.manual_seed(4)
+    model = build_echotrack(cfg).eval()
+    model.load_state_dict(setup.model.state_dict(), strict=False)
+    with torch.no_grad():  # a level that has been learned (its gates start at zero)
+        for layer in model.transformer.decoder.layers:
+            torch.nn.init.normal_(layer.fine_gate, std=0.5)
+    checkpoint = tmp_path / "model.pt"
+    torch.save({"config": cfg.to_dict(), "model": model.state_dict()}, checkpoint)
+    export_model(model, cfg, tmp_path / "onnx", source_checkpoint=checkpoint)
+    engine = Engine(tmp_path / "onnx", threads=2)
+    assert [o.name for o in engine.sessions["backbone"].get_outputs()] == ["visual_tokens", "fine_map"]
+    assert [i.name for i in engine.sessions["decoder"].get_inputs()][-1] == "fine_map"
+    torch_tracker = TorchTracker(model, cfg)
+    stream = engine.new_stream()
+    for key, wave in zip(["a", "b"], setup.waves):
+        torch_tracker.add_query(key, wave)
+        stream.add_query(key, engine.encode_query(wave))
+    _assert_same_tracks(torch_tracker, stream, setup.frames, ["a", "b"])
+    manifest = json.loads((tmp_path / "onnx" / "manifest.json").read_text())
+    plain = tmp_path / "plain"  # the backbone graph of a model without the level, under this config: refused
+    shutil.copytree(tmp_path / "onnx", plain)
+    shutil.copy(setup.dir / manifest["graphs"]["backbone"]["file"], plain / manifest["graphs"]["backbone"]["file"])
+    with pytest.raises(EngineError, match="fine_map"):
+        Engine(plain, threads=1, verify=False)
+
+
 @pytest.fixture(scope="module")
 def text_engine(tiny_text_export):
     return Engine(tiny_text_export.dir, threads=2)
