@@ -215,6 +215,8 @@ class TransformerConfig:
             _fail(f"{prefix}.num_feature_levels", f"must be 1..4, got {self.num_feature_levels}")
         if not 0.0 <= self.dropout < 1.0:
             _fail(f"{prefix}.dropout", f"must be in [0, 1), got {self.dropout}")
+        if not isinstance(self.fine_level, bool):
+            _fail(f"{prefix}.fine_level", f"must be true or false, got {self.fine_level!r}")
 
 
 @dataclass
@@ -341,6 +343,10 @@ class TrainConfig:
     # a factor drawn uniformly from [low, high] in steps of 0.05 plays the waveform that much faster
     # (shorter, higher-pitched), so one voice stands for several. None: the audio as recorded.
     audio_speed_perturb: list[float] | None = None
+    # The learning rate of the parameters of transformer.fine_level (the stride-4 projection, the decoder's
+    # fine attention and its gates), as a multiple of lr: their gates start at zero, so a model warm-started
+    # without the level learns to open them slowly (after 600 clips at 1x, |gate| averaged 0.001).
+    fine_level_lr_multiplier: float = 1.0
 
     def validate(self, prefix: str = "train") -> None:
         _positive(prefix, self, "epochs", "clip_frames", "batch_size", "lr_drop_epoch", "speech_warmup_batch")
@@ -355,6 +361,8 @@ class TrainConfig:
         _choice(prefix, self, "speech_pool", SPEECH_POOLS)
         if self.lr <= 0:
             _fail(f"{prefix}.lr", "must be > 0")
+        if not isinstance(self.fine_level_lr_multiplier, (int, float)) or self.fine_level_lr_multiplier <= 0:
+            _fail(f"{prefix}.fine_level_lr_multiplier", f"must be a number > 0, got {self.fine_level_lr_multiplier!r}")
         if self.clip_frames < 1:
             _fail(f"{prefix}.clip_frames", "must be >= 1")
         _unit_interval(prefix, self, "track_drop_prob", "track_fp_prob")

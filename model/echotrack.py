@@ -13,6 +13,10 @@ query interaction, decoder, heads); ``forward`` chains the last three.
 Losses live in ``model.losses``, the MOTR clip loop in ``model.clip``, the track lifecycle in
 ``echotrack.tracking``; none of them is in ``forward``.
 
+With ``transformer.fine_level`` (not in the paper) ``encode_frame`` also returns a stride-4 map (backbone
+``layer1``, its own projection) that only the decoder samples, through a zero-gated second deformable
+attention (``model.deformable_transformer.DeformableDecoderLayer``).
+
 Where the code differs from the paper's figure: the figure draws the fusion as a dual stream running
 beside the decoder; as in the reference code, fusion runs once, after the input projection and before
 the first encoder layer, and the decoder sees the audio through the fused memory and the refer head.

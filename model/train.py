@@ -73,15 +73,26 @@ def _distributed() -> tuple[int, int]:
     return 0, 1
 
 
+def is_fine_level_parameter(name: str) -> bool:
+    """Whether parameter ``name`` belongs to ``transformer.fine_level`` (projection, fine attention, gates)."""
+    return name.startswith("fine_proj.") or ".fine_attn." in name or name.endswith(".fine_gate")
+
+
 def build_optimizer(model: EchoTrack, cfg: EchoTrackConfig) -> torch.optim.AdamW:
-    """AdamW with the backbone at ``lr * backbone.lr_multiplier`` (1e-5 for 1e-4)."""
-    backbone, rest = [], []
+    """AdamW with the backbone at ``lr * backbone.lr_multiplier`` (1e-5 for 1e-4) and the stride-4 level's
+    parameters at ``lr * train.fine_level_lr_multiplier``."""
+    backbone, fine, rest = [], [], []
     for name, p in model.named_parameters():
         if p.requires_grad:
-            (backbone if name.startswith("backbone.") else rest).append(p)
+            if name.startswith("backbone."):
+                backbone.append(p)
+            else:
+                (fine if is_fine_level_parameter(name) else rest).append(p)
     groups = [{"params": rest, "lr": cfg.train.lr}]
     if backbone:
         groups.append({"params": backbone, "lr": cfg.train.lr * cfg.backbone.lr_multiplier})
+    if fine:
+        groups.append({"params": fine, "lr": cfg.train.lr * cfg.train.fine_level_lr_multiplier})
     return torch.optim.AdamW(groups, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
 
 

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from model.echotrack import TrackQueries, build_echotrack
-from model.train import _load_init
+from model.train import _load_init, build_optimizer, is_fine_level_parameter
 
 
 @pytest.fixture
@@ -90,3 +90,26 @@ def test_decode_names_a_missing_or_unexpected_stride_4_map(pair):
             base.decode(fused_visual, fused_audio, mask, tracks, shapes, None, fine.fine_map(features))
         with pytest.raises(ValueError, match="stride-4 map"):
             fine.fine_map(features[:-1])
+
+
+def test_the_config_field_takes_only_a_boolean(tiny_cfg):
+    with pytest.raises(ValueError, match="transformer.fine_level"):
+        tiny_cfg.replace(**{"transformer.fine_level": 1})
+    assert not tiny_cfg.transformer.fine_level  # off in the presets: the paper's decoder
+
+
+def test_the_level_parameters_get_their_own_learning_rate(pair):
+    """``train.fine_level_lr_multiplier`` applies to exactly the parameters that the model without the level
+    lacks (the ones ``--init-from`` leaves fresh)."""
+    base, fine, cfg = pair
+    new = set(fine.state_dict()) - set(base.state_dict())
+    assert new and {name for name, _ in fine.named_parameters() if is_fine_level_parameter(name)} == new
+    cfg = cfg.replace(**{"train.fine_level_lr_multiplier": 10.0})
+    optimizer = build_optimizer(fine, cfg)
+    by_id = {id(p): name for name, p in fine.named_parameters()}
+    fine_groups = [g for g in optimizer.param_groups if any(by_id[id(p)] in new for p in g["params"])]
+    assert len(fine_groups) == 1 and {by_id[id(p)] for p in fine_groups[0]["params"]} == new
+    assert fine_groups[0]["lr"] == pytest.approx(10 * cfg.train.lr)
+    assert len(build_optimizer(base, cfg).param_groups) == 2  # rest and backbone: no empty group
+    with pytest.raises(ValueError, match="fine_level_lr_multiplier"):
+        cfg.replace(**{"train.fine_level_lr_multiplier": 0})
