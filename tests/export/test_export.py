@@ -241,46 +241,6 @@ def test_decoder_with_the_motion_descriptor_matches_pytorch(exported, tmp_path, 
     assert np.abs(got[2] - plain[2].numpy()).max() > 1e-3  # the descriptor changes the refer logits
 
 
-def test_a_stride_4_decoder_level_exports_and_matches_pytorch(exported, tmp_path):
-    """``transformer.fine_level``: the backbone graph's second output is the stride-4 map, the decoder graph
-    takes it after the track inputs, and both match PyTorch for 0 and several tracks."""
-    torch.manual_seed(3)
-    cfg = exported.cfg.replace(**{"transformer.fine_level": True})
-    model = build_echotrack(cfg).eval()
-    with torch.no_grad():  # a level that has been learned (its gates start at zero)
-        for layer in model.transformer.decoder.layers:
-            torch.nn.init.normal_(layer.fine_gate, std=0.5)
-    specs = {s.name: s for s in onnx_export.graph_specs(model, cfg) if s.name in ("backbone", "decoder")}
-    sessions = {name: ort.InferenceSession(str(onnx_export.export_graph(spec, tmp_path / spec.file)),
-                                           providers=["CPUExecutionProvider"]) for name, spec in specs.items()}
-    assert [o.name for o in sessions["backbone"].get_outputs()] == ["visual_tokens", "fine_map"]
-    image = exported.images[0]
-    got_visual, got_fine = sessions["backbone"].run(None, {"image": image})
-    with torch.inference_mode():
-        features = model.encode_frame(torch.from_numpy(image))
-        visual, spatial_shapes = model.flatten_frame(features)
-        fine = model.fine_map(features)
-    _assert_close([got_visual, got_fine], [visual, fine])
-    audio, mask = (t.numpy() for t in _torch_audio(model, exported.wave))
-    with torch.inference_mode():
-        fused_visual, fused_audio = (t.numpy() for t in model.fuse(visual, torch.from_numpy(audio),
-                                                                   torch.from_numpy(mask)))
-    for num_tracks in (0, 3):
-        generator = torch.Generator().manual_seed(num_tracks)
-        tracks = TrackQueries(*(torch.randn(1, num_tracks, 32, generator=generator) for _ in range(3)),
-                              torch.rand(1, num_tracks, 4, generator=generator) * 0.5 + 0.2)
-        got = sessions["decoder"].run(None, {**_decoder_feeds(fused_visual, fused_audio, mask, tracks),
-                                             "fine_map": got_fine})
-        with torch.inference_mode():
-            out = model.decode(torch.from_numpy(fused_visual), torch.from_numpy(fused_audio), torch.from_numpy(mask),
-                               tracks, spatial_shapes, None, fine)
-        _assert_close(got, [out.pred_logits[-1], out.pred_boxes[-1], out.refer_logits[-1], out.hs, out.query_pos,
-                            out.tgt])
-    other = sessions["decoder"].run(None, {**_decoder_feeds(fused_visual, fused_audio, mask, tracks),
-                                           "fine_map": np.zeros_like(got_fine)})
-    assert np.abs(other[3] - got[3]).max() > 1e-3  # the graph reads the map (hs; the untrained box heads are 0)
-
-
 def test_graphs_pass_the_full_checker_and_the_manifest_describes_them(exported):
     manifest = exported.manifest
     assert manifest["format_version"] == 1 and manifest["opset"] == OPSET >= 18

@@ -27,7 +27,7 @@ from echotrack.preprocess import read_image
 from export.onnx_export import export_model
 from model.data.datasets import detect_layout, list_sequences
 from model.data.synth import generate
-from model.echotrack import build_echotrack
+from model.echotrack import TrackQueries, build_echotrack
 from model.evaluation import run_eval
 from model.inference import TorchTracker
 from service.engine import Engine, EngineError, EngineTracker
@@ -117,9 +117,10 @@ def test_a_refer_head_on_the_pixels_tracks_like_the_pytorch_tracker(setup, tmp_p
         Engine(plain, threads=1, verify=False)  # (the copied decoder's hash differs from the manifest's)
 
 
-def test_a_stride_4_decoder_level_tracks_like_the_pytorch_tracker(setup, tmp_path):
-    """``transformer.fine_level``: the backbone graph also gives the stride-4 ``fine_map``, the engine feeds it
-    to every query's decoder, and the tracks equal PyTorch's; a backbone graph without it is refused."""
+def test_a_stride_4_decoder_level_exports_and_tracks_like_the_pytorch_tracker(setup, tmp_path):
+    """``transformer.fine_level``: the backbone graph's second output is the stride-4 ``fine_map`` and the
+    decoder graph takes it after the track inputs, both within 1e-4 of PyTorch; the engine feeds it to every
+    query's decoder and its tracks equal PyTorch's; a backbone graph without it is refused."""
     cfg = setup.cfg.replace(**{"transformer.fine_level": True})
     torch.manual_seed(4)
     model = build_echotrack(cfg).eval()
@@ -133,6 +134,28 @@ def test_a_stride_4_decoder_level_tracks_like_the_pytorch_tracker(setup, tmp_pat
     engine = Engine(tmp_path / "onnx", threads=2)
     assert [o.name for o in engine.sessions["backbone"].get_outputs()] == ["visual_tokens", "fine_map"]
     assert [i.name for i in engine.sessions["decoder"].get_inputs()][-1] == "fine_map"
+    image = engine.preprocess(setup.frames[0])
+    visual, feeds = engine.run_backbone(image)
+    query = engine.encode_query(setup.waves[0])
+    with torch.inference_mode():
+        features = model.encode_frame(torch.from_numpy(image))
+        want_visual, shapes = model.flatten_frame(features)
+        fine = model.fine_map(features)
+        audio, mask = torch.from_numpy(query.features), torch.from_numpy(query.padding_mask)
+        fused_visual, fused_audio = model.fuse(want_visual, audio, mask)
+        tracks = TrackQueries(*(torch.randn(1, 3, cfg.transformer.d_model) for _ in range(3)),
+                              0.2 + 0.6 * torch.rand(1, 3, 4))
+        out = model.decode(fused_visual, fused_audio, mask, tracks, shapes, None, fine)
+    assert np.abs(visual - want_visual.numpy()).max() <= 1e-4 and np.abs(feeds["fine_map"] - fine.numpy()).max() <= 1e-4
+    decoder_feeds = {"fused_visual": fused_visual.numpy(), "fused_audio": fused_audio.numpy(),
+                     "audio_padding_mask": query.padding_mask, "track_hs": tracks.hs.numpy(),
+                     "track_query_pos": tracks.query_pos.numpy(), "track_tgt": tracks.tgt.numpy(),
+                     "track_boxes_cxcywh": tracks.boxes_cxcywh.numpy()}
+    got = engine.run("decoder", {**decoder_feeds, **feeds})
+    want = [out.pred_logits[-1], out.pred_boxes[-1], out.refer_logits[-1], out.hs, out.query_pos, out.tgt]
+    assert all(np.abs(g - w.numpy()).max() <= 1e-4 for g, w in zip(got, want, strict=True))
+    blind = engine.run("decoder", {**decoder_feeds, "fine_map": np.zeros_like(feeds["fine_map"])})
+    assert np.abs(blind[3] - got[3]).max() > 1e-3  # the graph reads the map
     torch_tracker = TorchTracker(model, cfg)
     stream = engine.new_stream()
     for key, wave in zip(["a", "b"], setup.waves):
