@@ -205,6 +205,10 @@ class TransformerConfig:
     # so that the smallest objects are localised on a finer grid than stride 8. The encoder and Bi-FCFM do
     # not see the map (no cost there). Not in the paper; False (the paper's decoder) leaves it out.
     fine_level: bool = False
+    # Where that gate starts, every channel: 0 (the default) keeps a model loaded with --init-from from a model
+    # without the level exactly as it was; a value > 0 opens the level from the first step, at the cost of that
+    # exact warm start (the fine attention then learns through an open gate instead of a closed one).
+    fine_gate_init: float = 0.0
 
     def validate(self, prefix: str = "transformer") -> None:
         _positive(prefix, self, "d_model", "num_heads", "enc_layers", "dec_layers", "dim_feedforward",
@@ -217,6 +221,11 @@ class TransformerConfig:
             _fail(f"{prefix}.dropout", f"must be in [0, 1), got {self.dropout}")
         if not isinstance(self.fine_level, bool):
             _fail(f"{prefix}.fine_level", f"must be true or false, got {self.fine_level!r}")
+        if isinstance(self.fine_gate_init, bool) or not isinstance(self.fine_gate_init, (int, float)) \
+                or not 0.0 <= self.fine_gate_init <= 1.0:
+            _fail(f"{prefix}.fine_gate_init", f"must be a number in [0, 1], got {self.fine_gate_init!r}")
+        if self.fine_gate_init and not self.fine_level:
+            _fail(f"{prefix}.fine_gate_init", "is set but transformer.fine_level is false (there is no gate)")
 
 
 @dataclass

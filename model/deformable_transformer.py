@@ -296,18 +296,18 @@ class DeformableDecoderLayer(nn.Module):
 
     ``fine_level`` (``transformer.fine_level``, not in the paper) adds a single-level deformable attention
     to a stride-4 map beside the cross-attention; its output enters the residual through a per-channel
-    gate that starts at zero, so a layer loaded from a model without it computes exactly that model's
-    output until training opens the gate::
+    gate that starts at zero (``fine_gate_init``, ``transformer.fine_gate_init``), so a layer loaded from a
+    model without it computes exactly that model's output until training opens the gate::
 
         tgt <- Norm(tgt + CrossAttn(tgt + pos, memory) + g * FineAttn(tgt + pos, fine))
     """
 
     def __init__(self, d_model: int, d_ffn: int, dropout: float, n_levels: int, n_heads: int,
-                 n_points: int, fine_level: bool = False) -> None:
+                 n_points: int, fine_level: bool = False, fine_gate_init: float = 0.0) -> None:
         super().__init__()
         self.cross_attn = MSDeformAttn(d_model, n_levels, n_heads, n_points)
         self.fine_attn = MSDeformAttn(d_model, 1, n_heads, n_points) if fine_level else None
-        self.fine_gate = nn.Parameter(torch.zeros(d_model)) if fine_level else None
+        self.fine_gate = nn.Parameter(torch.full((d_model,), float(fine_gate_init))) if fine_level else None
         self.dropout1 = nn.Dropout(dropout)
         self.norm1 = nn.LayerNorm(d_model)
         self.self_attn = nn.MultiheadAttention(d_model, n_heads, dropout=dropout, batch_first=True)
@@ -511,7 +511,8 @@ def build_deformable_transformer(cfg: EchoTrackConfig, bbox_embed: nn.ModuleList
     encoder_layer = DeformableEncoderLayer(t.d_model, t.dim_feedforward, t.dropout, t.num_feature_levels,
                                            t.num_heads, t.enc_points)
     decoder_layer = DeformableDecoderLayer(t.d_model, t.dim_feedforward, t.dropout, t.num_feature_levels,
-                                           t.num_heads, t.dec_points, fine_level=t.fine_level)
+                                           t.num_heads, t.dec_points, fine_level=t.fine_level,
+                                           fine_gate_init=t.fine_gate_init)
     encoder = DeformableEncoder(encoder_layer, t.enc_layers)
     decoder = DeformableDecoder(decoder_layer, t.dec_layers, bbox_embed)
     return DeformableTransformer(encoder, decoder, t.num_feature_levels, t.d_model)

@@ -98,6 +98,30 @@ def test_the_config_field_takes_only_a_boolean(tiny_cfg):
     assert not tiny_cfg.transformer.fine_level  # off in the presets: the paper's decoder
 
 
+def test_a_gate_that_starts_open_reads_the_map_from_the_first_step(tiny_cfg, tmp_path):
+    """``transformer.fine_gate_init``: the gates of a level that ``--init-from`` adds start at that value
+    (every channel, every layer), so the warm-started model no longer equals its source; 0 keeps it equal."""
+    base = build_echotrack(tiny_cfg).eval()
+    source = tmp_path / "model.pt"
+    torch.save({"config": tiny_cfg.to_dict(), "model": base.state_dict()}, source)
+    cfg = tiny_cfg.replace(**{"transformer.fine_level": True, "transformer.fine_gate_init": 0.25})
+    opened = build_echotrack(cfg).eval()
+    with pytest.warns(UserWarning, match="transformer.fine_level"):
+        _load_init(opened, None, source, (), verbose=False, cfg=cfg)
+    gates = torch.stack([layer.fine_gate.detach() for layer in opened.transformer.decoder.layers])
+    assert gates.shape == (cfg.transformer.dec_layers, cfg.transformer.d_model)
+    assert torch.equal(gates, torch.full_like(gates, 0.25))  # the loaded weights did not reset the new gates
+    image, wave, tracks = _inputs(cfg)
+    with torch.no_grad():
+        want, got = _run(base, image, wave, tracks), _run(opened, image, wave, tracks)
+    assert (got.hs - want.hs).abs().max() > 1e-3
+    for bad in (-0.1, 1.5, True, "0.1"):
+        with pytest.raises(ValueError, match="transformer.fine_gate_init"):
+            cfg.replace(**{"transformer.fine_gate_init": bad})
+    with pytest.raises(ValueError, match="fine_level is false"):
+        tiny_cfg.replace(**{"transformer.fine_gate_init": 0.1})
+
+
 def test_the_level_parameters_get_their_own_learning_rate(pair):
     """``train.fine_level_lr_multiplier`` applies to exactly the parameters that the model without the level
     lacks (the ones ``--init-from`` leaves fresh)."""
