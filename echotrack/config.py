@@ -207,7 +207,8 @@ class TransformerConfig:
     fine_level: bool = False
     # Where that gate starts, every channel: 0 (the default) keeps a model loaded with --init-from from a model
     # without the level exactly as it was; a value > 0 opens the level from the first step, at the cost of that
-    # exact warm start (the fine attention then learns through an open gate instead of a closed one).
+    # exact warm start (the fine attention then learns through an open gate instead of a closed one). Gates that
+    # --init-from finds in its source (a model that has the level) are loaded instead.
     fine_gate_init: float = 0.0
 
     def validate(self, prefix: str = "transformer") -> None:

@@ -471,7 +471,7 @@ def _load_speech_init(model: EchoTrack, speech: SpeechAux | None, source: Path) 
 _ARCHITECTURE_SECTIONS = ("backbone", "query_encoder", "fusion", "transformer", "heads")
 _NOT_ARCHITECTURE = {"backbone.weights_path", "backbone.train_backbone", "backbone.lr_multiplier",
                      "query_encoder.pretrained_path", "query_encoder.freeze", "transformer.dropout",
-                     "heads.prior_prob", "heads.actl_init_temperature"}
+                     "heads.prior_prob", "heads.actl_init_temperature", "transformer.fine_gate_init"}
 
 
 def architecture_differences(source: dict, target: dict) -> list[str]:

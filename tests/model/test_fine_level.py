@@ -106,8 +106,9 @@ def test_a_gate_that_starts_open_reads_the_map_from_the_first_step(tiny_cfg, tmp
     torch.save({"config": tiny_cfg.to_dict(), "model": base.state_dict()}, source)
     cfg = tiny_cfg.replace(**{"transformer.fine_level": True, "transformer.fine_gate_init": 0.25})
     opened = build_echotrack(cfg).eval()
-    with pytest.warns(UserWarning, match="transformer.fine_level"):
+    with pytest.warns(UserWarning, match="transformer.fine_level") as warned:
         _load_init(opened, None, source, (), verbose=False, cfg=cfg)
+    assert "fine_gate_init" not in str(warned[0].message)  # an initial value, not an architecture field
     gates = torch.stack([layer.fine_gate.detach() for layer in opened.transformer.decoder.layers])
     assert gates.shape == (cfg.transformer.dec_layers, cfg.transformer.d_model)
     assert torch.equal(gates, torch.full_like(gates, 0.25))  # the loaded weights did not reset the new gates
