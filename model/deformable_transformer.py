@@ -296,7 +296,7 @@ class DeformableDecoderLayer(nn.Module):
 
     ``fine_level`` (``transformer.fine_level``, not in the paper) adds a single-level deformable attention
     to a stride-4 map beside the cross-attention; its output enters the residual through a per-channel
-    gate that starts at zero (``fine_gate_init``, ``transformer.fine_gate_init``), so a layer loaded from a
+    gate that starts at zero by default (``fine_gate_init``, ``transformer.fine_gate_init``), so a layer loaded from a
     model without it computes exactly that model's output until training opens the gate::
 
         tgt <- Norm(tgt + CrossAttn(tgt + pos, memory) + g * FineAttn(tgt + pos, fine))
