@@ -14,7 +14,7 @@ highest class score) and reports
   names besides the class (colour, position, motion; ``class only`` when nothing else).
 
 With ``--probe-data`` (an Echo-Synth training set) it also reports **what the query embeddings hold**:
-linear probes of each localised object's colour and motion from its decoder embedding, fitted on that
+linear probes of each localised object's class, colour and motion from its decoder embedding, fitted on that
 set and scored on ``--data``. A low colour accuracy means the refer head cannot match spoken colours,
 however well the audio encoder hears them.
 
@@ -146,7 +146,7 @@ def _embeddings(model, dataset, clips: int, seed: int, source: str = "query"
                 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``source`` embeddings ``[N, d]`` of the localised objects, and their attribute ids ``{name: [N]}``
     (-1 unknown)."""
-    rows, labels = [], {"colour": [], "motion": []}
+    rows, labels = [], {"class": [], "colour": [], "motion": []}
     for _, targets, _, _, embeddings, best in _frames(model, dataset, clips, seed):
         for g, q in enumerate(best):
             if q is not None:
@@ -194,20 +194,21 @@ def linear_probe(train_x: torch.Tensor, train_y: torch.Tensor, test_x: torch.Ten
 def probe_embeddings(run: str, probe_data: str, data: str, split: str = "test", probe_clips: int = 700,
                      clips: int = 300, seed: int = 0, source: str = "query") -> dict[str, dict[str, float]]:
     """What the decoder's query embeddings ``Q'_t`` (the ``Z_t`` of Eq. 13 before normalising) hold: linear
-    probes of each localised object's colour and motion, fitted on ``probe_data``'s training split and
+    probes of each localised object's class, colour and motion, fitted on ``probe_data``'s training split and
     scored on ``data``'s ``split``. Both need Echo-Synth's object attribute files. The cosine refer score
     can only match a spoken attribute that the embedding carries. ``source="box"`` probes instead what the
     refer head's box descriptor would see (:func:`_frames`)."""
     if source not in PROBE_SOURCES:
         raise ValueError(f"source must be one of {PROBE_SOURCES}, got {source!r}")
     from model.data.datasets import ATTRIBUTE_COLOURS, ATTRIBUTE_MOTIONS
+    from model.data.synth import CLASSES
 
     model, cfg = load_trained(run)
     one_frame = cfg.replace(**{"train.clip_frames": 1})
     train_x, train_y = _embeddings(model, build_clip_dataset(one_frame, probe_data, "train"), probe_clips, seed,
                                    source)
     test_x, test_y = _embeddings(model, build_clip_dataset(one_frame, data, split), clips, seed, source)
-    widths = {"colour": len(ATTRIBUTE_COLOURS), "motion": len(ATTRIBUTE_MOTIONS)}
+    widths = {"class": len(CLASSES), "colour": len(ATTRIBUTE_COLOURS), "motion": len(ATTRIBUTE_MOTIONS)}
     return {name: linear_probe(train_x, train_y[name], test_x, test_y[name], widths[name]) for name in widths}
 
 
@@ -229,7 +230,7 @@ def main() -> None:
     p.add_argument("--clips", type=int, default=150, help="frames sampled (one expression each)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--probe-data", default=None,
-                   help="also fit linear probes of colour and motion on the query embeddings of this dataset's "
+                   help="also fit linear probes of class, colour and motion on the query embeddings of this dataset's "
                         "training split (Echo-Synth, with its attribute files) and score them on --data")
     p.add_argument("--probe-clips", type=int, default=700, help="training frames for the probes")
     p.add_argument("--probe-source", choices=PROBE_SOURCES, action="append", default=None,

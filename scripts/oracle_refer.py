@@ -17,7 +17,8 @@ live tracks are then reported under several rules and scored with TrackEval:
 - ``no refer``: every gated track reported, the sentence ignored: the precision floor.
 
 Also printed: the share of referred (frame, object) pairs that no live track overlaps (the detector or the
-tracker missed them), and that only an ungated track overlaps.
+tracker missed them), and that only an ungated track overlaps; and, on Echo-Synth (its attribute files), which
+of the sentence's attributes (class, colour, position, motion) the objects that are wrongly reported fail.
 
     python scripts/oracle_refer.py --run echotrack/models/default/model.pt --data data/echosynth-val-20 \
         --out runs/oracle-bundle
@@ -62,33 +63,45 @@ def iou_matrix(a_cxcywh: np.ndarray, b_cxcywh: np.ndarray) -> np.ndarray:
     return inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-12)
 
 
-def matched(observations: list[TrackObservation], gt_boxes: np.ndarray, return_objects: bool = False) -> set[int]:
-    """Track ids of ``observations`` assigned one-to-one to ``gt_boxes`` (Hungarian on IoU, IoU >= 0.5); with
-    ``return_objects``, the indices of the boxes they cover instead."""
-    if not observations or len(gt_boxes) == 0:
-        return set()
-    iou = iou_matrix(np.stack([o.box_cxcywh for o in observations]), gt_boxes)
+def assign(tracks: list[TrackObservation] | list[ReferredTrack], gt_boxes: np.ndarray) -> dict[int, int]:
+    """``{track id: index of the box it covers}`` for ``tracks`` assigned one-to-one to ``gt_boxes``
+    (Hungarian on IoU, IoU >= 0.5)."""
+    if not tracks or len(gt_boxes) == 0:
+        return {}
+    iou = iou_matrix(np.stack([o.box_cxcywh for o in tracks]), gt_boxes)
     rows, cols = linear_sum_assignment(-iou)
-    pairs = [(r, c) for r, c in zip(rows, cols) if iou[r, c] >= IOU_MATCH]
-    return {int(c) for _, c in pairs} if return_objects else {observations[r].track_id for r, _ in pairs}
+    return {tracks[r].track_id: int(c) for r, c in zip(rows, cols) if iou[r, c] >= IOU_MATCH}
 
 
-def frame_truth(root, split: str) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
-    """Per sequence, per frame: ``(referred boxes [R, 4], all boxes [K, 4])``, normalised ``cxcywh``."""
+def matched(observations: list[TrackObservation], gt_boxes: np.ndarray, return_objects: bool = False) -> set[int]:
+    """Track ids of ``observations`` assigned one-to-one to ``gt_boxes`` (:func:`assign`); with
+    ``return_objects``, the indices of the boxes they cover instead."""
+    pairs = assign(observations, gt_boxes)
+    return set(pairs.values()) if return_objects else set(pairs)
+
+
+def frame_objects(root, split: str) -> dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
+    """Per sequence, per frame: ``(object ids [K], class ids [K], boxes [K, 4])``, boxes normalised ``cxcywh``."""
     layout = detect_layout(root)
-    cache: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
+    cache: dict[tuple[str, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
     out = {}
     for seq in list_sequences(root, split):
-        frames = []
         for k in range(seq.num_frames):
             if (seq.video, k) not in cache:
                 labels = read_labels(layout.label_path(seq.video, k))
                 boxes, keep = labels_to_boxes_cxcywh(labels)
-                cache[seq.video, k] = (labels[keep, 1].astype(np.int64), boxes)
-            ids, boxes = cache[seq.video, k]
-            wanted = np.isin(ids, seq.referred_ids.get(k, []))
-            frames.append((boxes[wanted], boxes))
-        out[seq.seq_name] = frames
+                cache[seq.video, k] = (labels[keep, 1].astype(np.int64), labels[keep, 0].astype(np.int64), boxes)
+        out[seq.seq_name] = [cache[seq.video, k] for k in range(seq.num_frames)]
+    return out
+
+
+def frame_truth(root, split: str) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
+    """Per sequence, per frame: ``(referred boxes [R, 4], all boxes [K, 4])``, normalised ``cxcywh``."""
+    objects = frame_objects(root, split)
+    out = {}
+    for seq in list_sequences(root, split):
+        out[seq.seq_name] = [(boxes[np.isin(ids, seq.referred_ids.get(k, []))], boxes)
+                             for k, (ids, _, boxes) in enumerate(objects[seq.seq_name])]
     return out
 
 
@@ -184,6 +197,63 @@ def refer_by_motion(recorded: dict[str, dict], truth, sentences: dict[str, str],
     return out
 
 
+def false_reports(recorded: dict[str, dict], root, split: str, refer_filter_args: tuple[float, float, float],
+                  top: int = 8) -> dict | None:
+    """Under the run's rule, each reported track is assigned one-to-one to the frame's objects (:func:`assign`).
+    Of the reports on an object the sentence does not refer to, which of the sentence's attributes that object
+    fails in that frame (``model.data.synth.failed_attributes``; a report can fail several): the share of those
+    false reports failing each attribute, the most frequent combinations, and, for the reports that fail one
+    attribute only, what was said against what the object is. None without Echo-Synth's attribute files and
+    the expression files' ``attributes``."""
+    from collections import Counter
+
+    from model.data.datasets import ATTRIBUTE_COLOURS, ATTRIBUTE_MOTIONS, ATTRIBUTE_POSITIONS, read_attributes
+    from model.data.synth import CLASSES, failed_attributes
+
+    layout = detect_layout(root)
+    sequences = {s.seq_name: s for s in list_sequences(root, split)}
+    objects = frame_objects(root, split)
+    tables: dict[str, tuple] = {}
+    counts = Counter()
+    combos, confusions = Counter(), Counter()
+    for key, rec in recorded.items():
+        seq = sequences[key]
+        wanted = seq.metadata.get("attributes")
+        path = layout.attributes_path(seq.video)
+        if not isinstance(wanted, dict) or path is None or not path.is_file():
+            return None
+        if seq.video not in tables:
+            tables[seq.video] = read_attributes(path)
+        colours, motions, positions = tables[seq.video]
+        for k, referred in enumerate(replay(rec["frames"], ReferFilter(*refer_filter_args))):
+            ids, class_ids, boxes = objects[key][k]
+            on = assign(referred, boxes)
+            counts["reports"] += len(referred)
+            counts["on no object"] += len(referred) - len(on)
+            for j in on.values():
+                obj = int(ids[j])
+                if obj in seq.referred_ids.get(k, []):
+                    counts["on a referred object"] += 1
+                    continue
+                have = {"class": CLASSES[int(class_ids[j])], "colour": ATTRIBUTE_COLOURS[colours[obj]],
+                        "position": ATTRIBUTE_POSITIONS[positions[obj][k]],
+                        "motion": ATTRIBUTE_MOTIONS[motions[obj][k]]}
+                failed = failed_attributes(wanted["class"], wanted["colour"], wanted["position"], wanted["motion"],
+                                           have["class"], have["colour"], have["position"], have["motion"])
+                counts["on another object"] += 1
+                combos[" + ".join(failed) or "none (label mismatch)"] += 1
+                for name in failed:
+                    counts[f"fails {name}"] += 1
+                if len(failed) == 1:
+                    confusions[f"{failed[0]}: said {wanted[failed[0]]}, is {have[failed[0]]}"] += 1
+    wrong = max(counts["on another object"], 1)
+    return {"reports": counts["reports"], "on_referred": counts["on a referred object"],
+            "on_other_object": counts["on another object"], "on_no_object": counts["on no object"],
+            "fails": {name: counts[f"fails {name}"] / wrong for name in ("class", "colour", "position", "motion")},
+            "combinations": {k: v / wrong for k, v in combos.most_common(top)},
+            "single_attribute_confusions": dict(confusions.most_common(top))}
+
+
 RULES = ("rule", "oracle refer", "oracle refer, no gate", "oracle detection", "no refer")
 KEYS = ("HOTA", "DetA", "AssA", "DetRe", "DetPr", "MOTA", "IDF1")
 
@@ -245,7 +315,8 @@ def main() -> None:
                "report_threshold": filter_args[0], "refer_threshold": filter_args[1],
                "refer_momentum": filter_args[2], "coverage": coverage(recorded, truth, filter_args[0]),
                "by_motion": refer_by_motion(recorded, truth, {s.seq_name: s.sentence for s in list_sequences(
-                   args.data, args.split)}, filter_args[0], filter_args[1]), "rules": {}}
+                   args.data, args.split)}, filter_args[0], filter_args[1]),
+               "false_reports": false_reports(recorded, args.data, args.split, filter_args), "rules": {}}
     for rule in RULES:
         with tempfile.TemporaryDirectory() as tmp:
             for key, frames in report(recorded, truth, rule, filter_args).items():
@@ -272,6 +343,14 @@ def main() -> None:
         print(f"  {motion:15s} {m['referred_pairs']:5d} pairs, {m['tracked']:.0%} tracked; referred "
               f"{m['refer_mean_referred']:.3f} ({m['above_threshold_referred']:.0%}), "
               f"other {m['refer_mean_other']:.3f} ({m['above_threshold_other']:.0%}); AUC {m['auc']:.3f}")
+    f = results["false_reports"]
+    if f is not None:
+        print(f"reports under the rule: {f['reports']}; on a referred object {f['on_referred']}, on another object "
+              f"{f['on_other_object']}, on no object {f['on_no_object']}")
+        print("  of those on another object, failing the sentence's " + ", ".join(
+            f"{k} {v:.0%}" for k, v in f["fails"].items()) + "; most frequent: " + ", ".join(
+            f"{k} {v:.0%}" for k, v in f["combinations"].items()))
+        print("  one attribute wrong: " + ", ".join(f"{k} ({v})" for k, v in f["single_attribute_confusions"].items()))
     print("| rule | " + " | ".join(KEYS) + " |")
     print("|---|" + "---:|" * len(KEYS))
     for rule, m in results["rules"].items():

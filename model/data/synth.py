@@ -490,6 +490,18 @@ def sentence_motion(sentence: str) -> str:
     return "none"
 
 
+def failed_attributes(noun: str, colour: str | None, position: str | None, motion: str | None,
+                      obj_cls: str, obj_colour: str, obj_position: str, obj_motion: str) -> tuple[str, ...]:
+    """Which of an expression's attributes (its ``noun``, a class or ``"vehicle"``; ``None``: not named) an
+    object with these attributes in one frame fails, in the order class, colour, position, motion. Empty: the
+    expression refers to it."""
+    wanted = {"class": obj_cls == noun or (noun == "vehicle" and obj_cls in VEHICLES),
+              "colour": colour in (None, obj_colour),
+              "position": position in (None, obj_position),
+              "motion": motion in (None, obj_motion)}
+    return tuple(name for name, ok in wanted.items() if not ok)
+
+
 @dataclass(frozen=True)
 class _Query:
     noun: str  # a class or "vehicle"
@@ -498,12 +510,8 @@ class _Query:
     motion: str | None
 
     def matches(self, cls: str, colour: str, position: str, motion: str) -> bool:
-        return (
-            (cls == self.noun or (self.noun == "vehicle" and cls in VEHICLES))
-            and self.colour in (None, colour)
-            and self.position in (None, position)
-            and self.motion in (None, motion)
-        )
+        return not failed_attributes(self.noun, self.colour, self.position, self.motion, cls, colour, position,
+                                     motion)
 
     def sentence(self, length: str) -> str:
         if length == "short":

@@ -85,3 +85,34 @@ def test_rescore_needs_a_recording(synth_data, tmp_path):
     printed = subprocess.run([sys.executable, str(SCRIPT), "--data", str(synth_data), "--out", str(tmp_path / "x"),
                               "--rescore"], capture_output=True, text=True, timeout=120, cwd=SCRIPT.parents[1])
     assert printed.returncode != 0 and "recorded.pkl not found" in printed.stderr
+
+
+def test_false_reports_name_the_attributes_the_wrongly_reported_objects_fail(synth_data):
+    """Every object reported (refer score 0.9 for all) plus a ghost: each report on an unreferred object fails
+    at least one attribute of its sentence, and the counts add up."""
+    recorded = _recorded(synth_data)
+    for rec in recorded.values():
+        rec["frames"] = [[TrackObservation(o.track_id, o.box_cxcywh, o.score, 0.9, o.born) for o in obs]
+                         for obs in rec["frames"]]
+    f = oracle.false_reports(recorded, synth_data, "test", (0.7, 0.5, 0.0))
+    frames = sum(len(rec["frames"]) for rec in recorded.values())
+    objects = sum(len(obs) - 1 for rec in recorded.values() for obs in rec["frames"])
+    referred = sum(len(ids) for seq in list_sequences(synth_data, "test") for ids in seq.referred_ids.values())
+    assert f["reports"] == objects + frames and f["on_no_object"] == frames  # one ghost a frame
+    assert f["on_referred"] == referred and f["on_other_object"] == objects - referred > 0
+    assert "none (label mismatch)" not in f["combinations"]  # an unreferred object fails the sentence somewhere
+    assert all(0.0 <= v <= 1.0 for v in f["fails"].values()) and sum(f["fails"].values()) >= 1.0
+    assert abs(sum(f["combinations"].values()) - 1.0) < 1e-9 or len(f["combinations"]) == 8
+    for text, n in f["single_attribute_confusions"].items():
+        name, said_is = text.split(": ", 1)
+        said, is_ = said_is.removeprefix("said ").split(", is ")
+        assert name in ("class", "colour", "position", "motion") and said != is_ and n > 0
+
+
+def test_false_reports_need_attribute_files(synth_data, tmp_path):
+    import shutil
+
+    copy = tmp_path / "data"
+    shutil.copytree(synth_data, copy)
+    shutil.rmtree(copy / "KITTI" / "attributes")
+    assert oracle.false_reports(_recorded(copy), copy, "test", (0.7, 0.5, 0.0)) is None

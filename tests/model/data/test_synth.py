@@ -306,3 +306,14 @@ def test_attribute_files_agree_with_labels_and_are_redrawn_exactly(dataset: Path
 def test_attributes_only_needs_an_echo_synth_dataset(tmp_path: Path):
     with pytest.raises(FileNotFoundError, match="split.json"):
         synth.write_attribute_files(tmp_path)
+
+
+def test_failed_attributes_names_what_an_object_lacks():
+    f = synth.failed_attributes
+    assert f("car", None, None, None, "car", "red", "left", "oncoming") == ()
+    assert f("vehicle", "red", "right", None, "truck", "red", "left", "stopped") == ("position",)
+    assert f("vehicle", None, None, None, "cyclist", "red", "left", "stopped") == ("class",)
+    assert f("bus", "blue", None, "turning-left", "car", "red", "ahead", "same-direction") == (
+        "class", "colour", "motion")
+    assert synth._Query("car", "red", None, None).matches("car", "red", "left", "oncoming")
+    assert not synth._Query("car", "red", None, None).matches("car", "blue", "left", "oncoming")
