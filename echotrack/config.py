@@ -357,6 +357,10 @@ class TrainConfig:
     # fine attention and its gates), as a multiple of lr: their gates start at zero, so a model warm-started
     # without the level learns to open them slowly (after 600 clips at 1x, |gate| averaged 0.001).
     fine_level_lr_multiplier: float = 1.0
+    # Train only the model parameters whose names start with one of these prefixes (module paths of
+    # `echotrack info`'s parameter names, e.g. ["refer_embed", "motion_descriptor"]); the rest stay as loaded
+    # (with --init-from). None: every parameter trains. The speech and attribute aux heads train either way.
+    trainable: list[str] | None = None
 
     def validate(self, prefix: str = "train") -> None:
         _positive(prefix, self, "epochs", "clip_frames", "batch_size", "lr_drop_epoch", "speech_warmup_batch")
@@ -373,6 +377,11 @@ class TrainConfig:
             _fail(f"{prefix}.lr", "must be > 0")
         if not isinstance(self.fine_level_lr_multiplier, (int, float)) or self.fine_level_lr_multiplier <= 0:
             _fail(f"{prefix}.fine_level_lr_multiplier", f"must be a number > 0, got {self.fine_level_lr_multiplier!r}")
+        prefixes = self.trainable
+        if prefixes is not None and (not isinstance(prefixes, (list, tuple)) or not prefixes
+                                     or not all(isinstance(t, str) and t for t in prefixes)):
+            _fail(f"{prefix}.trainable", f"must be null or a non-empty list of parameter name prefixes, got "
+                                         f"{self.trainable!r}")
         if self.clip_frames < 1:
             _fail(f"{prefix}.clip_frames", "must be >= 1")
         _unit_interval(prefix, self, "track_drop_prob", "track_fp_prob")

@@ -78,6 +78,28 @@ def is_fine_level_parameter(name: str) -> bool:
     return name.startswith("fine_proj.") or ".fine_attn." in name or name.endswith(".fine_gate")
 
 
+def restrict_training(model: torch.nn.Module, prefixes: list[str] | None) -> int:
+    """``train.trainable``: freeze every parameter whose name starts with none of ``prefixes`` (a prefix matches
+    whole name components: ``"refer_embed"`` matches ``refer_embed.0.bias``, not ``refer_embed_x.w``). Parameters
+    that were frozen already stay frozen. Returns how many parameters still train; a prefix that names no
+    parameter is an error (a typo would otherwise train nothing of what was meant). None: nothing changes."""
+    if prefixes is None:
+        return sum(p.numel() for p in model.parameters() if p.requires_grad)
+    names = [name for name, _ in model.named_parameters()]
+
+    def covered(name: str, prefix: str) -> bool:
+        return name == prefix or name.startswith(prefix.rstrip(".") + ".")
+
+    unknown = [prefix for prefix in prefixes if not any(covered(name, prefix) for name in names)]
+    if unknown:
+        roots = sorted({name.split(".")[0] for name in names})
+        raise ValueError(f"train.trainable: {unknown} name no parameter of this model; its modules are {roots}")
+    for name, p in model.named_parameters():
+        if not any(covered(name, prefix) for prefix in prefixes):
+            p.requires_grad_(False)
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
 def build_optimizer(model: EchoTrack, cfg: EchoTrackConfig) -> torch.optim.AdamW:
     """AdamW with the backbone at ``lr * backbone.lr_multiplier`` (1e-5 for 1e-4) and the stride-4 level's
     parameters at ``lr * train.fine_level_lr_multiplier``."""
@@ -88,7 +110,7 @@ def build_optimizer(model: EchoTrack, cfg: EchoTrackConfig) -> torch.optim.AdamW
                 backbone.append(p)
             else:
                 (fine if is_fine_level_parameter(name) else rest).append(p)
-    groups = [{"params": rest, "lr": cfg.train.lr}]
+    groups = [{"params": rest, "lr": cfg.train.lr}] if rest else []
     if backbone:
         groups.append({"params": backbone, "lr": cfg.train.lr * cfg.backbone.lr_multiplier})
     if fine:
@@ -291,6 +313,9 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
     torch.manual_seed(cfg.train.seed)
     model = build_echotrack(cfg).train()
     criterion = build_criterion(cfg)
+    trainable = restrict_training(model, cfg.train.trainable)
+    if cfg.train.trainable is not None and (options.progress or rank == 0):
+        print(f"train.trainable {cfg.train.trainable}: {trainable:,} parameters train, the rest are frozen")
     optimizer = build_optimizer(model, cfg)
     speech = None
     if cfg.train.speech_warmup_steps or cfg.train.speech_aux_weight:

@@ -42,6 +42,8 @@ def test_paper_preset_matches_the_paper():
         ({"query_encoder.kind": "wav2vec"}, "query_encoder.kind"),
         ({"loss.l1_weight": -1}, "loss.l1_weight"),
         ({"train.attribute_aux_weight": -0.5}, "train.attribute_aux_weight"),
+        ({"train.trainable": []}, "train.trainable"),
+        ({"train.trainable": ["refer_embed", ""]}, "train.trainable"),
     ],
 )
 def test_bad_combinations_name_the_field(override, field):

@@ -1,4 +1,5 @@
 import csv
+import json
 import math
 import os
 import socket
@@ -206,3 +207,25 @@ def test_attribute_aux_without_attribute_files_is_a_clear_error(synth_data, tmp_
     cfg = _cfg().replace(**{"train.attribute_aux_weight": 0.5})
     with pytest.raises(ValueError, match="--attributes-only"):
         train(cfg, TrainOptions(data_dir=data, out_dir=tmp_path / "run", epochs=1, clips_per_epoch=1, progress=False))
+
+
+def test_trainable_prefixes_train_only_those_modules(synth_data, tmp_path):
+    """``train.trainable``: from an --init-from start, the named modules change and every other weight stays
+    exactly as loaded."""
+    start = train(_cfg().replace(**{"train.epochs": 1}),
+                  TrainOptions(data_dir=synth_data, out_dir=tmp_path / "start", epochs=1, clips_per_epoch=2,
+                               progress=False))
+    cfg = _cfg().replace(**{"train.epochs": 1, "train.lr": 1e-2, "train.trainable": ["refer_embed"]})
+    run = train(cfg, TrainOptions(data_dir=synth_data, out_dir=tmp_path / "heads", epochs=1, clips_per_epoch=3,
+                                  progress=False, init_from=start))
+    before, after = _weights(start), _weights(run)
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed and all(k.startswith("refer_embed.") for k in changed), sorted(changed)
+    assert json.loads((run / "config.json").read_text())["train"]["trainable"] == ["refer_embed"]
+
+
+def test_trainable_prefix_that_names_nothing_is_a_clear_error(synth_data, tmp_path):
+    cfg = _cfg().replace(**{"train.trainable": ["refer_embd"]})
+    with pytest.raises(ValueError, match=r"train.trainable: \['refer_embd'\] name no parameter.*refer_embed"):
+        train(cfg, TrainOptions(data_dir=synth_data, out_dir=tmp_path / "run", epochs=1, clips_per_epoch=1,
+                                progress=False))
