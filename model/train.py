@@ -315,7 +315,7 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
     criterion = build_criterion(cfg)
     trainable = restrict_training(model, cfg.train.trainable)
     if cfg.train.trainable is not None and (options.progress or rank == 0):
-        print(f"train.trainable {cfg.train.trainable}: {trainable:,} parameters train, the rest are frozen")
+        print(f"train.trainable {list(cfg.train.trainable)}: {trainable:,} parameters train, the rest are frozen")
     optimizer = build_optimizer(model, cfg)
     speech = None
     if cfg.train.speech_warmup_steps or cfg.train.speech_aux_weight:
