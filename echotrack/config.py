@@ -357,8 +357,8 @@ class TrainConfig:
     # fine attention and its gates), as a multiple of lr: their gates start at zero, so a model warm-started
     # without the level learns to open them slowly (after 600 clips at 1x, |gate| averaged 0.001).
     fine_level_lr_multiplier: float = 1.0
-    # Train only the model parameters whose names start with one of these prefixes (module paths of
-    # `echotrack info`'s parameter names, e.g. ["refer_embed", "motion_descriptor"]); the rest stay as loaded
+    # Train only the model parameters whose names start with one of these prefixes (module paths in the
+    # model's parameter names, e.g. ["refer_embed", "motion_descriptor"]); the rest stay as loaded
     # (with --init-from). None: every parameter trains. The speech and attribute aux heads train either way.
     trainable: list[str] | None = None
 

@@ -94,10 +94,15 @@ def restrict_training(model: torch.nn.Module, prefixes: list[str] | None) -> int
     if unknown:
         roots = sorted({name.split(".")[0] for name in names})
         raise ValueError(f"train.trainable: {unknown} name no parameter of this model; its modules are {roots}")
-    for name, p in model.named_parameters():
-        if not any(covered(name, prefix) for prefix in prefixes):
-            p.requires_grad_(False)
-    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+    frozen = [p for name, p in model.named_parameters() if not any(covered(name, prefix) for prefix in prefixes)]
+    frozen_ids = {id(p) for p in frozen}
+    count = sum(p.numel() for p in model.parameters() if p.requires_grad and id(p) not in frozen_ids)
+    if count == 0:
+        raise ValueError(f"train.trainable: {list(prefixes)} name only parameters that are frozen anyway "
+                         "(e.g. the backbone's stem): nothing would train")
+    for p in frozen:
+        p.requires_grad_(False)
+    return count
 
 
 def build_optimizer(model: EchoTrack, cfg: EchoTrackConfig) -> torch.optim.AdamW:

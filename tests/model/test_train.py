@@ -229,3 +229,11 @@ def test_trainable_prefix_that_names_nothing_is_a_clear_error(synth_data, tmp_pa
     with pytest.raises(ValueError, match=r"train.trainable: \['refer_embd'\] name no parameter.*refer_embed"):
         train(cfg, TrainOptions(data_dir=synth_data, out_dir=tmp_path / "run", epochs=1, clips_per_epoch=1,
                                 progress=False))
+
+
+def test_trainable_prefixes_that_leave_nothing_to_train_are_a_clear_error():
+    model = torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.Linear(2, 1))
+    model[0].requires_grad_(False)  # frozen already, as the backbone's stem is
+    with pytest.raises(ValueError, match="nothing would train"):
+        train_mod.restrict_training(model, ["0"])
+    assert train_mod.restrict_training(model, ["1"]) == 3 and not model[0].weight.requires_grad
