@@ -60,7 +60,7 @@ def test_probe_embeddings_of_an_untrained_model(synth_data, tmp_path):
     for source in diagnose_mod.PROBE_SOURCES:
         r = diagnose_mod.probe_embeddings(str(tmp_path / "model.pt"), str(synth_data), str(synth_data),
                                           probe_clips=4, clips=4, source=source)
-        assert set(r) == {"colour", "motion"}
+        assert set(r) == {"class", "colour", "motion"}
         for v in r.values():  # nan when an untrained model localises nothing
             assert v["test"] != v["test"] or 0.0 <= v["test"] <= 1.0
     with pytest.raises(ValueError, match="source"):
