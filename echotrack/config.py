@@ -346,6 +346,9 @@ class TrainConfig:
     speech_warmup_batch: int = 8
     speech_aux_weight: float = 0.0  # > 0 keeps the bag-of-words loss on every clip's query
     speech_pool: str = "mean"  # the word head's pooling over audio tokens, one of SPEECH_POOLS
+    # True: the bag-of-words loss weighs each word's presence by its rarity in the training transcripts
+    # (model/speech_warmup.py, word_pos_weight), so rare content words (colours) count as much as the template.
+    speech_word_balance: bool = False
     # > 0: linear heads read each matched query's colour and motion from its embedding, with this weight on
     # their cross-entropy (training only; needs the object attribute files that echotrack synth writes).
     attribute_aux_weight: float = 0.0
@@ -373,6 +376,8 @@ class TrainConfig:
         if self.speech_warmup_lr <= 0:
             _fail(f"{prefix}.speech_warmup_lr", "must be > 0")
         _choice(prefix, self, "speech_pool", SPEECH_POOLS)
+        if not isinstance(self.speech_word_balance, bool):
+            _fail(f"{prefix}.speech_word_balance", f"must be true or false, got {self.speech_word_balance!r}")
         if self.lr <= 0:
             _fail(f"{prefix}.lr", "must be > 0")
         if not isinstance(self.fine_level_lr_multiplier, (int, float)) or self.fine_level_lr_multiplier <= 0:

@@ -10,7 +10,13 @@ steps train the audio encoder on the training split's own utterances with a bag-
     p = sigmoid(W · Avg(A) + b),   L_words = BCE(p, y),   y_w = 1 iff word w occurs in the transcript,
 
 where ``A`` are the encoder's audio tokens (the same ``Avg`` as ``Q_a`` of Eq. 12) over the vocabulary of
-the training transcripts. With ``train.speech_pool = "max"`` the head scores every token and keeps the
+the training transcripts. The mean over words weighs every word alike, so the template words, which occur in
+most transcripts and are heard at once, make most of the loss; with ``train.speech_word_balance`` each word's
+positive term is weighted by its rarity, ``pos_weight_w = clip(#negatives_w / #positives_w, 1, 100)``
+(:func:`word_pos_weight`), so a word present in one transcript in twenty (a colour) weighs as much, summed
+over the transcripts, where it is present as where it is absent.
+
+With ``train.speech_pool = "max"`` the head scores every token and keeps the
 best one per word, ``p_w = sigmoid(max_t (W a_t + b)_w)`` (multiple-instance pooling, as in keyword
 spotting): a word must then be heard in *some* token, which is what the cross-attention of the fusion
 reads, instead of shifting the average of all of them. Measured on the edge model it heard unseen voices
@@ -59,9 +65,22 @@ def word_targets(sentences: Sequence[str], vocab: Sequence[str]) -> Tensor:
     return targets
 
 
-def words_loss(head: BagOfWordsHead, audio: Tensor, padding_mask: Tensor | None, targets: Tensor) -> Tensor:
-    """``L_words`` of the module docstring: mean BCE of ``head``'s word logits against ``targets [B, V]``."""
-    return F.binary_cross_entropy_with_logits(head(audio, padding_mask), targets)
+POS_WEIGHT_CAP = 100.0
+
+
+def word_pos_weight(targets: Tensor, cap: float = POS_WEIGHT_CAP) -> Tensor:
+    """``[V]`` weight of each word's positive BCE term: ``#negatives / #positives`` over ``targets [N, V]``,
+    clipped to ``[1, cap]`` (module docstring); a word absent from every transcript gets ``cap``."""
+    positives = targets.sum(0)
+    ratio = (targets.shape[0] - positives) / positives.clamp(min=1.0)
+    return torch.where(positives > 0, ratio, torch.full_like(ratio, cap)).clamp(1.0, cap)
+
+
+def words_loss(head: BagOfWordsHead, audio: Tensor, padding_mask: Tensor | None, targets: Tensor,
+               pos_weight: Tensor | None = None) -> Tensor:
+    """``L_words`` of the module docstring: mean BCE of ``head``'s word logits against ``targets [B, V]``,
+    each word's positive term weighted by ``pos_weight [V]`` when given (:func:`word_pos_weight`)."""
+    return F.binary_cross_entropy_with_logits(head(audio, padding_mask), targets, pos_weight=pos_weight)
 
 
 class BagOfWordsHead(nn.Module):
@@ -102,6 +121,7 @@ def warmup_speech_encoder(
     speed_range: tuple[float, float] | None = None,
     pool: str = "mean",
     score_utterances: int = 512,
+    balance_words: bool = False,
 ) -> dict[str, float]:
     """Train ``encoder`` for ``steps`` AdamW steps of the bag-of-words loss (module docstring).
 
@@ -113,6 +133,8 @@ def warmup_speech_encoder(
         pool: pooling of the head built when ``head`` is None (:class:`BagOfWordsHead`).
         speed_range: ``(lo, hi)``: every utterance of a batch is speed-perturbed by a factor drawn uniformly
             from it (:func:`speed_perturb`); None feeds the utterances as they are.
+        balance_words: weight each word's positive term by its rarity over ``utterances``
+            (:func:`word_pos_weight`, ``train.speech_word_balance``).
 
     Returns:
         ``{"loss": mean loss of the last 10% of steps, "exact_word_sets": share of utterances whose
@@ -131,6 +153,7 @@ def warmup_speech_encoder(
     if not vocab:
         raise ValueError("speech warm-up: the transcripts contain no words")
     targets = word_targets(sentences, vocab)  # [N, V]
+    pos_weight = word_pos_weight(targets) if balance_words else None
     head = head if head is not None else BagOfWordsHead(encoder.d_model, len(vocab), pool)
     if head.linear.out_features != len(vocab):
         raise ValueError(f"speech warm-up: head has {head.linear.out_features} outputs for {len(vocab)} words")
@@ -151,7 +174,7 @@ def warmup_speech_encoder(
             chosen = [speed_perturb(w, f) for w, f in zip(chosen, factors, strict=True)]
         waves, mask = waveform_batch(chosen)
         audio, audio_mask = encoder(waves, mask)
-        loss = words_loss(head, audio, audio_mask, targets[batch])
+        loss = words_loss(head, audio, audio_mask, targets[batch], pos_weight)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)

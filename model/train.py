@@ -143,11 +143,15 @@ def query_inputs(model: EchoTrack, item: dict) -> tuple[torch.Tensor, ...]:
 class SpeechAux:
     """The bag-of-words head and vocabulary of the speech warm-up / auxiliary loss (``model.speech_warmup``)."""
 
-    def __init__(self, d_model: int, vocab: list[str], pool: str = "mean") -> None:
-        from model.speech_warmup import BagOfWordsHead
+    def __init__(self, d_model: int, vocab: list[str], pool: str = "mean",
+                 balance_from: list[str] | None = None) -> None:
+        """``balance_from``: the training transcripts, to weigh each word by its rarity among them
+        (``train.speech_word_balance``, ``model.speech_warmup.word_pos_weight``); None weighs every word alike."""
+        from model.speech_warmup import BagOfWordsHead, word_pos_weight, word_targets
 
         self.vocab = list(vocab)
         self.head = BagOfWordsHead(d_model, len(self.vocab), pool)
+        self.pos_weight = word_pos_weight(word_targets(balance_from, self.vocab)) if balance_from else None
 
     def state_dict(self) -> dict:
         return {"vocab": self.vocab, "head": self.head.state_dict()}
@@ -163,7 +167,7 @@ class SpeechAux:
         from model.speech_warmup import word_targets, words_loss
 
         targets = word_targets([sentence], self.vocab)
-        return lambda audio, mask: weight * words_loss(self.head, audio, mask, targets)
+        return lambda audio, mask: weight * words_loss(self.head, audio, mask, targets, self.pos_weight)
 
 
 class AttributeAux:
@@ -326,8 +330,9 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
     if cfg.train.speech_warmup_steps or cfg.train.speech_aux_weight:
         from model.speech_warmup import vocabulary
 
-        speech = SpeechAux(cfg.transformer.d_model, vocabulary([seq.sentence for seq in dataset.sequences]),
-                           cfg.train.speech_pool)
+        sentences = [seq.sentence for seq in dataset.sequences]
+        speech = SpeechAux(cfg.transformer.d_model, vocabulary(sentences), cfg.train.speech_pool,
+                           balance_from=sentences if cfg.train.speech_word_balance else None)
         optimizer.add_param_group({"params": list(speech.head.parameters()), "lr": cfg.train.lr})
     attributes = None
     if cfg.train.attribute_aux_weight > 0:
@@ -560,7 +565,7 @@ def _speech_warmup(model: EchoTrack, speech: SpeechAux, dataset, cfg: EchoTrackC
     result = warmup_speech_encoder(
         model.query_encoder, dataset.utterances(), cfg.train.speech_warmup_steps, cfg.train.speech_warmup_lr,
         head=speech.head, vocab=speech.vocab, batch_size=cfg.train.speech_warmup_batch, seed=cfg.train.seed,
-        progress=options.progress, log=write,
+        progress=options.progress, log=write, balance_words=cfg.train.speech_word_balance,
     )
     if log is not None:
         log.write({"kind": "speech_warmup_done", "epoch": 0, "step": cfg.train.speech_warmup_steps,

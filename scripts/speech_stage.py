@@ -36,6 +36,9 @@ def main() -> None:
     p.add_argument("--pool", choices=POOLS, default=None,
                    help="the word head's pooling (train.speech_pool); a change is written into RUN/config.json, "
                         "so the run's later epochs keep it. Default: the run's")
+    p.add_argument("--balance-words", action="store_true",
+                   help="weigh each word by its rarity (train.speech_word_balance); written into RUN/config.json, "
+                        "so the run's later epochs keep it in their auxiliary loss")
     p.add_argument("--threads", type=int, default=None)
     args = p.parse_args()
     if args.threads:
@@ -44,6 +47,9 @@ def main() -> None:
     pool_changed = args.pool is not None and args.pool != cfg.train.speech_pool
     if pool_changed:
         cfg = cfg.replace(**{"train.speech_pool": args.pool})
+    balance_changed = args.balance_words and not cfg.train.speech_word_balance
+    if balance_changed:
+        cfg = cfg.replace(**{"train.speech_word_balance": True})
     state = torch.load(args.run / CHECKPOINT, map_location="cpu", weights_only=False)
     if not state.get("speech"):
         raise SystemExit(f"{args.run}: the run has no speech word head (train.speech_warmup_steps / speech_aux_weight)")
@@ -61,6 +67,7 @@ def main() -> None:
         model.query_encoder, train_set.utterances(), args.steps, args.lr or cfg.train.speech_warmup_lr,
         head=speech.head, vocab=speech.vocab, batch_size=cfg.train.speech_warmup_batch,
         seed=cfg.train.seed + state["global_step"], speed_range=tuple(args.speeds),
+        balance_words=cfg.train.speech_word_balance,
     )
     report.update(result)
     if eval_utts:
@@ -70,7 +77,7 @@ def main() -> None:
     state["model"] = model.state_dict()
     state["speech"] = speech.state_dict()
     _save(args.run / CHECKPOINT, state)
-    if pool_changed:
+    if pool_changed or balance_changed:
         cfg.to_json(args.run / CONFIG)
     _MetricsLog(args.run / METRICS).write({
         "kind": "speech_warmup_done", "epoch": state["epoch"], "step": state["global_step"],
@@ -78,7 +85,8 @@ def main() -> None:
     stages = args.run / "speech_stages.json"
     history = json.loads(stages.read_text()) if stages.exists() else []
     history.append({"epoch": state["epoch"], "step_in_epoch": state["step_in_epoch"], "steps": args.steps,
-                    "pool": cfg.train.speech_pool, **report})
+                    "pool": cfg.train.speech_pool,
+                    "balance_words": cfg.train.speech_word_balance, **report})
     stages.write_text(json.dumps(history, indent=2) + "\n")
     print(f"speech stage: loss {result['loss']:.4f} in {result['seconds']:.0f} s; checkpoint updated")
 

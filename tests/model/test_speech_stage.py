@@ -19,7 +19,7 @@ def test_stage_updates_the_encoder_and_head_only_and_records_a_pool_change(synth
     run = train(cfg, TrainOptions(data_dir=synth_data, out_dir=tmp_path / "run", clips_per_epoch=1, progress=False))
     before = torch.load(run / "checkpoint.pt", weights_only=False)
     monkeypatch.setattr(sys, "argv", ["speech_stage.py", "--run", str(run), "--data", str(synth_data), "--steps", "3",
-                                      "--pool", "max", "--eval-data", str(synth_data)])
+                                      "--pool", "max", "--eval-data", str(synth_data), "--balance-words"])
     speech_stage.main()
     # --weights: score a trained model's word head only
     monkeypatch.setattr(sys, "argv", ["compare_speech_frontends.py", "--weights", str(run / "checkpoint.pt"),
@@ -31,9 +31,10 @@ def test_stage_updates_the_encoder_and_head_only_and_records_a_pool_change(synth
     assert changed and all(k.startswith("query_encoder.") for k in changed)
     assert not torch.equal(before["speech"]["head"]["linear.weight"], after["speech"]["head"]["linear.weight"])
     assert after["global_step"] == before["global_step"] and after["epoch"] == before["epoch"]
-    assert json.loads((run / "config.json").read_text())["train"]["speech_pool"] == "max"
+    written = json.loads((run / "config.json").read_text())["train"]
+    assert written["speech_pool"] == "max" and written["speech_word_balance"] is True
     stages = json.loads((run / "speech_stages.json").read_text())
-    assert len(stages) == 1 and stages[0]["pool"] == "max" and stages[0]["steps"] == 3
+    assert len(stages) == 1 and stages[0]["pool"] == "max" and stages[0]["steps"] == 3 and stages[0]["balance_words"]
     assert 0.0 <= stages[0]["auc_after"] <= 1.0
     assert list(csv.DictReader((run / "metrics.csv").open()))[-1]["kind"] == "speech_warmup_done"
 

@@ -7,7 +7,15 @@ import torch
 from echotrack.config import load_config
 from model import train as train_mod
 from model.echotrack import build_echotrack
-from model.speech_warmup import BagOfWordsHead, vocabulary, warmup_speech_encoder, word_targets, words
+from model.speech_warmup import (
+    BagOfWordsHead,
+    vocabulary,
+    warmup_speech_encoder,
+    word_pos_weight,
+    word_targets,
+    words,
+    words_loss,
+)
 from model.train import TrainOptions, train
 
 
@@ -18,6 +26,29 @@ def test_vocabulary_and_word_targets():
     assert vocab == ["bus", "cars", "left", "red", "the", "turning"]
     targets = word_targets(sentences, vocab)
     assert targets.tolist() == [[0, 1, 1, 1, 1, 1], [1, 0, 0, 1, 0, 0]]
+
+
+def test_balanced_words_weigh_a_rare_word_by_its_rarity():
+    sentences = ["the red car", "the car", "the car", "the car", "the car"]
+    vocab = vocabulary(sentences + ["the bus"])  # "bus" occurs in none of the training transcripts
+    targets = word_targets(sentences, vocab)
+    weight = dict(zip(vocab, word_pos_weight(targets).tolist(), strict=True))
+    assert weight == {"bus": 100.0, "car": 1.0, "red": 4.0, "the": 1.0}  # 4 negatives per positive of "red"
+    head = BagOfWordsHead(2, len(vocab))
+    audio = torch.randn(5, 3, 2)
+    plain = words_loss(head, audio, None, targets)
+    balanced = words_loss(head, audio, None, targets, word_pos_weight(targets))
+    logits = head(audio, None)
+    expected = torch.nn.functional.binary_cross_entropy_with_logits(logits, targets, reduction="none")
+    red = vocab.index("red")
+    expected[:, red] = torch.where(targets[:, red] > 0, 4 * expected[:, red], expected[:, red])
+    assert torch.allclose(balanced, expected.mean()) and not torch.allclose(balanced, plain)
+
+
+def test_speech_word_balance_is_validated():
+    assert load_config("tiny").train.speech_word_balance is False
+    with pytest.raises(ValueError, match="speech_word_balance"):
+        load_config("tiny").replace(**{"train.speech_word_balance": "yes"})
 
 
 def test_warmup_learns_which_words_each_utterance_holds():
@@ -194,3 +225,24 @@ def test_a_word_head_of_another_vocabulary_is_refused_with_both_sizes():
     same = train_mod.SpeechAux(16, ["blue", "cars", "red"])
     same.load_state_dict(source.state_dict())
     assert torch.equal(same.head.linear.weight, source.head.linear.weight)
+
+
+def test_speech_aux_loss_of_a_balanced_run_weighs_rare_words(synth_data, tmp_path, monkeypatch):
+    built = []
+    real = train_mod.SpeechAux
+
+    def spy(*args, **kwargs):
+        built.append(real(*args, **kwargs))
+        return built[-1]
+
+    monkeypatch.setattr(train_mod, "SpeechAux", spy)
+    train(_speech_cfg().replace(**{"train.speech_word_balance": True}),
+          TrainOptions(data_dir=synth_data, out_dir=tmp_path / "run", clips_per_epoch=1, progress=False))
+    speech = built[0]
+    assert speech.pos_weight is not None and speech.pos_weight.shape == (len(speech.vocab),)
+    assert speech.pos_weight.max() > 1.0 and speech.pos_weight.min() >= 1.0
+    audio = torch.randn(1, 4, speech.head.linear.in_features)
+    sentence = "the " + speech.vocab[int(speech.pos_weight.argmax())]
+    uniform = real(speech.head.linear.in_features, speech.vocab)
+    uniform.head.load_state_dict(speech.head.state_dict())
+    assert float(speech.loss(sentence, 1.0)(audio, None)) > float(uniform.loss(sentence, 1.0)(audio, None))
