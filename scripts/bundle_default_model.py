@@ -198,7 +198,8 @@ def main() -> None:
                         "replaced the audio encoder and word head of the model it continued")
     stage_line = "".join(f"\n{line}" for line in previous["lines"]) + encoder_line + "".join(
         f"\n- speech stage {_stage_position(st)} of run {st['run']} (`scripts/speech_stage.py`"
-        f"{', max-pooled word head' if st.get('pool') == 'max' else ''}): "
+        f"{', max-pooled word head' if st.get('pool') == 'max' else ''}"
+        f"{', words weighed by rarity' if st.get('balance_words') else ''}): "
         f"{st['steps']} steps, {st['seconds'] / 60:.1f} min, content-word AUC on the test voices "
         f"{st['auc_before']:.3f} -> {st['auc_after']:.3f}" for st in stages)
     warmup_line = ""

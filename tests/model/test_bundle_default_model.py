@@ -78,7 +78,8 @@ def test_a_run_bundled_on_a_card_whose_runs_are_gone_keeps_its_history(tmp_path)
             w.writerow({"kind": "epoch", "epoch": 1, "step": 10, "lr": 1e-4, "seconds": seconds, "loss": loss,
                         "loss_refer": 0.04})
     (first / "speech_stages.json").write_text(json.dumps([{"epoch": 1, "step_in_epoch": 0, "steps": 100,
-                                                          "seconds": 600, "auc_before": 0.5, "auc_after": 0.9}]))
+                                                          "seconds": 600, "auc_before": 0.5, "auc_after": 0.9,
+                                                          "balance_words": True}]))
     _bundle("--run", str(first), "--eval", str(_metrics(tmp_path / "m1.json", 30.0)), "--out", str(out),
             "--data-command", "SYNTH-TRAIN", "--test-command", "SYNTH-TEST",
             "--train-command", "# stage 1 (this bundle)\nTRAIN-1",
@@ -94,6 +95,7 @@ def test_a_run_bundled_on_a_card_whose_runs_are_gone_keeps_its_history(tmp_path)
     assert "trained for 2 epochs in 2 run(s), 1.87 h of wall time" in card  # 1 h + 10 min stage, 12 min, 0.5 h
     assert "| 1 | 1 | 3.500 |" in card and "| 2 | 1 | 2.500 |" in card
     assert "speech stage after epoch 1 of run 1" in card and card.count("speech stage") == 1
+    assert "(`scripts/speech_stage.py`, words weighed by rarity): 100 steps" in card
     line = ("- speech encoder trained alone before run 2 (`scripts/compare_speech_frontends.py`, logmel front end, "
             "then `train --speech-init`): 400 steps from scratch, 12.0 min, final bag-of-words loss 0.050, "
             "content-word AUC on the test voices 0.970 (colour words 0.870)")
