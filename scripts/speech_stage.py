@@ -8,6 +8,13 @@ of the content words on that split's utterances before and after (e.g. the test 
 
     python scripts/speech_stage.py --run runs/edge --data data/echosynth-train --steps 3000 \\
         --eval-data data/echosynth-test
+
+``--from WEIGHTS`` starts ``RUN`` instead from trained weights (a ``model.pt`` with its word head, e.g. the
+bundled default model): ``RUN/checkpoint.pt`` and ``RUN/config.json`` are written from it, at step 0, and
+``echotrack train --init-from RUN/checkpoint.pt`` fine-tunes the tracker on the new encoder afterwards::
+
+    python scripts/speech_stage.py --run runs/speech --from default --data data/echosynth-train-v48x3-720 \\
+        --steps 1500 --lr 5e-4 --balance-words --eval-data data/echosynth-val-20
 """
 
 from __future__ import annotations
@@ -19,16 +26,20 @@ from pathlib import Path
 import torch
 
 from echotrack.config import EchoTrackConfig
+from echotrack.models import resolve_weights
 from model.data.datasets import build_clip_dataset
 from model.echotrack import build_echotrack
 from model.speech_warmup import POOLS, content_word_auc, warmup_speech_encoder
-from model.train import CHECKPOINT, CONFIG, METRICS, SpeechAux, _MetricsLog, _save
+from model.train import CHECKPOINT, CONFIG, METRICS, SpeechAux, _MetricsLog, _save, weights_file
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run", type=Path, required=True)
     p.add_argument("--data", required=True, help="the run's training set")
+    p.add_argument("--from", dest="source", default=None, metavar="WEIGHTS",
+                   help="start RUN (new) from these weights: 'default' (the bundled model), a run directory (its "
+                        "checkpoint.pt) or a weights file with the word head")
     p.add_argument("--steps", type=int, required=True)
     p.add_argument("--lr", type=float, default=None, help="default: the config's train.speech_warmup_lr")
     p.add_argument("--speeds", type=float, nargs=2, default=(0.6, 1.5), metavar=("LO", "HI"))
@@ -43,6 +54,8 @@ def main() -> None:
     args = p.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.source is not None:
+        start_from_weights(args.run, args.source)
     cfg = EchoTrackConfig.from_json(args.run / CONFIG)
     pool_changed = args.pool is not None and args.pool != cfg.train.speech_pool
     if pool_changed:
@@ -89,6 +102,26 @@ def main() -> None:
                     "balance_words": cfg.train.speech_word_balance, **report})
     stages.write_text(json.dumps(history, indent=2) + "\n")
     print(f"speech stage: loss {result['loss']:.4f} in {result['seconds']:.0f} s; checkpoint updated")
+
+
+def start_from_weights(run: Path, source: str) -> None:
+    """Write ``run/checkpoint.pt`` (step 0, float32) and ``run/config.json`` from the weights ``source``."""
+    if (run / CHECKPOINT).exists():
+        raise SystemExit(f"--from: {run} already holds a {CHECKPOINT}; give a new run directory")
+    path = resolve_weights(source)
+    weights = path / CHECKPOINT if (path / CHECKPOINT).exists() else weights_file(path)  # a run: its checkpoint
+    saved = torch.load(weights, map_location="cpu", weights_only=False)
+    if not saved.get("speech"):
+        raise SystemExit(f"--from {weights}: no speech word head in these weights (a run's model.pt has none: "
+                         "pass the run directory, whose checkpoint.pt has it)")
+    cfg = EchoTrackConfig.from_dict(saved["config"])
+    to32 = {k: v.float() if v.is_floating_point() else v for k, v in saved["model"].items()}
+    speech = {"vocab": saved["speech"]["vocab"], "head": {k: v.float() for k, v in saved["speech"]["head"].items()}}
+    run.mkdir(parents=True, exist_ok=True)
+    cfg.to_json(run / CONFIG)
+    _save(run / CHECKPOINT, {"model": to32, "speech": speech, "config": cfg.to_dict(),
+                             "epoch": int(saved.get("epoch", 0)), "global_step": 0, "step_in_epoch": 0})
+    print(f"--from {weights}: {run / CHECKPOINT} written")
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ import csv
 import json
 import sys
 
+import pytest
 import torch
 
 import compare_speech_frontends
@@ -78,3 +79,32 @@ def test_compare_speech_frontends_trains_each_front_end_and_reports_word_aucs(sy
             assert torch.equal(value, saved["model"][name]), name
         else:
             assert torch.equal(value, source[name]), name
+
+
+def test_stage_can_start_a_new_run_from_trained_weights_which_train_then_continues(synth_data, tmp_path, monkeypatch):
+    cfg = load_config("tiny").replace(**{"train.epochs": 1, "train.speech_warmup_steps": 2,
+                                         "train.speech_warmup_batch": 2, "train.speech_aux_weight": 0.5})
+    source = train(cfg, TrainOptions(data_dir=synth_data, out_dir=tmp_path / "src", clips_per_epoch=1, progress=False))
+    weights = torch.load(source / "checkpoint.pt", weights_only=False)
+    monkeypatch.setattr(sys, "argv", ["speech_stage.py", "--run", str(tmp_path / "x"), "--from",
+                                      str(source / "model.pt"), "--data", str(synth_data), "--steps", "2"])
+    with pytest.raises(SystemExit, match="no speech word head"):  # a run's model.pt has no word head
+        speech_stage.main()
+    stage = tmp_path / "stage"
+    argv = ["speech_stage.py", "--run", str(stage), "--from", str(source), "--data", str(synth_data),
+            "--steps", "2", "--balance-words"]
+    monkeypatch.setattr(sys, "argv", argv)
+    speech_stage.main()
+    state = torch.load(stage / "checkpoint.pt", weights_only=False)
+    assert state["global_step"] == 0 and state["step_in_epoch"] == 0
+    assert all(v.dtype == torch.float32 for v in state["model"].values() if v.is_floating_point())
+    changed = {k for k, v in weights["model"].items() if not torch.equal(v.float(), state["model"][k])}
+    assert changed and all(k.startswith("query_encoder.") for k in changed)
+    assert json.loads((stage / "config.json").read_text())["train"]["speech_word_balance"] is True
+    with pytest.raises(SystemExit, match="already holds"):  # never overwrites a run
+        speech_stage.main()
+    run = train(EchoTrackConfig.from_json(stage / "config.json"),
+                TrainOptions(data_dir=synth_data, out_dir=tmp_path / "tracker", clips_per_epoch=1, progress=False,
+                             init_from=stage / "checkpoint.pt"))
+    tracker = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert tracker["config"]["train"]["speech_word_balance"] is True
