@@ -13,8 +13,8 @@ where ``A`` are the encoder's audio tokens (the same ``Avg`` as ``Q_a`` of Eq. 1
 the training transcripts. The mean over words weighs every word alike, so the template words, which occur in
 most transcripts and are heard at once, make most of the loss; with ``train.speech_word_balance`` each word's
 positive term is weighted by its rarity, ``pos_weight_w = clip(#negatives_w / #positives_w, 1, 100)``
-(:func:`word_pos_weight`), so a word present in one transcript in twenty (a colour) weighs as much, summed
-over the transcripts, where it is present as where it is absent.
+(:func:`word_pos_weight`), so a word present in one transcript in eleven (a colour on Echo-Synth) weighs as much,
+summed over the transcripts, where it is present as where it is absent.
 
 With ``train.speech_pool = "max"`` the head scores every token and keeps the
 best one per word, ``p_w = sigmoid(max_t (W a_t + b)_w)`` (multiple-instance pooling, as in keyword
