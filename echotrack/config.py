@@ -347,7 +347,7 @@ class TrainConfig:
     speech_aux_weight: float = 0.0  # > 0 keeps the bag-of-words loss on every clip's query
     speech_pool: str = "mean"  # the word head's pooling over audio tokens, one of SPEECH_POOLS
     # True: the bag-of-words loss weighs each word's presence by its rarity in the training transcripts
-    # (model/speech_warmup.py, word_pos_weight), so rare content words (colours) count as much as the template.
+    # (model/speech_warmup.py, word_pos_weight), so a rare word (a colour) counts as much as a frequent one.
     speech_word_balance: bool = False
     # > 0: linear heads read each matched query's colour and motion from its embedding, with this weight on
     # their cross-entropy (training only; needs the object attribute files that echotrack synth writes).
