@@ -105,7 +105,7 @@ def main() -> None:
 
 
 def start_from_weights(run: Path, source: str) -> None:
-    """Write ``run/checkpoint.pt`` (step 0, float32) and ``run/config.json`` from the weights ``source``."""
+    """Write ``run/checkpoint.pt`` (step 0) and ``run/config.json`` from the weights ``source``."""
     if (run / CHECKPOINT).exists():
         raise SystemExit(f"--from: {run} already holds a {CHECKPOINT}; give a new run directory")
     path = resolve_weights(source)
@@ -115,11 +115,10 @@ def start_from_weights(run: Path, source: str) -> None:
         raise SystemExit(f"--from {weights}: no speech word head in these weights (a run's model.pt has none: "
                          "pass the run directory, whose checkpoint.pt has it)")
     cfg = EchoTrackConfig.from_dict(saved["config"])
-    to32 = {k: v.float() if v.is_floating_point() else v for k, v in saved["model"].items()}
-    speech = {"vocab": saved["speech"]["vocab"], "head": {k: v.float() for k, v in saved["speech"]["head"].items()}}
     run.mkdir(parents=True, exist_ok=True)
     cfg.to_json(run / CONFIG)
-    _save(run / CHECKPOINT, {"model": to32, "speech": speech, "config": cfg.to_dict(),
+    # float16 weights (the bundle) stay so here: the stage loads them into float32 and saves the checkpoint again
+    _save(run / CHECKPOINT, {"model": saved["model"], "speech": saved["speech"], "config": cfg.to_dict(),
                              "epoch": int(saved.get("epoch", 0)), "global_step": 0, "step_in_epoch": 0})
     print(f"--from {weights}: {run / CHECKPOINT} written")
 
