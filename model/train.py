@@ -344,7 +344,7 @@ def train(cfg: EchoTrackConfig | None, options: TrainOptions) -> Path:
     start_epoch, start_step, global_step = 0, 0, 0
     if options.init_from is not None and not options.resume:
         _load_init(model, speech, Path(options.init_from), options.init_skip, verbose=options.progress or rank == 0,
-                   attributes=attributes, cfg=cfg)
+                   attributes=attributes, cfg=cfg, clips_per_epoch=options.clips_per_epoch)
     if options.speech_init is not None and not options.resume:  # after --init-from: its encoder replaces that one
         _load_speech_init(model, speech, Path(options.speech_init))
     partial: dict = {}
@@ -527,10 +527,12 @@ def architecture_differences(source: dict, target: dict) -> list[str]:
 
 
 def _load_init(model: EchoTrack, speech: SpeechAux | None, source: Path, skip: tuple[str, ...],
-               verbose: bool, attributes: AttributeAux | None = None, cfg: EchoTrackConfig | None = None) -> None:
+               verbose: bool, attributes: AttributeAux | None = None, cfg: EchoTrackConfig | None = None,
+               clips_per_epoch: int | None = None) -> None:
     """Every weight of another run whose name and shape match, except the ``skip`` prefixes (fine-tuning
     protocol of ``scripts/ablation.py``: a shared trained model, the ablated parts freshly initialised).
-    Warns when the source's config shapes the model differently from ``cfg`` (e.g. a forgotten ``--set``)."""
+    Warns when the source's config shapes the model differently from ``cfg`` (e.g. a forgotten ``--set``),
+    and when the new run would replay the source's clips (:func:`replays_source_clips`)."""
     path, state = read_source(source, "--init-from")
     if cfg is not None and isinstance(state.get("config"), dict):
         differences = architecture_differences(state["config"], cfg.to_dict())
@@ -538,6 +540,10 @@ def _load_init(model: EchoTrack, speech: SpeechAux | None, source: Path, skip: t
             warnings.warn(f"--init-from {path} was trained with another architecture in {'; '.join(differences)}: "
                           "the layers these fields shape start fresh unless --speech-init replaces them "
                           "(pass --set FIELD=VALUE to match)", stacklevel=2)
+        if replays_source_clips(state, cfg, clips_per_epoch):
+            warnings.warn(f"--init-from {path} was trained with the same train.seed ({cfg.train.seed}) and epoch "
+                          "size: on the same data this run's epochs draw the source's clips again, in the same "
+                          "order (pass --set train.seed=N to draw others)", stacklevel=2)
     own = model.state_dict()
     loaded = {k: v for k, v in state["model"].items()
               if k in own and v.shape == own[k].shape and not k.startswith(tuple(skip))}
@@ -551,6 +557,17 @@ def _load_init(model: EchoTrack, speech: SpeechAux | None, source: Path, skip: t
     if verbose:
         print(f"--init-from {path}: {len(loaded)} of {len(own)} tensors loaded; fresh: "
               f"{sorted({k.split('.')[0] for k in own if k not in loaded})}")
+
+
+def replays_source_clips(state: dict, cfg: EchoTrackConfig, clips_per_epoch: int | None) -> bool:
+    """Whether a run fine-tuned from ``state`` (a checkpoint or ``model.pt``) would see the clips its source
+    saw, in the same order: the epoch order (:func:`_epoch_order`) is a function of ``train.seed``, the epoch,
+    the dataset and the epoch size, so the same seed and epoch size on the same data repeat it. The data is
+    not recorded in a checkpoint; a source without a recorded epoch size (``model.pt``) counts as the same."""
+    source_seed = state.get("config", {}).get("train", {}).get("seed")
+    if source_seed != cfg.train.seed:
+        return False
+    return "clips_per_epoch" not in state or state["clips_per_epoch"] == clips_per_epoch
 
 
 def _speech_warmup(model: EchoTrack, speech: SpeechAux, dataset, cfg: EchoTrackConfig, options: TrainOptions,
@@ -602,7 +619,10 @@ def weights_file(run_or_weights: str | Path) -> Path:
     path = Path(run_or_weights)
     weights = path / WEIGHTS if path.is_dir() else path
     if not weights.exists():
-        raise FileNotFoundError(f"no trained weights at {weights}")
+        hint = ""
+        if path.is_dir() and (path / CHECKPOINT).exists():  # a run cut short, or a speech stage's run directory
+            hint = f" (the run has a checkpoint: pass {path / CHECKPOINT} to use its latest weights)"
+        raise FileNotFoundError(f"no trained weights at {weights}{hint}")
     return weights
 
 

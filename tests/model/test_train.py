@@ -101,6 +101,15 @@ def test_resume_without_checkpoint_is_a_clear_error(tmp_path, synth_data):
         train(None, TrainOptions(data_dir=synth_data, out_dir=tmp_path / "none", resume=True))
 
 
+def test_a_run_without_final_weights_is_a_clear_error_that_points_at_its_checkpoint(tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"no trained weights at .*model\.pt$"):
+        train_mod.weights_file(tmp_path)
+    (tmp_path / "checkpoint.pt").write_bytes(b"")  # e.g. a speech stage's run directory: no model.pt yet
+    with pytest.raises(FileNotFoundError, match=r"model\.pt \(the run has a checkpoint: pass .*checkpoint\.pt"):
+        train_mod.weights_file(tmp_path)
+    assert train_mod.weights_file(tmp_path / "checkpoint.pt") == tmp_path / "checkpoint.pt"
+
+
 def test_data_parallel_with_torchrun_two_processes(synth_data, tmp_path):
     cfg_path = tmp_path / "tiny.json"
     _cfg().to_json(cfg_path)
@@ -154,7 +163,8 @@ def test_init_from_warns_when_the_source_has_another_architecture(synth_data, tm
               TrainOptions(out_dir=tmp_path / "logmel", init_from=source, **opts))
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)  # the same architecture: no warning
-        train(_cfg().replace(**{"train.lr": 1e-5}), TrainOptions(out_dir=tmp_path / "same", init_from=source, **opts))
+        train(_cfg().replace(**{"train.lr": 1e-5, "train.seed": 43}),
+              TrainOptions(out_dir=tmp_path / "same", init_from=source, **opts))
     assert train_mod.architecture_differences({"heads": {"refer_box_grid": 0, "prior_prob": 0.01}},
                                               {"heads": {"refer_box_grid": 3, "prior_prob": 0.1}}) == [
         "heads.refer_box_grid (there 0, here 3)"]
@@ -162,6 +172,24 @@ def test_init_from_warns_when_the_source_has_another_architecture(synth_data, tm
     assert train_mod.architecture_differences({"heads": {}}, {"heads": {"refer_motion": False}}) == []
     assert train_mod.architecture_differences({"heads": {}}, {"heads": {"refer_motion": True}}) == [
         "heads.refer_motion (there False, here True)"]
+
+
+def test_init_from_warns_when_the_run_would_replay_the_source_clips(synth_data, tmp_path):
+    """The epoch order depends on the seed, the epoch and the epoch size only: fine-tuning the bundle with its
+    own seed and epoch size on its data sees the very clips it was trained on, in the same order."""
+    opts = dict(data_dir=synth_data, epochs=1, progress=False)
+    source = train(_cfg(), TrainOptions(out_dir=tmp_path / "src", clips_per_epoch=2, **opts))
+    with pytest.warns(UserWarning, match=r"same train\.seed \(42\) and epoch size.*--set train\.seed=N"):
+        train(_cfg(), TrainOptions(out_dir=tmp_path / "again", init_from=source, clips_per_epoch=2, **opts))
+    for other, clips in (({"train.seed": 7}, 2), ({}, 3)):  # another seed, or another epoch size: new orders
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", UserWarning)
+            train(_cfg().replace(**other), TrainOptions(out_dir=tmp_path / f"other{clips}", init_from=source,
+                                                        clips_per_epoch=clips, **opts))
+    assert train_mod._epoch_order(40, 0, 42, 2) != train_mod._epoch_order(40, 0, 7, 2)
+    bundle_like = {"config": _cfg().to_dict()}  # a model.pt: no epoch size recorded
+    assert train_mod.replays_source_clips(bundle_like, _cfg(), 750)
+    assert not train_mod.replays_source_clips(bundle_like, _cfg().replace(**{"train.seed": 43}), 750)
 
 
 def test_attribute_aux_trains_its_heads_and_resumes(synth_data, tmp_path):
