@@ -1,8 +1,15 @@
-"""Fixtures shared by the test packages: a tiny text-mode model exported to ONNX once per session (the
-export, engine and service tests all use it; the dynamo exporter is the slow part)."""
+"""Fixtures shared by the test packages: the tiny spoken-query model and a tiny text-mode model, each
+exported to ONNX once per session (the export, engine, service and bench tests use them; the dynamo
+exporter is the slow part: ~30 s for a tiny decoder graph on 2 cores); ``export_under_config`` serves the
+same graphs under other tracker thresholds without exporting again, and ``export_reusing`` exports a
+variant of a model that copies the graphs it shares with it."""
 
 from __future__ import annotations
 
+import json
+import os
+import shutil
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -70,3 +77,103 @@ def tiny_text_export(tmp_path_factory, own_score_thresholds):
     export_model(model, cfg, root / "onnx", source_checkpoint=checkpoint)
     return SimpleNamespace(model=model, cfg=cfg, dir=root / "onnx", checkpoint=checkpoint, data=data,
                            frames=frames, sentences=sentences)
+
+
+@pytest.fixture(scope="session")
+def tiny_audio_export(tmp_path_factory):
+    """The tiny preset's untrained spoken-query model (``torch.manual_seed(0)``, the preset's config) saved as
+    ``model.pt`` and exported to ONNX. Shared by the session: a test must not change its model or files."""
+    torch = pytest.importorskip("torch")
+    from echotrack.config import load_config
+    from export.onnx_export import export_model
+    from model.echotrack import build_echotrack
+
+    root = tmp_path_factory.mktemp("audio-model")
+    torch.manual_seed(0)
+    cfg = load_config("tiny")
+    model = build_echotrack(cfg).eval()
+    checkpoint = root / "model.pt"
+    torch.save({"config": cfg.to_dict(), "model": model.state_dict()}, checkpoint)
+    manifest_path = export_model(model, cfg, root / "onnx", source_checkpoint=checkpoint)
+    return SimpleNamespace(model=model, cfg=cfg, dir=root / "onnx", checkpoint=checkpoint,
+                           manifest=json.loads(manifest_path.read_text()))
+
+
+@pytest.fixture(scope="session")
+def export_under_config():
+    """``export_under_config(export, cfg, dest) -> SimpleNamespace(model, cfg, dir, checkpoint, manifest)``:
+    ``export`` (a fixture's exported model) under ``cfg``, a config that changes nothing in the graphs (the
+    tracker's thresholds): ``dest/model.pt`` saved with the same weights and ``cfg``, and the ONNX files copied
+    to ``dest/onnx`` with the manifest's config, thresholds and source checkpoint rewritten, as
+    ``export_model(model, cfg, dest / "onnx", source_checkpoint=dest / "model.pt")`` would write them."""
+
+    def under(export, cfg, dest: Path) -> SimpleNamespace:
+        import torch
+
+        from export.manifest import file_sha256, write_manifest
+
+        graphs_of = lambda c: {k: v for k, v in c.to_dict().items() if k != "tracker"}  # noqa: E731
+        if graphs_of(cfg) != graphs_of(export.cfg):
+            raise ValueError("export_under_config changes only the tracker's settings; export the model instead")
+        dest = Path(dest)
+        dest.mkdir(parents=True, exist_ok=True)
+        checkpoint = dest / "model.pt"
+        torch.save({"config": cfg.to_dict(), "model": export.model.state_dict()}, checkpoint)
+        onnx_dir = dest / "onnx"
+        shutil.copytree(export.dir, onnx_dir)
+        manifest = {**export.manifest, "config": cfg.to_dict(), "thresholds": cfg.to_dict()["tracker"],
+                    "source_checkpoint": {"path": os.path.relpath(checkpoint, onnx_dir),
+                                          "sha256": file_sha256(checkpoint)}}
+        write_manifest(manifest, onnx_dir)
+        return SimpleNamespace(model=export.model, cfg=cfg, dir=onnx_dir, checkpoint=checkpoint, manifest=manifest)
+
+    return under
+
+
+@pytest.fixture(scope="session")
+def export_reusing():
+    """``export_reusing(model, cfg, out, source, reuse) -> out / "onnx"``: ``export_model(model, cfg, out /
+    "onnx", source_checkpoint=out / "model.pt")`` (the checkpoint saved first) that copies ``source``'s files
+    for the graphs named in ``reuse`` instead of exporting them: a variant whose weights and inputs in those
+    graphs are ``source``'s. Only a test that compares the variant's tracks or outputs with PyTorch's (which
+    proves the copies right) should use it."""
+
+    def export(model, cfg, out: Path, source, reuse: set[str]) -> Path:
+        import torch
+
+        from export import onnx_export
+
+        real = onnx_export.export_graph
+
+        def export_graph(spec, path):
+            return Path(shutil.copy(source.dir / spec.file, path)) if spec.name in reuse else real(spec, path)
+
+        checkpoint = Path(out) / "model.pt"
+        checkpoint.parent.mkdir(parents=True, exist_ok=True)
+        torch.save({"config": cfg.to_dict(), "model": model.state_dict()}, checkpoint)
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setattr(onnx_export, "export_graph", export_graph)
+            onnx_export.export_model(model, cfg, Path(out) / "onnx", source_checkpoint=checkpoint)
+        return Path(out) / "onnx"
+
+    return export
+
+
+@pytest.fixture(scope="session")
+def tiny_pixel_export(tmp_path_factory, tiny_audio_export, export_reusing):
+    """``tiny_audio_export`` with a refer head on the pixels (``heads.refer_box_grid = 3``,
+    ``refer_box_source = "image"``): its weights, and a box descriptor that has learned something (its last
+    layer starts at zero); the decoder graph is exported, the other three are ``tiny_audio_export``'s."""
+    torch = pytest.importorskip("torch")
+    from model.echotrack import build_echotrack
+
+    cfg = tiny_audio_export.cfg.replace(**{"heads.refer_box_grid": 3, "heads.refer_box_source": "image"})
+    torch.manual_seed(2)
+    model = build_echotrack(cfg).eval()
+    model.load_state_dict(tiny_audio_export.model.state_dict(), strict=False)
+    with torch.no_grad():
+        torch.nn.init.normal_(model.box_descriptor.mlp.layers[-1].weight, std=0.5)
+    root = tmp_path_factory.mktemp("pixel-model")
+    onnx_dir = export_reusing(model, cfg, root, tiny_audio_export, reuse={"audio_encoder", "backbone", "fusion"})
+    return SimpleNamespace(model=model, cfg=cfg, dir=onnx_dir, checkpoint=root / "model.pt",
+                           manifest=json.loads((onnx_dir / "manifest.json").read_text()))

@@ -4,15 +4,15 @@ statistics against closed forms, the GEMM peak's FLOP count, and the CLI wiring.
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
 import torch
 
 from echotrack.cli import build_parser
-from echotrack.config import load_config
+from export import onnx_export
 from export.bench import BenchModel, BenchOptions, _count_flops, latency_stats, run_bench
-from model.echotrack import build_echotrack
 
 
 def test_latency_stats_closed_form():
@@ -46,10 +46,19 @@ def test_cli_parses_bench():
     assert build_parser().parse_args(["bench", "--config", "tiny", "--no-spin"]).spin is False
 
 
-def test_run_bench_tiny(tmp_path):
-    cfg = load_config("tiny")
-    torch.manual_seed(0)
-    bm = BenchModel(build_echotrack(cfg).eval(), cfg, "random init (tiny)")
+def test_run_bench_tiny(tmp_path, tiny_audio_export, monkeypatch):
+    """On the session's tiny export (tests/conftest.py): the bench's own export of the eager model copies those
+    files (the export is tested in test_export.py), so the eager and ONNX runs share weights as in a real run."""
+    exports = []
+
+    def export_copy(model, cfg, out_dir, int8=False, source_checkpoint=None):
+        assert model is tiny_audio_export.model and cfg == tiny_audio_export.cfg and not int8
+        exports.append(shutil.copytree(tiny_audio_export.dir, out_dir))
+        return out_dir / "manifest.json"
+
+    monkeypatch.setattr(onnx_export, "export_model", export_copy)
+    cfg = tiny_audio_export.cfg
+    bm = BenchModel(tiny_audio_export.model, cfg, "random init (tiny)")
     options = BenchOptions(backends=("torch", "onnx"), threads=(1,), frames=3, warmup=1, audio_reps=2,
                            scaling_frames=2, resolutions_hw=((64, 96),), tracks=(0, 5), audio_seconds=(1.0, 2.0),
                            queries=(1, 2), spin=False)
@@ -85,3 +94,4 @@ def test_run_bench_tiny(tmp_path):
     assert "| torch | 1 |" in markdown and "| onnx | 1 |" in markdown
     assert (tmp_path / "bench.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert report["fps"] == saved["fps"]
+    assert len(exports) == 1 and set(saved["export_s"]) == {"onnx"}  # the 64x96 scaling point reuses it

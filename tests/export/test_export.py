@@ -2,7 +2,7 @@
 on random and on real Echo-Synth inputs, the checker, the manifest, int8 and the CLI wiring; for a
 text-mode model the text encoder graph (``tiny_text_export``, tests/conftest.py) and the tokenizer check.
 
-One tiny model is exported once for the module (the dynamo exporter takes ~20 s on 2 cores).
+The tiny model is the session's ``tiny_audio_export`` (tests/conftest.py), exported once for the whole run.
 """
 
 from __future__ import annotations
@@ -32,15 +32,10 @@ TOL = 1e-4
 
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory):
+def exported(tmp_path_factory, tiny_audio_export):
+    """The session's tiny spoken-query export (tests/conftest.py) and two real Echo-Synth frames and a query."""
     root = tmp_path_factory.mktemp("export")
-    torch.manual_seed(0)
-    cfg = load_config("tiny")
-    model = build_echotrack(cfg).eval()
-    checkpoint = root / "model.pt"
-    torch.save({"config": cfg.to_dict(), "model": model.state_dict()}, checkpoint)
-    out = root / "onnx"
-    manifest_path = export_model(model, cfg, out, source_checkpoint=checkpoint)
+    cfg, model = tiny_audio_export.cfg, tiny_audio_export.model
     data = root / "synth"
     generate(data, num_videos=1, num_frames=2, seed=11, voices=["en-US"], speeds=[1.0], snr_db=[None],
              size_hw=(64, 96), progress=False)
@@ -49,8 +44,8 @@ def exported(tmp_path_factory):
     frames = [read_image(layout.image_path(seq.video, f)) for f in range(2)]
     i = cfg.input
     images = [preprocess_rgb(f, (i.image_height, i.image_width), i.pixel_mean, i.pixel_std)[None] for f in frames]
-    return SimpleNamespace(cfg=cfg, model=model, dir=out, manifest=json.loads(manifest_path.read_text()),
-                           checkpoint=checkpoint, wave=load_audio(seq.audio_path), images=images)
+    return SimpleNamespace(cfg=cfg, model=model, dir=tiny_audio_export.dir, manifest=tiny_audio_export.manifest,
+                           checkpoint=tiny_audio_export.checkpoint, wave=load_audio(seq.audio_path), images=images)
 
 
 def _run(exported, name: str, **feeds) -> list[np.ndarray]:
@@ -172,17 +167,22 @@ def test_decoder_matches_pytorch_on_two_real_frames_with_carried_tracks(exported
 
 
 @pytest.mark.parametrize("source", ["fused", "image"])
-def test_decoder_with_the_box_descriptor_matches_pytorch(exported, tmp_path, source):
+def test_decoder_with_the_box_descriptor_matches_pytorch(exported, tmp_path, source, request):
     """``heads.refer_box_grid``: the refer head's box samples (grid_sample on the fused stride-8 map, or on
     the frame itself with ``refer_box_source = "image"``, at each query's box, a dynamic number of boxes)
-    export with the decoder; the image descriptor's graph takes the frame as its last input."""
-    torch.manual_seed(1)
-    cfg = exported.cfg.replace(**{"heads.refer_box_grid": 2, "heads.refer_box_source": source})
-    model = build_echotrack(cfg).eval()
-    with torch.no_grad():  # a descriptor that has learned something (its last layer starts at zero)
-        torch.nn.init.normal_(model.box_descriptor.mlp.layers[-1].weight, std=0.5)
-    spec = next(s for s in onnx_export.graph_specs(model, cfg) if s.name == "decoder")
-    path = onnx_export.export_graph(spec, tmp_path / spec.file)
+    export with the decoder; the image descriptor's graph takes the frame as its last input (the session's
+    ``tiny_pixel_export``, tests/conftest.py, which the engine's tests run too)."""
+    if source == "image":
+        pixel = request.getfixturevalue("tiny_pixel_export")
+        model, path = pixel.model, pixel.dir / pixel.manifest["graphs"]["decoder"]["file"]
+    else:
+        torch.manual_seed(1)
+        cfg = exported.cfg.replace(**{"heads.refer_box_grid": 2, "heads.refer_box_source": source})
+        model = build_echotrack(cfg).eval()
+        with torch.no_grad():  # a descriptor that has learned something (its last layer starts at zero)
+            torch.nn.init.normal_(model.box_descriptor.mlp.layers[-1].weight, std=0.5)
+        spec = next(s for s in onnx_export.graph_specs(model, cfg) if s.name == "decoder")
+        path = onnx_export.export_graph(spec, tmp_path / spec.file)
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     assert [i.name for i in session.get_inputs()][-1] == ("image" if source == "image" else "track_boxes_cxcywh")
     audio, mask = (t.numpy() for t in _torch_audio(model, exported.wave))

@@ -22,9 +22,7 @@ import torch
 
 from echotrack.audio import load_audio
 from echotrack.cli import build_parser
-from echotrack.config import load_config
 from echotrack.preprocess import read_image
-from export.onnx_export import export_model
 from model.data.datasets import detect_layout, list_sequences
 from model.data.synth import generate
 from model.echotrack import TrackQueries, build_echotrack
@@ -36,7 +34,9 @@ NUM_FRAMES = 4
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory, own_score_thresholds):
+def setup(tmp_path_factory, own_score_thresholds, tiny_audio_export, export_under_config):
+    """The session's tiny spoken-query export (tests/conftest.py) under its own-score thresholds, a 4-frame
+    Echo-Synth clip and three of its spoken queries."""
     root = tmp_path_factory.mktemp("engine")
     data = root / "synth"
     generate(data, num_videos=1, num_frames=NUM_FRAMES, seed=3, voices=["en-US"], speeds=[1.0], snr_db=[None],
@@ -45,15 +45,14 @@ def setup(tmp_path_factory, own_score_thresholds):
     layout = detect_layout(data)
     frames = [read_image(layout.image_path(sequences[0].video, f)) for f in range(NUM_FRAMES)]
     waves = [load_audio(s.audio_path) for s in sequences[:3]]
-    torch.manual_seed(0)
-    base = load_config("tiny")
-    model = build_echotrack(base).eval()
-    cfg = base.replace(**own_score_thresholds(model, base, frames[0], (torch.from_numpy(waves[0])[None], None)))
-    checkpoint = root / "model.pt"
-    torch.save({"config": cfg.to_dict(), "model": model.state_dict()}, checkpoint)
-    export_model(model, cfg, root / "onnx", source_checkpoint=checkpoint)
-    return SimpleNamespace(model=model, cfg=cfg, dir=root / "onnx", engine=Engine(root / "onnx", threads=2),
-                           data=data, frames=frames, waves=waves, checkpoint=checkpoint)
+    model, base = tiny_audio_export.model, tiny_audio_export.cfg
+    thresholds = own_score_thresholds(model, base, frames[0], (torch.from_numpy(waves[0])[None], None))
+    cfg = base.replace(**thresholds)
+    export = export_under_config(tiny_audio_export, cfg, root)
+    return SimpleNamespace(model=model, cfg=cfg, thresholds=thresholds, dir=export.dir,
+                           engine=Engine(export.dir, threads=2),
+                           data=data, frames=frames, waves=waves, checkpoint=export.checkpoint)
+
 
 
 def _assert_same_tracks(torch_tracker: TorchTracker, stream, frames: list[np.ndarray], keys: list[str]) -> None:
@@ -90,18 +89,14 @@ def test_engine_tracks_equal_the_pytorch_tracker(setup):
     _assert_same_tracks(torch_tracker, stream, setup.frames, keys)
 
 
-def test_a_refer_head_on_the_pixels_tracks_like_the_pytorch_tracker(setup, tmp_path):
-    """``heads.refer_box_source = "image"``: the engine feeds the preprocessed frame to the decoder graph as
-    well, and its tracks equal PyTorch's; an engine that found no ``image`` input would refuse the graph."""
-    cfg = setup.cfg.replace(**{"heads.refer_box_grid": 3, "heads.refer_box_source": "image"})
-    torch.manual_seed(2)
-    model = build_echotrack(cfg).eval()
-    model.load_state_dict(setup.model.state_dict(), strict=False)
-    with torch.no_grad():  # a descriptor that has learned something (its last layer starts at zero)
-        torch.nn.init.normal_(model.box_descriptor.mlp.layers[-1].weight, std=0.5)
-    checkpoint = tmp_path / "model.pt"
-    torch.save({"config": cfg.to_dict(), "model": model.state_dict()}, checkpoint)
-    export_model(model, cfg, tmp_path / "onnx", source_checkpoint=checkpoint)
+def test_a_refer_head_on_the_pixels_tracks_like_the_pytorch_tracker(setup, tiny_pixel_export, export_under_config,
+                                                                   tmp_path):
+    """``heads.refer_box_source = "image"`` (``tiny_pixel_export``, tests/conftest.py): the engine feeds the
+    preprocessed frame to the decoder graph as well, and its tracks equal PyTorch's; an engine that found no
+    ``image`` input would refuse the graph."""
+    model = tiny_pixel_export.model
+    cfg = tiny_pixel_export.cfg.replace(**setup.thresholds)
+    export_under_config(tiny_pixel_export, cfg, tmp_path)
     engine = Engine(tmp_path / "onnx", threads=2)
     assert [i.name for i in engine.sessions["decoder"].get_inputs()][-1] == "image"
     torch_tracker = TorchTracker(model, cfg)
@@ -117,7 +112,7 @@ def test_a_refer_head_on_the_pixels_tracks_like_the_pytorch_tracker(setup, tmp_p
         Engine(plain, threads=1, verify=False)  # (the copied decoder's hash differs from the manifest's)
 
 
-def test_a_stride_4_decoder_level_exports_and_tracks_like_the_pytorch_tracker(setup, tmp_path):
+def test_a_stride_4_decoder_level_exports_and_tracks_like_the_pytorch_tracker(setup, tmp_path, export_reusing):
     """``transformer.fine_level``: the backbone graph's second output is the stride-4 ``fine_map`` and the
     decoder graph takes it after the track inputs, both within 1e-4 of PyTorch; the engine feeds it to every
     query's decoder and its tracks equal PyTorch's; a backbone graph without it is refused."""
@@ -128,9 +123,7 @@ def test_a_stride_4_decoder_level_exports_and_tracks_like_the_pytorch_tracker(se
     with torch.no_grad():  # a level that has been learned (its gates start at zero)
         for layer in model.transformer.decoder.layers:
             torch.nn.init.normal_(layer.fine_gate, std=0.5)
-    checkpoint = tmp_path / "model.pt"
-    torch.save({"config": cfg.to_dict(), "model": model.state_dict()}, checkpoint)
-    export_model(model, cfg, tmp_path / "onnx", source_checkpoint=checkpoint)
+    export_reusing(model, cfg, tmp_path, setup, reuse={"audio_encoder", "fusion"})  # (tests/conftest.py)
     engine = Engine(tmp_path / "onnx", threads=2)
     assert [o.name for o in engine.sessions["backbone"].get_outputs()] == ["visual_tokens", "fine_map"]
     assert [i.name for i in engine.sessions["decoder"].get_inputs()][-1] == "fine_map"

@@ -156,24 +156,19 @@ def test_load_script_keeps_every_run_of_a_repeated_stream_count(tmp_path):
 
 # ---- end to end on a real exported (untrained, tiny) model --------------------------------------------
 @pytest.fixture(scope="module")
-def tiny_export(tmp_path_factory):
-    """A tiny model exported to ONNX with thresholds at 0, so that the untrained model's queries all
-    become tracks (the tracks are not meaningful; the protocol and the ID bookkeeping are), and a
-    4-frame Echo-Synth clip with its spoken expression."""
-    pytest.importorskip("torch")
-    export = pytest.importorskip("export.onnx_export")
-    from echotrack.config import load_config
+def tiny_export(tmp_path_factory, tiny_audio_export, export_under_config):
+    """The session's tiny exported model (tests/conftest.py) with thresholds at 0, so that the untrained
+    model's queries all become tracks (the tracks are not meaningful; the protocol and the ID bookkeeping
+    are), and a 4-frame Echo-Synth clip with its spoken expression."""
     from model.data.synth import generate
-    from model.echotrack import build_echotrack
 
     root = tmp_path_factory.mktemp("e2e")
-    cfg = load_config("tiny").replace(**{"tracker.det_threshold": 0.0, "tracker.keep_threshold": 0.0,
-                                         "tracker.refer_threshold": 0.0, "tracker.max_tracks": 4})
-    model = build_echotrack(cfg).eval()
-    export.export_model(model, cfg, root / "model")
+    cfg = tiny_audio_export.cfg.replace(**{"tracker.det_threshold": 0.0, "tracker.keep_threshold": 0.0,
+                                           "tracker.refer_threshold": 0.0, "tracker.max_tracks": 4})
+    export = export_under_config(tiny_audio_export, cfg, root / "model")
     generate(root / "synth", num_videos=1, num_frames=4, seed=1, voices=["en-US"], speeds=[1.0], snr_db=[None],
              size_hw=(64, 96), progress=False)
-    return root / "model", root / "synth"
+    return export.dir, root / "synth"
 
 
 @pytest.mark.slow
