@@ -54,7 +54,6 @@ def setup(tmp_path_factory, own_score_thresholds, tiny_audio_export, export_unde
                            data=data, frames=frames, waves=waves, checkpoint=export.checkpoint)
 
 
-
 def _assert_same_tracks(torch_tracker: TorchTracker, stream, frames: list[np.ndarray], keys: list[str]) -> None:
     """Frame by frame: the engine stream's tracks equal the PyTorch tracker's (IDs, boxes within 0.5 px,
     scores within 1e-4, the number of carried track queries), and tracks exist and keep their IDs."""
