@@ -18,6 +18,30 @@ import pytest
 NUM_TEXT_FRAMES = 4
 
 
+def _save_and_export(model, cfg, root: Path, reuse_from: Path | None = None,
+                     reuse: frozenset[str] = frozenset()) -> Path:
+    """Save ``root/model.pt`` (``{"config", "model"}``, what ``load_trained`` reads) and export it into
+    ``root/onnx`` with ``export_model``; the graphs named in ``reuse`` are copied from ``reuse_from`` instead
+    of exported. Returns ``root/onnx``."""
+    import torch
+
+    from export import onnx_export
+
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    checkpoint = root / "model.pt"
+    torch.save({"config": cfg.to_dict(), "model": model.state_dict()}, checkpoint)
+    real = onnx_export.export_graph
+
+    def export_graph(spec, path):
+        return Path(shutil.copy(reuse_from / spec.file, path)) if spec.name in reuse else real(spec, path)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(onnx_export, "export_graph", export_graph)
+        onnx_export.export_model(model, cfg, root / "onnx", source_checkpoint=checkpoint)
+    return root / "onnx"
+
+
 @pytest.fixture(scope="session")
 def own_score_thresholds():
     """``thresholds(model, cfg, rgb, query_inputs) -> {"tracker.*": value}``: tracker thresholds at
@@ -54,7 +78,6 @@ def tiny_text_export(tmp_path_factory, own_score_thresholds):
     torch = pytest.importorskip("torch")
     from echotrack.config import load_config
     from echotrack.preprocess import read_image
-    from export.onnx_export import export_model
     from model.data.datasets import detect_layout, list_sequences
     from model.data.synth import generate
     from model.echotrack import build_echotrack
@@ -72,10 +95,8 @@ def tiny_text_export(tmp_path_factory, own_score_thresholds):
     model = build_echotrack(base).eval()
     cfg = base.replace(**own_score_thresholds(model, base, frames[0],
                                               tuple(model.query_encoder.tokenize(sentences[:1]))))
-    checkpoint = root / "model.pt"
-    torch.save({"config": cfg.to_dict(), "model": model.state_dict()}, checkpoint)
-    export_model(model, cfg, root / "onnx", source_checkpoint=checkpoint)
-    return SimpleNamespace(model=model, cfg=cfg, dir=root / "onnx", checkpoint=checkpoint, data=data,
+    onnx_dir = _save_and_export(model, cfg, root)
+    return SimpleNamespace(model=model, cfg=cfg, dir=onnx_dir, checkpoint=root / "model.pt", data=data,
                            frames=frames, sentences=sentences)
 
 
@@ -85,18 +106,15 @@ def tiny_audio_export(tmp_path_factory):
     ``model.pt`` and exported to ONNX. Shared by the session: a test must not change its model or files."""
     torch = pytest.importorskip("torch")
     from echotrack.config import load_config
-    from export.onnx_export import export_model
     from model.echotrack import build_echotrack
 
     root = tmp_path_factory.mktemp("audio-model")
     torch.manual_seed(0)
     cfg = load_config("tiny")
     model = build_echotrack(cfg).eval()
-    checkpoint = root / "model.pt"
-    torch.save({"config": cfg.to_dict(), "model": model.state_dict()}, checkpoint)
-    manifest_path = export_model(model, cfg, root / "onnx", source_checkpoint=checkpoint)
-    return SimpleNamespace(model=model, cfg=cfg, dir=root / "onnx", checkpoint=checkpoint,
-                           manifest=json.loads(manifest_path.read_text()))
+    onnx_dir = _save_and_export(model, cfg, root)
+    return SimpleNamespace(model=model, cfg=cfg, dir=onnx_dir, checkpoint=root / "model.pt",
+                           manifest=json.loads((onnx_dir / "manifest.json").read_text()))
 
 
 @pytest.fixture(scope="session")
@@ -139,22 +157,7 @@ def export_reusing():
     proves the copies right) should use it."""
 
     def export(model, cfg, out: Path, source, reuse: set[str]) -> Path:
-        import torch
-
-        from export import onnx_export
-
-        real = onnx_export.export_graph
-
-        def export_graph(spec, path):
-            return Path(shutil.copy(source.dir / spec.file, path)) if spec.name in reuse else real(spec, path)
-
-        checkpoint = Path(out) / "model.pt"
-        checkpoint.parent.mkdir(parents=True, exist_ok=True)
-        torch.save({"config": cfg.to_dict(), "model": model.state_dict()}, checkpoint)
-        with pytest.MonkeyPatch.context() as patch:
-            patch.setattr(onnx_export, "export_graph", export_graph)
-            onnx_export.export_model(model, cfg, Path(out) / "onnx", source_checkpoint=checkpoint)
-        return Path(out) / "onnx"
+        return _save_and_export(model, cfg, out, reuse_from=source.dir, reuse=frozenset(reuse))
 
     return export
 
