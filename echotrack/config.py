@@ -311,6 +311,8 @@ class TrackerConfig:
     refer_momentum: float = 0.0  # > 0: a track's refer score is a moving average (echotrack/tracking.py)
     # class score for a live track to be reported; None: det_threshold (MOTR). Between keep and det: hysteresis
     report_threshold: float | None = None
+    # < 1: a reported track overlapping an older reported one by IoU above this is not reported (a duplicate)
+    report_overlap_iou: float = 1.0
 
     def validate(self, prefix: str = "tracker") -> None:
         _unit_interval(prefix, self, "det_threshold", "refer_threshold", "keep_threshold")
@@ -321,6 +323,8 @@ class TrackerConfig:
                       f"got {self.report_threshold!r}")
         if not isinstance(self.refer_momentum, (int, float)) or not 0.0 <= self.refer_momentum < 1.0:
             _fail(f"{prefix}.refer_momentum", f"must be in [0, 1), got {self.refer_momentum!r}")
+        if not isinstance(self.report_overlap_iou, (int, float)) or not 0.0 < self.report_overlap_iou <= 1.0:
+            _fail(f"{prefix}.report_overlap_iou", f"must be in (0, 1], got {self.report_overlap_iou!r}")
         _positive(prefix, self, "miss_tolerance_frames", "max_tracks")
 
 

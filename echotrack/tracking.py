@@ -17,6 +17,11 @@ Rules (paper Sec. 5.2; MOTR's runtime tracker, as in the reference code):
   the track's exponential moving average ``s_t = m s_(t-1) + (1 - m) r_t``, started at the birth
   frame's ``r``: one frame's doubt about a tracked object no longer flips it out of the referred set,
   while a change that lasts (a car that starts turning) still does, after about ``1 / (1 - m)`` frames.
+- optionally (``report_overlap_iou < 1``; off, the paper's rule, by default) a reported track whose box
+  overlaps an older reported track's box of the same frame by IoU ``> report_overlap_iou`` is dropped from
+  that frame's report: two track queries that follow one object (a detect query born on an object already
+  tracked, or a track drifted onto its neighbour) are reported once, under the older ID. Both tracks
+  live on; only the report changes.
 
 Track queries of every live track (referred or not) are carried to the next frame, so an object
 keeps its ID when the sentence starts or stops applying to it (a car that starts turning left).
@@ -80,16 +85,20 @@ class ReferFilter:
     A track is reported when its class score is ``> report_threshold`` and its refer score ``>
     refer_threshold``; with ``refer_momentum = m > 0`` that refer score is the track's moving average
     ``s_t = m s_(t-1) + (1 - m) r_t``, started at the birth frame's ``r``. The averages of tracks that are
-    no longer observed are dropped.
+    no longer observed are dropped. With ``report_overlap_iou < 1``, of the tracks that pass, one whose box
+    overlaps an older one's (a smaller ID: IDs count up) by IoU ``> report_overlap_iou`` is not reported.
     """
 
     def __init__(self, report_threshold: float = 0.7, refer_threshold: float = 0.5,
-                 refer_momentum: float = 0.0) -> None:
+                 refer_momentum: float = 0.0, report_overlap_iou: float = 1.0) -> None:
         if not 0.0 <= refer_momentum < 1.0:
             raise ValueError(f"refer_momentum must be in [0, 1), got {refer_momentum}")
+        if not 0.0 < report_overlap_iou <= 1.0:
+            raise ValueError(f"report_overlap_iou must be in (0, 1], got {report_overlap_iou}")
         self.report_threshold = report_threshold
         self.refer_threshold = refer_threshold
         self.refer_momentum = refer_momentum
+        self.report_overlap_iou = report_overlap_iou
         self._smoothed: dict[int, float] = {}
 
     def __call__(self, observations: list[TrackObservation]) -> list[ReferredTrack]:
@@ -103,11 +112,34 @@ class ReferFilter:
             if obs.score > self.report_threshold and s > self.refer_threshold:
                 referred.append(ReferredTrack(obs.track_id, obs.box_cxcywh.copy(), obs.score, s))
         self._smoothed = smoothed
+        if self.report_overlap_iou < 1.0 and len(referred) > 1:
+            referred = _drop_overlapping(referred, self.report_overlap_iou)
         return referred
 
     def smoothed(self, track_id: int) -> float:
         """The refer score that decided for ``track_id`` in the last frame (0 if it was not observed)."""
         return self._smoothed.get(track_id, 0.0)
+
+
+def _drop_overlapping(referred: list[ReferredTrack], max_iou: float) -> list[ReferredTrack]:
+    """``referred`` (in its order) without each track whose box overlaps an older kept one's by IoU > ``max_iou``."""
+    iou = iou_matrix(*(2 * [np.stack([r.box_cxcywh for r in referred])]))
+    kept: list[int] = []
+    for i in sorted(range(len(referred)), key=lambda k: referred[k].track_id):  # oldest first
+        if all(iou[i, j] <= max_iou for j in kept):
+            kept.append(i)
+    return [referred[i] for i in sorted(kept)]
+
+
+def iou_matrix(a_cxcywh: np.ndarray, b_cxcywh: np.ndarray) -> np.ndarray:
+    """``[A, B]`` IoU of normalised ``cxcywh`` boxes."""
+    a, b = box_cxcywh_to_xyxy_px(a_cxcywh, (1, 1)), box_cxcywh_to_xyxy_px(b_cxcywh, (1, 1))
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.prod(np.clip(rb - lt, 0, None), axis=2)
+    area_a = np.prod(a[:, 2:] - a[:, :2], axis=1)
+    area_b = np.prod(b[:, 2:] - b[:, :2], axis=1)
+    return inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-12)
 
 
 def replay(observations: list[list[TrackObservation]], refer_filter: ReferFilter) -> list[list[ReferredTrack]]:
@@ -149,6 +181,8 @@ class TrackLifecycle:
         id_counter: source of new IDs; inject one to share a counter, default counts from 1.
         report_threshold: class score (strictly above) for a live track to be reported; None (MOTR's
             rule) means ``det_threshold``. Must lie in ``[keep_threshold, 1]``.
+        report_overlap_iou: a reported track overlapping an older reported one by IoU above this is not
+            reported in that frame (a duplicate); 1 (the paper) reports every one.
     """
 
     def __init__(
@@ -161,6 +195,7 @@ class TrackLifecycle:
         id_counter: Iterator[int] | None = None,
         refer_momentum: float = 0.0,
         report_threshold: float | None = None,
+        report_overlap_iou: float = 1.0,
     ) -> None:
         if not 0.0 <= keep_threshold <= det_threshold <= 1.0:
             raise ValueError(
@@ -177,7 +212,7 @@ class TrackLifecycle:
         self.keep_threshold = keep_threshold
         self.miss_tolerance_frames = miss_tolerance_frames
         self.max_tracks = max_tracks
-        self.refer_filter = ReferFilter(report_threshold, refer_threshold, refer_momentum)
+        self.refer_filter = ReferFilter(report_threshold, refer_threshold, refer_momentum, report_overlap_iou)
         self._id_counter = id_counter if id_counter is not None else itertools.count(1)
         self.tracks: list[Track] = []  # one per carried track query, in query order
         self.last_step: LifecycleStep | None = None  # what step() decided last (its observations: replay)
@@ -194,6 +229,7 @@ class TrackLifecycle:
             id_counter=id_counter,
             refer_momentum=getattr(tracker_cfg, "refer_momentum", 0.0),
             report_threshold=getattr(tracker_cfg, "report_threshold", None),
+            report_overlap_iou=getattr(tracker_cfg, "report_overlap_iou", 1.0),
         )
 
     @property
@@ -203,7 +239,8 @@ class TrackLifecycle:
     def reset(self) -> None:
         self.tracks = []
         self.last_step = None
-        self.refer_filter = ReferFilter(self.report_threshold, self.refer_threshold, self.refer_momentum)
+        self.refer_filter = ReferFilter(self.report_threshold, self.refer_threshold, self.refer_momentum,
+                                        self.refer_filter.report_overlap_iou)
 
     @property
     def refer_threshold(self) -> float:

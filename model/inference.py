@@ -84,7 +84,7 @@ def mot_rows(frame: int, referred: list[ReferredTrack], image_wh: tuple[int, int
 
 
 def write_replayed(recorded: dict[str, dict], pred_dir, report_threshold: float, refer_threshold: float,
-                   refer_momentum: float) -> None:
+                   refer_momentum: float, report_overlap_iou: float = 1.0) -> None:
     """MOT files of ``predict_split(..., record=recorded)``'s sequences under another reporting rule: a
     fresh ``echotrack.tracking.ReferFilter`` with these settings replays each sequence's observations.
     Equal to a run with that rule (``tests/echotrack/test_tracking.py``, ``tests/model/test_inference.py``)."""
@@ -95,7 +95,7 @@ def write_replayed(recorded: dict[str, dict], pred_dir, report_threshold: float,
 
     for key, rec in recorded.items():
         rows = []
-        refer_filter = ReferFilter(report_threshold, refer_threshold, refer_momentum)
+        refer_filter = ReferFilter(report_threshold, refer_threshold, refer_momentum, report_overlap_iou)
         for frame, referred in enumerate(replay(rec["frames"], refer_filter)):
             rows += mot_rows(frame + 1, referred, rec["image_wh"])
         write_mot(Path(pred_dir) / f"{key}.txt", rows)

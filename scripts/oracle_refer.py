@@ -39,28 +39,12 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from echotrack.tracking import ReferFilter, ReferredTrack, TrackObservation, replay
+from echotrack.tracking import ReferFilter, ReferredTrack, TrackObservation, iou_matrix, replay
 from model.data.datasets import detect_layout, labels_to_boxes_cxcywh, list_sequences, read_labels
 from model.evaluation import evaluate_predictions_dir, write_mot
 from model.inference import mot_rows
 
 IOU_MATCH = 0.5
-
-
-def _xyxy(cxcywh: np.ndarray) -> np.ndarray:
-    b = np.asarray(cxcywh, dtype=np.float64).reshape(-1, 4)
-    return np.concatenate([b[:, :2] - b[:, 2:] / 2, b[:, :2] + b[:, 2:] / 2], axis=1)
-
-
-def iou_matrix(a_cxcywh: np.ndarray, b_cxcywh: np.ndarray) -> np.ndarray:
-    """``[A, B]`` IoU of normalised ``cxcywh`` boxes."""
-    a, b = _xyxy(a_cxcywh), _xyxy(b_cxcywh)
-    lt = np.maximum(a[:, None, :2], b[None, :, :2])
-    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = np.prod(np.clip(rb - lt, 0, None), axis=2)
-    area_a = np.prod(a[:, 2:] - a[:, :2], axis=1)
-    area_b = np.prod(b[:, 2:] - b[:, :2], axis=1)
-    return inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-12)
 
 
 def assign(tracks: list[TrackObservation] | list[ReferredTrack], gt_boxes: np.ndarray) -> dict[int, int]:
@@ -105,7 +89,7 @@ def frame_truth(root, split: str) -> dict[str, list[tuple[np.ndarray, np.ndarray
     return out
 
 
-def report(recorded: dict[str, dict], truth, rule: str, refer_filter_args: tuple[float, float, float]):
+def report(recorded: dict[str, dict], truth, rule: str, refer_filter_args: tuple[float, ...]):
     """``{sequence: [[ReferredTrack, ...] per frame]}`` under ``rule`` (see the module docstring)."""
     report_threshold = refer_filter_args[0]
     out = {}
@@ -197,7 +181,7 @@ def refer_by_motion(recorded: dict[str, dict], truth, sentences: dict[str, str],
     return out
 
 
-def false_reports(recorded: dict[str, dict], root, split: str, refer_filter_args: tuple[float, float, float],
+def false_reports(recorded: dict[str, dict], root, split: str, refer_filter_args: tuple[float, ...],
                   top: int = 8) -> dict | None:
     """Under the run's rule, each reported track is assigned one-to-one to the frame's objects (:func:`assign`).
     Of the reports on an object the sentence does not refer to, which of the sentence's attributes that object
@@ -306,14 +290,16 @@ def main() -> None:
         run_label = str(args.run) + (f" at {args.input_size}" if args.input_size else "")
         saved = {"run": run_label, "data": args.data, "split": args.split, "recorded": recorded,
                  "filter": (t.report_threshold if t.report_threshold is not None else t.det_threshold,
-                            t.refer_threshold, t.refer_momentum)}
+                            t.refer_threshold, t.refer_momentum, t.report_overlap_iou)}
         cache.write_bytes(pickle.dumps(saved))
         print(f"tracked {len(recorded)} sequences in {time.perf_counter() - t0:.0f} s")
     recorded, filter_args = saved["recorded"], tuple(saved["filter"])
     truth = frame_truth(args.data, args.split)
     results = {"run": saved["run"], "data": args.data, "split": args.split,
                "report_threshold": filter_args[0], "refer_threshold": filter_args[1],
-               "refer_momentum": filter_args[2], "coverage": coverage(recorded, truth, filter_args[0]),
+               "refer_momentum": filter_args[2],
+               "report_overlap_iou": filter_args[3] if len(filter_args) > 3 else 1.0,
+               "coverage": coverage(recorded, truth, filter_args[0]),
                "by_motion": refer_by_motion(recorded, truth, {s.seq_name: s.sentence for s in list_sequences(
                    args.data, args.split)}, filter_args[0], filter_args[1]),
                "false_reports": false_reports(recorded, args.data, args.split, filter_args), "rules": {}}

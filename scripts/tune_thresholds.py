@@ -2,16 +2,26 @@
 
 The paper's thresholds (class > 0.7, refer > 0.5, Sec. 5.2) suit a model trained for 100 epochs; the
 scores of a model trained for a few CPU hours are lower and less confident (focal losses with alpha 0.25
-keep probabilities low until the model is sure). This script tracks the validation split with every pair
-of ``--det`` x ``--refer`` thresholds (the keep threshold stays ``det - 0.1``, as 0.7 / 0.6 in the paper)
-and every ``--momentum`` of the tracks' refer-score average (``tracker.refer_momentum``, 0 = the paper)
-and ``--report`` class threshold for a live track to be reported (``tracker.report_threshold``; by default
-the birth threshold, as in MOTR), scores each with TrackEval's HOTA, prints the grid, and with ``--write``
-stores the best setting in the run's ``config.json`` and ``model.pt`` (``tracker.*``), which ``export`` then
-carries into the manifest. The grid and the choice are written to ``RUN/thresholds.json``.
+keep probabilities low until the model is sure). This script tracks the validation split under every
+combination of
 
-The model runs once per ``--det``: the refer threshold, momentum and report threshold decide only which
-live tracks are reported, never which live (``echotrack.tracking.ReferFilter``), so each of their
+- ``--det``: the class score for a track to be born (``tracker.det_threshold``);
+- ``--keep-gap``: the keep threshold is ``det`` minus it (by default 0.1, as 0.7 / 0.6 in the paper); a live
+  track under it counts a miss;
+- ``--miss``: the consecutive misses after which a track ends (``tracker.miss_tolerance_frames``);
+- ``--refer``: the refer score for a track to be reported (``tracker.refer_threshold``);
+- ``--momentum``: the tracks' refer-score average (``tracker.refer_momentum``, 0 = the paper);
+- ``--report``: the class score for a live track to be reported (``tracker.report_threshold``; by default
+  the birth threshold, as in MOTR);
+- ``--overlap``: the IoU above which a reported track that overlaps an older reported one is not reported
+  (``tracker.report_overlap_iou``, 1 = off, the paper);
+
+scores each with TrackEval's HOTA, prints the grid, and with ``--write`` stores the best setting in the
+run's ``config.json`` and ``model.pt`` (``tracker.*``), which ``export`` then carries into the manifest. The
+grid and the choice are written to ``RUN/thresholds.json``.
+
+The first three decide which tracks live, so the model runs once per combination of them. The other four
+decide only which live tracks are reported (``echotrack.tracking.ReferFilter``), so each of their
 combinations replays the recorded tracks (``model.inference.write_replayed``) instead of tracking again.
 
     python scripts/tune_thresholds.py --run runs/edge --data data/echosynth-val --write
@@ -33,13 +43,16 @@ from model.inference import TorchTracker, predict_split, write_replayed
 from model.train import CONFIG, WEIGHTS, load_trained
 
 
-def _keep(det: float) -> float:
-    return round(max(det - 0.1, 0.0), 3)
+def _keep(det: float, gap: float = 0.1) -> float:
+    return round(max(det - gap, 0.0), 3)
 
 
-def _tracker_fields(det: float, refer: float, momentum: float, report: float | None = None) -> dict:
-    return {"tracker.det_threshold": det, "tracker.refer_threshold": refer, "tracker.keep_threshold": _keep(det),
-            "tracker.refer_momentum": momentum, "tracker.report_threshold": report}
+def _tracker_fields(det: float, refer: float, momentum: float, report: float | None = None,
+                    overlap: float = 1.0, keep_gap: float = 0.1, miss: int | None = None) -> dict:
+    fields = {"tracker.det_threshold": det, "tracker.refer_threshold": refer,
+              "tracker.keep_threshold": _keep(det, keep_gap), "tracker.refer_momentum": momentum,
+              "tracker.report_threshold": report, "tracker.report_overlap_iou": overlap}
+    return fields if miss is None else {**fields, "tracker.miss_tolerance_frames": miss}
 
 
 def main() -> None:
@@ -48,12 +61,20 @@ def main() -> None:
     p.add_argument("--data", required=True, help="a validation set (not the test set)")
     p.add_argument("--split", default="test", help="its split to track")
     p.add_argument("--det", type=float, nargs="+", default=[0.4, 0.5, 0.6, 0.7])
+    p.add_argument("--keep-gap", type=float, nargs="+", default=[0.1],
+                   help="keep threshold = det - this (a live track under it counts a miss); each value is a model "
+                        "pass")
+    p.add_argument("--miss", type=int, nargs="+", default=None,
+                   help="tracker.miss_tolerance_frames values to try, each a model pass (default: the run's)")
     p.add_argument("--refer", type=float, nargs="+", default=[0.2, 0.3, 0.4, 0.5])
     p.add_argument("--momentum", type=float, nargs="+", default=[0.0],
                    help="tracker.refer_momentum values to try (0: the paper's per-frame refer decision)")
     p.add_argument("--report", type=float, nargs="+", default=None,
                    help="tracker.report_threshold values to try, each in [det - 0.1, 1] (default: the birth "
                         "threshold only, MOTR's rule; a lower one reports tracked objects whose score dipped)")
+    p.add_argument("--overlap", type=float, nargs="+", default=[1.0],
+                   help="tracker.report_overlap_iou values to try, each in (0, 1] (1: every reported track, the "
+                        "paper; lower: of two reported tracks overlapping above it, only the older one)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--merge", type=Path, default=None,
                    help="an earlier thresholds.json on the same --data: its grid joins this one's in the choice "
@@ -62,37 +83,46 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     model, cfg = load_trained(args.run)
+    run_miss = cfg.tracker.miss_tolerance_frames
     grid = []
     if args.merge is not None:
         earlier = json.loads(args.merge.read_text())
         if earlier["data"] != args.data:
             raise SystemExit(f"--merge: {args.merge} was tuned on {earlier['data']}, not on {args.data}")
-        grid = [{"momentum": 0.0, "report": None, **row} for row in earlier["grid"]]
-    for det in args.det:
+        # rows from before a setting was tuned ran at its default (the miss tolerance: the run's)
+        grid = [{"momentum": 0.0, "report": None, "overlap": 1.0, "keep_gap": 0.1, "miss": run_miss, **row}
+                for row in earlier["grid"]]
+    for det, keep_gap, miss in itertools.product(args.det, args.keep_gap, args.miss or [run_miss]):
         recorded: dict[str, dict] = {}
         t0 = time.perf_counter()
+        keep, lifecycle = _keep(det, keep_gap), f"det {det:g} keep {_keep(det, keep_gap):g} miss {miss}"
         with tempfile.TemporaryDirectory() as tmp:  # one model pass; its reporting rule does not matter
-            predict_split(TorchTracker(model, cfg.replace(**_tracker_fields(det, 0.5, 0.0))), args.data,
-                          args.split, tmp, progress=False, record=recorded)
-        print(f"det {det:.2f}: tracked {len(recorded)} sequences in {time.perf_counter() - t0:.0f} s", flush=True)
-        for refer, momentum, report in itertools.product(args.refer, args.momentum, args.report or [None]):
+            predict_split(TorchTracker(model, cfg.replace(**_tracker_fields(det, 0.5, 0.0, None, 1.0, keep_gap, miss))),
+                          args.data, args.split, tmp, progress=False, record=recorded)
+        print(f"{lifecycle}: tracked {len(recorded)} sequences in {time.perf_counter() - t0:.0f} s", flush=True)
+        for refer, momentum, report, overlap in itertools.product(args.refer, args.momentum, args.report or [None],
+                                                                  args.overlap):
             report_at = det if report is None else report
-            if not _keep(det) <= report_at <= 1.0:
-                print(f"det {det:.2f}: report {report_at:.2f} skipped (outside [{_keep(det)}, 1])")
+            if not keep <= report_at <= 1.0:
+                print(f"{lifecycle}: report {report_at:.2f} skipped (outside [{keep}, 1])")
                 continue
             with tempfile.TemporaryDirectory() as tmp:
-                write_replayed(recorded, tmp, report_at, refer, momentum)
+                write_replayed(recorded, tmp, report_at, refer, momentum, overlap)
                 combined = evaluate_predictions_dir(args.data, args.split, tmp)["combined"]
-            grid.append({"det": det, "refer": refer, "momentum": momentum, "report": report,
+            grid.append({"det": det, "keep_gap": keep_gap, "miss": miss, "refer": refer, "momentum": momentum,
+                         "report": report, "overlap": overlap,
                          **{k: combined[k] for k in ("HOTA", "DetA", "AssA", "MOTA")}})
-            print(f"det {det:g} refer {refer:g} momentum {momentum:g} report {report_at:g}: "
+            print(f"{lifecycle} refer {refer:g} momentum {momentum:g} report {report_at:g} overlap {overlap:g}: "
                   f"HOTA {combined['HOTA']:.2f} DetA {combined['DetA']:.2f} AssA {combined['AssA']:.2f}", flush=True)
     best = max(grid, key=lambda row: row["HOTA"])
-    print(f"best on {args.data}: det {best['det']} refer {best['refer']} momentum {best['momentum']} "
-          f"report {best['report'] if best['report'] is not None else 'det'} (HOTA {best['HOTA']:.2f})")
+    print(f"best on {args.data}: det {best['det']} keep {_keep(best['det'], best['keep_gap'])} "
+          f"miss {best['miss']} refer {best['refer']} momentum {best['momentum']} "
+          f"report {best['report'] if best['report'] is not None else 'det'} overlap {best['overlap']} "
+          f"(HOTA {best['HOTA']:.2f})")
     (args.run / "thresholds.json").write_text(json.dumps({"data": args.data, "grid": grid, "best": best}, indent=2))
     if args.write:
-        tuned = cfg.replace(**_tracker_fields(best["det"], best["refer"], best["momentum"], best["report"]))
+        tuned = cfg.replace(**_tracker_fields(best["det"], best["refer"], best["momentum"], best["report"],
+                                              best["overlap"], best["keep_gap"], best["miss"]))
         tuned.to_json(args.run / CONFIG)
         state = torch.load(args.run / WEIGHTS, map_location="cpu", weights_only=False)
         state["config"] = tuned.to_dict()

@@ -4,7 +4,15 @@ import numpy as np
 import pytest
 
 from echotrack.config import TrackerConfig
-from echotrack.tracking import ReferFilter, TrackLifecycle, box_cxcywh_to_xyxy_px, replay, sigmoid
+from echotrack.tracking import (
+    ReferFilter,
+    TrackLifecycle,
+    TrackObservation,
+    box_cxcywh_to_xyxy_px,
+    iou_matrix,
+    replay,
+    sigmoid,
+)
 
 
 def _boxes(n):
@@ -118,10 +126,51 @@ def test_replayed_observations_equal_an_online_run_with_other_reporting_settings
     assert sum(len(s.born) for s in steps) > 10 and sum(len(s.ended) for s in steps) > 5
     assert _ids_and_scores(replay(observations, ReferFilter(0.8, 0.5, 0.5))) == _ids_and_scores(
         [s.referred for s in steps])
-    for report, refer, momentum in ((0.7, 0.3, 0.0), (0.75, 0.6, 0.8), (0.9, 0.1, 0.3)):
+    for report, refer, momentum, overlap in ((0.7, 0.3, 0.0, 1.0), (0.75, 0.6, 0.8, 1.0), (0.9, 0.1, 0.3, 1.0),
+                                             (0.7, 0.1, 0.5, 0.05)):
         online = TrackLifecycle(det_threshold=0.8, keep_threshold=0.7, miss_tolerance_frames=2,
-                                refer_momentum=momentum, refer_threshold=refer, report_threshold=report)
+                                refer_momentum=momentum, refer_threshold=refer, report_threshold=report,
+                                report_overlap_iou=overlap)
         expected = [online.step(*inputs).referred for inputs in fed]
-        replayed = replay(observations, ReferFilter(report, refer, momentum))
+        replayed = replay(observations, ReferFilter(report, refer, momentum, overlap))
         assert _ids_and_scores(replayed) == _ids_and_scores(expected)
         assert sum(map(len, replayed)) > 0
+
+
+def _obs(track_id, box, refer=0.9, score=0.9):
+    return TrackObservation(track_id, np.asarray(box, dtype=np.float32), score, refer, born=False)
+
+
+def test_iou_matrix_against_hand_computed_overlaps():
+    a = np.array([[0.5, 0.5, 0.2, 0.2]])
+    b = np.array([[0.5, 0.5, 0.2, 0.2], [0.6, 0.5, 0.2, 0.2], [0.9, 0.9, 0.1, 0.1], [0.5, 0.5, 0.1, 0.1]])
+    # identical; shifted by half a width: overlap 0.1 x 0.2 of union 0.06; disjoint; nested: a quarter
+    np.testing.assert_allclose(iou_matrix(a, b), [[1.0, 0.02 / 0.06, 0.0, 0.25]], atol=1e-6)
+
+
+def test_report_overlap_drops_the_younger_of_two_reported_duplicates():
+    frame = [_obs(7, [0.52, 0.5, 0.2, 0.2]), _obs(3, [0.5, 0.5, 0.2, 0.2]), _obs(9, [0.2, 0.2, 0.1, 0.1]),
+             _obs(5, [0.5, 0.5, 0.2, 0.2], refer=0.1)]  # 5 overlaps 3 and 7 but is not referred
+    # off (the paper's rule, the default): all three referred tracks are reported, in query order
+    assert [r.track_id for r in ReferFilter(0.7, 0.5, 0.0)(frame)] == [7, 3, 9]
+    # on: track 7 (IoU 0.82 with the older 3) is a duplicate; 9 overlaps nothing; 5 never counted
+    assert [r.track_id for r in ReferFilter(0.7, 0.5, 0.0, 0.5)(frame)] == [3, 9]
+    # a looser threshold keeps both: their IoU (0.82) is not above 0.9
+    assert [r.track_id for r in ReferFilter(0.7, 0.5, 0.0, 0.9)(frame)] == [7, 3, 9]
+    # a suppressed track keeps its moving average (it lives on and may be reported again)
+    f = ReferFilter(0.7, 0.5, 0.5, 0.5)
+    f(frame)
+    assert f.smoothed(7) == pytest.approx(0.9)
+    with pytest.raises(ValueError, match="report_overlap_iou"):
+        ReferFilter(0.7, 0.5, 0.0, 0.0)
+
+
+def test_report_overlap_from_config_and_validated():
+    cfg = TrackerConfig(report_overlap_iou=0.4)
+    lc = TrackLifecycle.from_config(cfg)
+    assert lc.refer_filter.report_overlap_iou == 0.4
+    lc.reset()
+    assert lc.refer_filter.report_overlap_iou == 0.4
+    assert TrackLifecycle.from_config(TrackerConfig()).refer_filter.report_overlap_iou == 1.0
+    with pytest.raises(ValueError, match="report_overlap_iou"):
+        TrackerConfig(report_overlap_iou=1.5).validate()
