@@ -57,10 +57,13 @@ def _metrics_section(tracker: dict, report: dict, eval_note: str) -> str:
             rows.append((f"{key}={value}", m.get("num_sequences", 0), m))
     report_line = ("" if tracker.get("report_threshold") is None else
                    f" to be born and > {tracker['report_threshold']} to be reported once tracked")
+    overlap = tracker.get("report_overlap_iou", 1.0)
+    overlap_line = ("" if overlap >= 1.0 else
+                    f"; of two reported tracks whose boxes overlap by IoU > {overlap}, only the older is reported")
     return f"""## Test metrics (Echo-Synth test set: unseen seed, voices, speeds and noise)
 
 Tracker: class score > {tracker['det_threshold']}{report_line}, refer score > {tracker['refer_threshold']}, refer-score
-moving average {tracker.get('refer_momentum', 0.0)} (the paper: 0.7 / 0.5 / none). {eval_note}
+moving average {tracker.get('refer_momentum', 0.0)}{overlap_line} (the paper: 0.7 / 0.5 / none / none). {eval_note}
 
 {_table(rows)}
 """

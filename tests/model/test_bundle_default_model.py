@@ -46,8 +46,9 @@ def test_bundle_then_retune_the_tracker(tmp_path):
             "--eval-command", "EVAL-1", "--eval-note", "NOTE-1")
     card = (out / "MODEL_CARD.md").read_text()
     assert "(HOTA 40.00)" in card and "| 1 | 1 | 3.500 |" in card and "NOTE-1" in card
+    assert "overlap by IoU" not in card  # off (1.0) by default: no such sentence
     printed = _bundle("--retune", "--out", str(out), "--set-tracker", "refer_momentum=0.7", "report_threshold=0.65",
-                      "miss_tolerance_frames=6",
+                      "miss_tolerance_frames=6", "report_overlap_iou=0.3",
                       "--eval", str(_metrics(tmp_path / "m2.json", 43.5)), "--tune-command", "TUNE-2",
                       "--eval-command", "EVAL-2", "--eval-note", "NOTE-2")
     assert "re-export" in printed
@@ -61,6 +62,7 @@ def test_bundle_then_retune_the_tracker(tmp_path):
     assert "| 1 | 1 | 3.500 |" in card and card.count("## Test metrics") == 1  # the history stays
     assert card.index("EVAL-1") < card.index("TUNE-2") < card.index("EVAL-2") < card.index("## Training loss")
     assert "> 0.65 to be reported once tracked" in card
+    assert written.tracker.report_overlap_iou == 0.3 and "overlap by IoU > 0.3, only the older" in card
 
 
 def test_a_run_bundled_on_a_card_whose_runs_are_gone_keeps_its_history(tmp_path):
