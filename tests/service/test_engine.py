@@ -393,3 +393,15 @@ def test_engine_sessions_run_the_decoder_without_the_skip_layer_norm_fusion(tmp_
     assert "SkipLayerNormalization" in optimised_ops(())  # ORT's defaults
     engine_ops = optimised_ops(DISABLED_OPTIMIZERS)
     assert "SkipLayerNormalization" not in engine_ops and "LayerNormalization" in engine_ops
+
+
+def test_the_manifest_tracker_settings_reach_each_query_lifecycle(setup, tiny_audio_export, export_under_config,
+                                                                   tmp_path):
+    """Every tracker setting is the manifest's: the same graphs under other reporting settings (the overlap
+    rule among them) give each query's lifecycle those settings."""
+    cfg = setup.cfg.replace(**{"tracker.report_overlap_iou": 0.4, "tracker.refer_momentum": 0.6})
+    stream = Engine(export_under_config(tiny_audio_export, cfg, tmp_path).dir, threads=1).new_stream()
+    stream.add_query("a", setup.engine.encode_query(setup.waves[0]))
+    lifecycle = stream._queries["a"].lifecycle
+    assert (lifecycle.refer_filter.report_overlap_iou, lifecycle.refer_momentum) == (0.4, 0.6)
+    assert lifecycle.det_threshold == setup.cfg.tracker.det_threshold
