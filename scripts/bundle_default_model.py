@@ -86,7 +86,7 @@ def _previous_card(path: Path) -> dict:
     reproduce = block.group(1).replace(" (this bundle)", "")
     return {"runs": int(hours.group(1)), "hours": float(hours.group(2)), "reproduce": reproduce,
             "lines": [line for line in card.splitlines()
-                      if line.startswith(("- speech warm-up", "- speech stage", "- speech encoder"))],
+                      if line.startswith(("- speech warm-up", "- speech stage", "- speech encoder", "- weights of"))],
             "rows": rows}
 
 
@@ -128,6 +128,9 @@ def main() -> None:
     p.add_argument("--set-tracker", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="with --retune: tracker fields to set (e.g. refer_momentum=0.7 report_threshold=0.65)")
     p.add_argument("--run", type=Path, help="training run directory")
+    p.add_argument("--weights", type=Path, default=None, metavar="DIR",
+                   help="bundle these weights instead of --run's: a model soup (scripts/average_weights.py --out DIR) "
+                        "of --run and the bundle it continued; --run's history still goes into the card")
     p.add_argument("--eval", type=Path, required=True, help="metrics.json written by echotrack eval")
     p.add_argument("--data-command", help="the echotrack synth command of the training set")
     p.add_argument("--test-command", help="the echotrack synth command of the test set")
@@ -157,7 +160,13 @@ def main() -> None:
     if missing:
         p.error(f"bundling a run needs {', '.join(missing)} (or --retune)")
 
-    state = torch.load(args.run / "model.pt", map_location="cpu", weights_only=False)
+    soup = None
+    if args.weights is not None:
+        if not (args.weights / "soup.json").exists():
+            raise SystemExit(f"--weights {args.weights}: no soup.json (write the weights with "
+                             "scripts/average_weights.py)")
+        soup = json.loads((args.weights / "soup.json").read_text())
+    state = torch.load((args.weights or args.run) / "model.pt", map_location="cpu", weights_only=False)
     half = {k: (v.half() if v.is_floating_point() else v) for k, v in state["model"].items()}
     args.out.mkdir(parents=True, exist_ok=True)
     bundle = {"model": half, "config": state["config"], "epoch": state["epoch"]}
@@ -199,12 +208,16 @@ def main() -> None:
                         f"bag-of-words loss {trained['loss']:.3f}, content-word AUC on the test voices "
                         f"{trained['content_word_auc']:.3f} (colour words {trained['colour_word_auc']:.3f}); it "
                         "replaced the audio encoder and word head of the model it continued")
+    soup_line = "" if soup is None else (
+        f"\n- weights of run {previous['runs'] + len(args.history) + 1}'s bundle: the element-wise mean of "
+        f"{' and '.join(f'`{r}`' for r in soup['runs'])} (`scripts/average_weights.py`; a model soup, Wortsman et "
+        "al. 2022), thresholds tuned on it; the speech word head is the run's")
     stage_line = "".join(f"\n{line}" for line in previous["lines"]) + encoder_line + "".join(
         f"\n- speech stage {_stage_position(st)} of run {st['run']} (`scripts/speech_stage.py`"
         f"{', max-pooled word head' if st.get('pool') == 'max' else ''}"
         f"{', words weighed by rarity' if st.get('balance_words') else ''}): "
         f"{st['steps']} steps, {st['seconds'] / 60:.1f} min, content-word AUC on the test voices "
-        f"{st['auc_before']:.3f} -> {st['auc_after']:.3f}" for st in stages)
+        f"{st['auc_before']:.3f} -> {st['auc_after']:.3f}" for st in stages) + soup_line
     warmup_line = ""
     if warmups:
         summaries = [r / "speech_warmup.json" for r in [*args.history, args.run] if (r / "speech_warmup.json").exists()]
@@ -250,7 +263,7 @@ Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `e
 
 {_metrics_section(state["config"]["tracker"], report, args.eval_note)}"""
     (args.out / "MODEL_CARD.md").write_text(card)
-    print(f"bundled {args.run} into {args.out} (HOTA {report['HOTA']:.2f})")
+    print(f"bundled {args.weights or args.run} into {args.out} (HOTA {report['HOTA']:.2f})")
 
 
 if __name__ == "__main__":

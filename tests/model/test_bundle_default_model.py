@@ -118,3 +118,42 @@ def test_a_run_bundled_on_a_card_whose_runs_are_gone_keeps_its_history(tmp_path)
          "--eval-command", "E", "--speech-encoder", str(tmp_path / "bare.pt")],
         capture_output=True, text=True, timeout=300, cwd=SCRIPT.parents[1])
     assert failed.returncode != 0 and "no 'speech_warmup' record" in failed.stderr
+
+
+def test_a_soup_is_bundled_with_its_run_history(tmp_path):
+    """--weights: a model soup (scripts/average_weights.py) of the run and the bundle it continued is what
+    gets bundled, while the card keeps counting the run's epochs and names the soup's ingredients."""
+    cfg = load_config("tiny")
+    run, soup, out = tmp_path / "run", tmp_path / "soup", tmp_path / "bundle"
+    for d in (run, soup):
+        d.mkdir()
+    torch.manual_seed(0)
+    torch.save({"model": build_echotrack(cfg).state_dict(), "config": cfg.to_dict(), "epoch": 1}, run / "model.pt")
+    with (run / "metrics.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["kind", "epoch", "step", "lr", "seconds", "loss", "loss_refer", "loss_words"])
+        w.writeheader()
+        w.writerow({"kind": "epoch", "epoch": 1, "step": 10, "lr": 1e-4, "seconds": 60, "loss": 3.5,
+                    "loss_refer": 0.04, "loss_words": 0.2})
+    common = ["--run", str(run), "--eval", str(_metrics(tmp_path / "m.json", 41.0)), "--out", str(out),
+              "--data-command", "SYNTH-TRAIN", "--test-command", "SYNTH-TEST", "--train-command", "TRAIN",
+              "--eval-command", "EVAL"]
+    failed = subprocess.run([sys.executable, str(SCRIPT), *common, "--weights", str(soup)], capture_output=True,
+                            text=True, timeout=300, cwd=SCRIPT.parents[1])
+    assert failed.returncode != 0 and "no soup.json" in failed.stderr and not out.exists()
+    torch.manual_seed(1)
+    soup_state = build_echotrack(cfg).state_dict()
+    torch.save({"model": soup_state, "config": cfg.to_dict(), "epoch": 1}, soup / "model.pt")
+    (soup / "soup.json").write_text(json.dumps({"runs": ["runs/a", "runs/b"], "missing_as_zero": False}))
+    assert "bundled" in _bundle(*common, "--weights", str(soup))
+    bundled = torch.load(out / "model.pt", map_location="cpu", weights_only=False)["model"]
+    name = next(k for k, v in soup_state.items() if v.is_floating_point() and v.numel() > 10)
+    assert torch.equal(bundled[name], soup_state[name].half())
+    card = (out / "MODEL_CARD.md").read_text()
+    assert "weights of run 1's bundle: the element-wise mean of `runs/a` and `runs/b`" in card
+    assert "| 1 | 1 | 3.500 |" in card and "(HOTA 41.00)" in card
+    # a later bundle that continues this one keeps the line in its history
+    later = tmp_path / "later"
+    _bundle("--run", str(run), "--eval", str(_metrics(tmp_path / "m2.json", 42.0)), "--out", str(later),
+            "--continues-card", str(out / "MODEL_CARD.md"), "--train-command", "TRAIN-2", "--eval-command", "EVAL-2")
+    assert "weights of run 1's bundle: the element-wise mean of `runs/a` and `runs/b`" in (
+        later / "MODEL_CARD.md").read_text()
