@@ -31,16 +31,21 @@ def _metrics(path: Path, hota: float) -> Path:
     return path
 
 
-def test_bundle_then_retune_the_tracker(tmp_path):
-    cfg = load_config("tiny")
-    run, out = tmp_path / "run", tmp_path / "bundle"
+def _tiny_run(run: Path, cfg, loss: float = 3.5, seconds: float = 60) -> None:
+    """A run directory as `echotrack train` leaves it: an untrained tiny model and one epoch row."""
     run.mkdir()
     torch.save({"model": build_echotrack(cfg).state_dict(), "config": cfg.to_dict(), "epoch": 1}, run / "model.pt")
     with (run / "metrics.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=["kind", "epoch", "step", "lr", "seconds", "loss", "loss_refer", "loss_words"])
         w.writeheader()
-        w.writerow({"kind": "epoch", "epoch": 1, "step": 10, "lr": 1e-4, "seconds": 60, "loss": 3.5,
+        w.writerow({"kind": "epoch", "epoch": 1, "step": 10, "lr": 1e-4, "seconds": seconds, "loss": loss,
                     "loss_refer": 0.04, "loss_words": 0.2})
+
+
+def test_bundle_then_retune_the_tracker(tmp_path):
+    cfg = load_config("tiny")
+    run, out = tmp_path / "run", tmp_path / "bundle"
+    _tiny_run(run, cfg)
     _bundle("--run", str(run), "--eval", str(_metrics(tmp_path / "m1.json", 40.0)), "--out", str(out),
             "--data-command", "SYNTH-TRAIN", "--test-command", "SYNTH-TEST", "--train-command", "TRAIN",
             "--eval-command", "EVAL-1", "--eval-note", "NOTE-1")
@@ -71,14 +76,7 @@ def test_a_run_bundled_on_a_card_whose_runs_are_gone_keeps_its_history(tmp_path)
     cfg = load_config("tiny")
     first, second, out = tmp_path / "first", tmp_path / "second", tmp_path / "bundle"
     for run, loss, seconds in ((first, 3.5, 3600), (second, 2.5, 1800)):
-        run.mkdir()
-        torch.save({"model": build_echotrack(cfg).state_dict(), "config": cfg.to_dict(), "epoch": 1},
-                   run / "model.pt")
-        with (run / "metrics.csv").open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=["kind", "epoch", "step", "lr", "seconds", "loss", "loss_refer"])
-            w.writeheader()
-            w.writerow({"kind": "epoch", "epoch": 1, "step": 10, "lr": 1e-4, "seconds": seconds, "loss": loss,
-                        "loss_refer": 0.04})
+        _tiny_run(run, cfg, loss, seconds)
     (first / "speech_stages.json").write_text(json.dumps([{"epoch": 1, "step_in_epoch": 0, "steps": 100,
                                                           "seconds": 600, "auc_before": 0.5, "auc_after": 0.9,
                                                           "balance_words": True}]))
@@ -125,15 +123,9 @@ def test_a_soup_is_bundled_with_its_run_history(tmp_path):
     gets bundled, while the card keeps counting the run's epochs and names the soup's ingredients."""
     cfg = load_config("tiny")
     run, soup, out = tmp_path / "run", tmp_path / "soup", tmp_path / "bundle"
-    for d in (run, soup):
-        d.mkdir()
     torch.manual_seed(0)
-    torch.save({"model": build_echotrack(cfg).state_dict(), "config": cfg.to_dict(), "epoch": 1}, run / "model.pt")
-    with (run / "metrics.csv").open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=["kind", "epoch", "step", "lr", "seconds", "loss", "loss_refer", "loss_words"])
-        w.writeheader()
-        w.writerow({"kind": "epoch", "epoch": 1, "step": 10, "lr": 1e-4, "seconds": 60, "loss": 3.5,
-                    "loss_refer": 0.04, "loss_words": 0.2})
+    _tiny_run(run, cfg)
+    soup.mkdir()
     common = ["--run", str(run), "--eval", str(_metrics(tmp_path / "m.json", 41.0)), "--out", str(out),
               "--data-command", "SYNTH-TRAIN", "--test-command", "SYNTH-TEST", "--train-command", "TRAIN",
               "--eval-command", "EVAL"]
