@@ -123,7 +123,8 @@ class ReferFilter:
 
 def _drop_overlapping(referred: list[ReferredTrack], max_iou: float) -> list[ReferredTrack]:
     """``referred`` (in its order) without each track whose box overlaps an older kept one's by IoU > ``max_iou``."""
-    iou = iou_matrix(*(2 * [np.stack([r.box_cxcywh for r in referred])]))
+    boxes = np.stack([r.box_cxcywh for r in referred])
+    iou = iou_matrix(boxes, boxes)
     kept: list[int] = []
     for i in sorted(range(len(referred)), key=lambda k: referred[k].track_id):  # oldest first
         if all(iou[i, j] <= max_iou for j in kept):
@@ -240,7 +241,7 @@ class TrackLifecycle:
         self.tracks = []
         self.last_step = None
         self.refer_filter = ReferFilter(self.report_threshold, self.refer_threshold, self.refer_momentum,
-                                        self.refer_filter.report_overlap_iou)
+                                        self.report_overlap_iou)
 
     @property
     def refer_threshold(self) -> float:
@@ -253,6 +254,10 @@ class TrackLifecycle:
     @property
     def refer_momentum(self) -> float:
         return self.refer_filter.refer_momentum
+
+    @property
+    def report_overlap_iou(self) -> float:
+        return self.refer_filter.report_overlap_iou
 
     def step_logits(self, class_logits: np.ndarray, refer_logits: np.ndarray,
                     boxes_cxcywh: np.ndarray) -> LifecycleStep:

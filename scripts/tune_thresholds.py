@@ -95,10 +95,11 @@ def main() -> None:
     for det, keep_gap, miss in itertools.product(args.det, args.keep_gap, args.miss or [run_miss]):
         recorded: dict[str, dict] = {}
         t0 = time.perf_counter()
-        keep, lifecycle = _keep(det, keep_gap), f"det {det:g} keep {_keep(det, keep_gap):g} miss {miss}"
+        keep = _keep(det, keep_gap)
+        lifecycle = f"det {det:g} keep {keep:g} miss {miss}"
+        passing = cfg.replace(**_tracker_fields(det, 0.5, 0.0, keep_gap=keep_gap, miss=miss))
         with tempfile.TemporaryDirectory() as tmp:  # one model pass; its reporting rule does not matter
-            predict_split(TorchTracker(model, cfg.replace(**_tracker_fields(det, 0.5, 0.0, None, 1.0, keep_gap, miss))),
-                          args.data, args.split, tmp, progress=False, record=recorded)
+            predict_split(TorchTracker(model, passing), args.data, args.split, tmp, progress=False, record=recorded)
         print(f"{lifecycle}: tracked {len(recorded)} sequences in {time.perf_counter() - t0:.0f} s", flush=True)
         for refer, momentum, report, overlap in itertools.product(args.refer, args.momentum, args.report or [None],
                                                                   args.overlap):
