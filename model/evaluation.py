@@ -297,7 +297,9 @@ def evaluate_predictions_dir(root: str | Path, split: str, pred_dir: str | Path,
                              include_raw: bool = False) -> dict[str, Any]:
     """Evaluate ``<pred_dir>/<video>+<expression>.txt`` MOT files against the ground truth of ``split``.
 
-    A missing prediction file counts as no predictions (with a warning listing them). Returns
+    A missing prediction file counts as no predictions (with a warning listing them); a folder with none of
+    them is an error (``FileNotFoundError``: most often an ``echotrack eval --out`` folder, whose predictions
+    are in its ``predictions`` subfolder). Returns
     ``{"combined", "per_sequence", "breakdown", "num_sequences"}``, and TrackEval's raw per-sequence results
     under ``"raw"`` with ``include_raw`` (for :func:`paired_bootstrap`).
     """
@@ -320,6 +322,11 @@ def evaluate_predictions_dir(root: str | Path, split: str, pred_dir: str | Path,
             pred[seq.seq_name] = read_mot(path)
         else:
             missing.append(path.name)
+    if missing and not pred:
+        hint = (f"; {pred_dir / 'predictions'} holds them (echotrack eval --out DIR writes DIR/predictions)"
+                if (pred_dir / "predictions").is_dir() else "")
+        raise FileNotFoundError(f"none of the {len(sequences)} prediction files of split {split!r} of {root} "
+                                f"is in {pred_dir} (e.g. {missing[0]}){hint}")
     if missing:
         warnings.warn(
             f"{len(missing)} prediction files missing in {pred_dir}, scored as empty: {missing}", stacklevel=2

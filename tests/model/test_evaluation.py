@@ -192,6 +192,13 @@ def test_evaluate_predictions_dir(tmp_path):
     assert any(line.startswith("| 0011+second | 1 | 0.00") for line in lines)
 
 
+def test_a_folder_with_no_prediction_file_is_an_error_that_names_the_predictions_subfolder(tmp_path):
+    root = write_dataset(tmp_path / "ds")
+    (tmp_path / "eval" / "predictions").mkdir(parents=True)  # what echotrack eval --out eval writes
+    with pytest.raises(FileNotFoundError, match=r"none of the 2 prediction files.*eval/predictions holds them"):
+        evaluate_predictions_dir(root, "test", tmp_path / "eval")
+
+
 def test_matches_trackeval_mot_challenge_pipeline(tmp_path):
     """Independent reference: TrackEval's own file-based MotChallenge2DBox evaluation."""
     import trackeval
