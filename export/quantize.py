@@ -41,13 +41,15 @@ def narrow_products(model, min_inner: int = MIN_INNER_DIM) -> list[str]:
     return narrow
 
 
-def quantize_graph(fp32_path: str | Path, int8_path: str | Path) -> Path:
-    """Write the int8 version of the ONNX file ``fp32_path`` to ``int8_path`` (narrow products stay fp32)."""
+def quantize_graph(fp32_path: str | Path, int8_path: str | Path, keep_fp32: list[str] | None = None) -> Path:
+    """Write the int8 version of the ONNX file ``fp32_path`` to ``int8_path``; the nodes named in ``keep_fp32``
+    stay fp32 (default: the narrow products)."""
     import onnx
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     int8_path = Path(int8_path)
-    keep_fp32 = narrow_products(onnx.load(str(fp32_path)))
+    if keep_fp32 is None:
+        keep_fp32 = narrow_products(onnx.load(str(fp32_path)))
     quantize_dynamic(str(fp32_path), str(int8_path), op_types_to_quantize=["MatMul", "Gemm"],
                      weight_type=QuantType.QInt8, per_channel=True, nodes_to_exclude=keep_fp32)
     onnx.checker.check_model(str(int8_path), full_check=True)

@@ -21,10 +21,9 @@ from pathlib import Path
 import numpy as np
 import onnx
 import onnxruntime as ort
-from onnxruntime.quantization import QuantType, quantize_dynamic
 
 from echotrack.models import DEFAULT_DIR
-from export.quantize import narrow_products
+from export.quantize import narrow_products, quantize_graph
 from profile_graph import record_feeds
 
 
@@ -40,14 +39,14 @@ def output_errors(got: list[list[np.ndarray]], ref: list[list[np.ndarray]], name
     return errors
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", type=Path, default=DEFAULT_DIR, help="an fp32 export directory (default: the bundle)")
     p.add_argument("--graph", default="decoder", choices=["fusion", "decoder"])
     p.add_argument("--frames", type=int, default=40)
     p.add_argument("--per-node", action="store_true", help="also keep each product alone fp32")
     p.add_argument("--top", type=int, default=10)
-    args = p.parse_args()
+    args = p.parse_args(argv)
 
     feeds = record_feeds(args.model, args.graph, 1, args.frames)
     source = args.model / f"{args.graph}.onnx"
@@ -64,10 +63,7 @@ def main() -> None:
     products = [n.name for n in proto.graph.node if n.op_type in ("MatMul", "Gemm")]
     with tempfile.TemporaryDirectory() as tmp:
         def errors(keep_fp32: list[str]) -> dict[str, float]:
-            path = Path(tmp) / "int8.onnx"
-            quantize_dynamic(str(source), str(path), op_types_to_quantize=["MatMul", "Gemm"],
-                             weight_type=QuantType.QInt8, per_channel=True, nodes_to_exclude=keep_fp32)
-            return output_errors(run(path), ref, names)
+            return output_errors(run(quantize_graph(source, Path(tmp) / "int8.onnx", keep_fp32)), ref, names)
 
         def show(label: str, e: dict[str, float]) -> None:
             print(f"  {label:40s} " + "  ".join(f"{k} {v:.4g}" for k, v in e.items()))

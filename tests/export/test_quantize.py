@@ -5,6 +5,7 @@ import onnx
 import onnxruntime as ort
 from onnx import TensorProto, helper, numpy_helper
 
+import int8_sensitivity
 from export.quantize import MIN_INNER_DIM, narrow_products, quantize_graph
 from int8_sensitivity import output_errors
 
@@ -50,3 +51,14 @@ def test_sensitivity_errors_compare_logits_as_probabilities():
     got = [[np.full(3, 100.0), np.full(3, 2.0)]]
     errors = output_errors(got, ref, ["refer_logits", "boxes"])
     assert abs(errors["refer_logits"] - 0.5) < 1e-9 and errors["boxes"] == 2.0
+
+
+def test_sensitivity_script_prints_the_errors_of_each_int8_version_on_recorded_inputs(capsys):
+    int8_sensitivity.main(["--graph", "fusion", "--frames", "2", "--per-node", "--top", "2"])
+    lines = capsys.readouterr().out.splitlines()
+    assert "2 recorded inputs" in lines[0] and "MatMul/Gemm" in lines[0]
+    assert lines[1].lstrip().startswith("all quantized") and "fused_visual" in lines[1]
+    assert lines[2].lstrip().startswith("narrow products fp32 (0)")  # the fusion graph has none
+    errors = [float(line.split("fused_visual ")[1].split()[0]) for line in lines[1:3]]
+    assert errors[0] > 0 and errors[0] == errors[1]  # no product kept fp32 either way: the same int8 graph
+    assert lines[3].startswith("each product alone kept fp32") and len(lines) == 6
