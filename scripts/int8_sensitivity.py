@@ -20,11 +20,10 @@ from pathlib import Path
 
 import numpy as np
 import onnx
-import onnxruntime as ort
 
 from echotrack.models import DEFAULT_DIR
 from export.quantize import narrow_products, quantize_graph
-from profile_graph import record_feeds
+from profile_graph import graph_session, record_feeds
 
 
 def output_errors(got: list[list[np.ndarray]], ref: list[list[np.ndarray]], names: list[str]) -> dict[str, float]:
@@ -50,14 +49,12 @@ def main(argv: list[str] | None = None) -> None:
 
     feeds = record_feeds(args.model, args.graph, 1, args.frames)
     source = args.model / f"{args.graph}.onnx"
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = 1
 
     def run(path: Path) -> list[list[np.ndarray]]:
-        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        session = graph_session(path, threads=1)  # as the engine runs it
         return [session.run(None, f) for f in feeds]
 
-    names = [o.name for o in ort.InferenceSession(str(source), options).get_outputs()]
+    names = [o.name for o in graph_session(source, threads=1).get_outputs()]
     ref = run(source)
     proto = onnx.load(str(source))
     products = [n.name for n in proto.graph.node if n.op_type in ("MatMul", "Gemm")]

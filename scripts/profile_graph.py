@@ -53,8 +53,8 @@ def record_feeds(model_dir: Path, graph: str, threads: int, frames: int) -> list
     return feeds
 
 
-def _session(path: Path, threads: int, profile_dir: str | None = None,
-             disabled_optimizers: tuple[str, ...] = DISABLED_OPTIMIZERS) -> ort.InferenceSession:
+def graph_session(path: Path, threads: int, profile_dir: str | None = None,
+                  disabled_optimizers: tuple[str, ...] = DISABLED_OPTIMIZERS) -> ort.InferenceSession:
     options = session_options(threads, path.stem)  # as the engine runs it
     if profile_dir is not None:
         options.enable_profiling = True
@@ -65,7 +65,7 @@ def _session(path: Path, threads: int, profile_dir: str | None = None,
 def profile_ops(path: Path, feeds: list[dict[str, np.ndarray]], threads: int) -> list[tuple[str, float, float]]:
     """``(op type, ms per run, calls per run)``, most expensive first."""
     with tempfile.TemporaryDirectory() as tmp:
-        session = _session(path, threads, tmp)
+        session = graph_session(path, threads, tmp)
         for f in feeds:
             session.run(None, f)
         events = json.loads(Path(session.end_profiling()).read_text())
@@ -100,12 +100,12 @@ def main() -> None:
         print(f"  {op:28s} {ms:7.2f} ms  {100 * ms / total:5.1f} %  {n:4.0f} calls")
 
     files = [file, *(d / f"{args.graph}.onnx" for d in args.compare)]
-    sessions = [_session(f, args.threads) for f in files]
+    sessions = [graph_session(f, args.threads) for f in files]
     labels = [str(f) for f in files]
     for off in args.optimizers_off:
         off_list = tuple(name for name in off.split(",") if name)
         files.append(file)
-        sessions.append(_session(file, args.threads, disabled_optimizers=off_list))
+        sessions.append(graph_session(file, args.threads, disabled_optimizers=off_list))
         labels.append(f"{file} with {', '.join(off_list) or 'no'} rewrites off")
     outputs = [[s.run(None, f) for f in feeds] for s in sessions]  # also the warm-up
     times: list[list[float]] = [[] for _ in sessions]
