@@ -313,9 +313,17 @@ class TrackerConfig:
     report_threshold: float | None = None
     # < 1: a reported track overlapping an older reported one by IoU above this is not reported (a duplicate)
     report_overlap_iou: float = 1.0
+    # not None: a detect query whose refer score is >= referred_det_refer is born down to this class score
+    referred_det_threshold: float | None = None
+    referred_det_refer: float = 0.5
 
     def validate(self, prefix: str = "tracker") -> None:
-        _unit_interval(prefix, self, "det_threshold", "refer_threshold", "keep_threshold")
+        _unit_interval(prefix, self, "det_threshold", "refer_threshold", "keep_threshold", "referred_det_refer")
+        if self.referred_det_threshold is not None:
+            _unit_interval(prefix, self, "referred_det_threshold")
+            if self.referred_det_threshold > self.det_threshold:
+                _fail(f"{prefix}.referred_det_threshold", f"must be <= det_threshold ({self.det_threshold}), "
+                      f"got {self.referred_det_threshold!r}")
         if self.report_threshold is not None:
             _unit_interval(prefix, self, "report_threshold")
             if self.report_threshold < self.keep_threshold:

@@ -6,6 +6,11 @@ class, so for the same decoder outputs they give the same tracks (ARCHITECTURE.m
 Rules (paper Sec. 5.2; MOTR's runtime tracker, as in the reference code):
 
 - a detect query whose class score is ``>= det_threshold`` is born as a new track with a fresh ID;
+- optionally (``referred_det_threshold``; off, MOTR's rule, by default) so is a detect query whose class
+  score is ``>= referred_det_threshold`` (lower than ``det_threshold``) when its own refer score is ``>=
+  referred_det_refer``: an object the sentence clearly names is tracked on weaker evidence that it is an
+  object at all. Echo-Synth's small and distant objects are found by the detect queries with class scores
+  well under the birth threshold while the refer head already picks them out (DEVELOPERS, session 26);
 - a live track whose class score falls below ``keep_threshold`` counts a miss; after
   ``miss_tolerance_frames`` consecutive misses it ends; a score at or above it resets the count;
 - a track is *reported* for a frame when its class score is ``> report_threshold`` (by default the
@@ -184,6 +189,10 @@ class TrackLifecycle:
             rule) means ``det_threshold``. Must lie in ``[keep_threshold, 1]``.
         report_overlap_iou: a reported track overlapping an older reported one by IoU above this is not
             reported in that frame (a duplicate); 1 (the paper) reports every one.
+        referred_det_threshold: a second, lower birth threshold for detect queries whose refer score is
+            ``>= referred_det_refer``; None (MOTR) means ``det_threshold`` for every detect query. Must lie
+            in ``[0, det_threshold]``.
+        referred_det_refer: the refer score a detect query needs for ``referred_det_threshold``.
     """
 
     def __init__(
@@ -197,11 +206,19 @@ class TrackLifecycle:
         refer_momentum: float = 0.0,
         report_threshold: float | None = None,
         report_overlap_iou: float = 1.0,
+        referred_det_threshold: float | None = None,
+        referred_det_refer: float = 0.5,
     ) -> None:
         if not 0.0 <= keep_threshold <= det_threshold <= 1.0:
             raise ValueError(
                 f"need 0 <= keep_threshold ({keep_threshold}) <= det_threshold ({det_threshold}) <= 1"
             )
+        if referred_det_threshold is not None and not 0.0 <= referred_det_threshold <= det_threshold:
+            raise ValueError(
+                f"need 0 <= referred_det_threshold ({referred_det_threshold}) <= det_threshold ({det_threshold})"
+            )
+        if not 0.0 <= referred_det_refer <= 1.0:
+            raise ValueError(f"referred_det_refer must be in [0, 1], got {referred_det_refer}")
         report_threshold = det_threshold if report_threshold is None else report_threshold
         if not keep_threshold <= report_threshold <= 1.0:
             raise ValueError(
@@ -210,6 +227,8 @@ class TrackLifecycle:
         if miss_tolerance_frames < 1:
             raise ValueError(f"miss_tolerance_frames must be >= 1, got {miss_tolerance_frames}")
         self.det_threshold = det_threshold
+        self.referred_det_threshold = referred_det_threshold
+        self.referred_det_refer = referred_det_refer
         self.keep_threshold = keep_threshold
         self.miss_tolerance_frames = miss_tolerance_frames
         self.max_tracks = max_tracks
@@ -231,6 +250,8 @@ class TrackLifecycle:
             refer_momentum=getattr(tracker_cfg, "refer_momentum", 0.0),
             report_threshold=getattr(tracker_cfg, "report_threshold", None),
             report_overlap_iou=getattr(tracker_cfg, "report_overlap_iou", 1.0),
+            referred_det_threshold=getattr(tracker_cfg, "referred_det_threshold", None),
+            referred_det_refer=getattr(tracker_cfg, "referred_det_refer", 0.5),
         )
 
     @property
@@ -305,7 +326,11 @@ class TrackLifecycle:
             kept_tracks.append(track)
 
         detect_idx = np.arange(num_tracks, num_queries)
-        candidates = detect_idx[scores[num_tracks:] >= self.det_threshold]
+        born = scores[num_tracks:] >= self.det_threshold
+        if self.referred_det_threshold is not None:
+            born |= ((scores[num_tracks:] >= self.referred_det_threshold)
+                     & (refer_scores[num_tracks:] >= self.referred_det_refer))
+        candidates = detect_idx[born]
         candidates = candidates[np.argsort(-scores[candidates], kind="stable")]
         room = max(self.max_tracks - len(kept_tracks), 0)
         for i in candidates[:room]:

@@ -60,9 +60,13 @@ def _metrics_section(tracker: dict, report: dict, eval_note: str) -> str:
     overlap = tracker.get("report_overlap_iou", 1.0)
     overlap_line = ("" if overlap >= 1.0 else
                     f"; of two reported tracks whose boxes overlap by IoU > {overlap}, only the older is reported")
+    referred = tracker.get("referred_det_threshold")
+    birth = (f"{tracker['det_threshold']}" if referred is None else
+             f"{tracker['det_threshold']} (or > {referred} when its own refer score is >= "
+             f"{tracker.get('referred_det_refer', 0.5)})")
     return f"""## Test metrics (Echo-Synth test set: unseen seed, voices, speeds and noise)
 
-Tracker: class score > {tracker['det_threshold']}{report_line}, refer score > {tracker['refer_threshold']}, refer-score
+Tracker: class score > {birth}{report_line}, refer score > {tracker['refer_threshold']}, refer-score
 moving average {tracker.get('refer_momentum', 0.0)}{overlap_line} (the paper: 0.7 / 0.5 / none / none). {eval_note}
 
 {_table(rows)}

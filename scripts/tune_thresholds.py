@@ -9,6 +9,9 @@ combination of
 - ``--keep-gap``: the keep threshold is ``det`` minus it (by default 0.1, as 0.7 / 0.6 in the paper); a live
   track under it counts a miss;
 - ``--miss``: the consecutive misses after which a track ends (``tracker.miss_tolerance_frames``);
+- ``--referred-det`` and ``--referred-refer``: a second, lower birth threshold for detect queries whose refer
+  score reaches the second value (``tracker.referred_det_threshold``, ``tracker.referred_det_refer``; ``none``:
+  off, MOTR's rule);
 - ``--refer``: the refer score for a track to be reported (``tracker.refer_threshold``);
 - ``--momentum``: the tracks' refer-score average (``tracker.refer_momentum``, 0 = the paper);
 - ``--report``: the class score for a live track to be reported (``tracker.report_threshold``; by default
@@ -20,7 +23,7 @@ scores each with TrackEval's HOTA, prints the grid, and with ``--write`` stores 
 run's ``config.json`` and ``model.pt`` (``tracker.*``), which ``export`` then carries into the manifest. The
 grid and the choice are written to ``RUN/thresholds.json``.
 
-The first three decide which tracks live, so the model runs once per combination of them. The other four
+The first five decide which tracks live, so the model runs once per combination of them. The other four
 decide only which live tracks are reported (``echotrack.tracking.ReferFilter``), so each of their
 combinations replays the recorded tracks (``model.inference.write_replayed``) instead of tracking again.
 
@@ -47,11 +50,17 @@ def _keep(det: float, gap: float = 0.1) -> float:
     return round(max(det - gap, 0.0), 3)
 
 
+def _referred_det(value: str) -> float | None:
+    return None if value.lower() in ("none", "off") else float(value)
+
+
 def _tracker_fields(det: float, refer: float, momentum: float, report: float | None = None,
-                    overlap: float = 1.0, keep_gap: float = 0.1, miss: int | None = None) -> dict:
+                    overlap: float = 1.0, keep_gap: float = 0.1, miss: int | None = None,
+                    referred_det: float | None = None, referred_refer: float = 0.5) -> dict:
     fields = {"tracker.det_threshold": det, "tracker.refer_threshold": refer,
               "tracker.keep_threshold": _keep(det, keep_gap), "tracker.refer_momentum": momentum,
-              "tracker.report_threshold": report, "tracker.report_overlap_iou": overlap}
+              "tracker.report_threshold": report, "tracker.report_overlap_iou": overlap,
+              "tracker.referred_det_threshold": referred_det, "tracker.referred_det_refer": referred_refer}
     return fields if miss is None else {**fields, "tracker.miss_tolerance_frames": miss}
 
 
@@ -66,6 +75,11 @@ def main() -> None:
                         "pass")
     p.add_argument("--miss", type=int, nargs="+", default=None,
                    help="tracker.miss_tolerance_frames values to try, each a model pass (default: the run's)")
+    p.add_argument("--referred-det", type=_referred_det, nargs="+", default=[None],
+                   help="tracker.referred_det_threshold values to try ('none': off), each <= its det and a model "
+                        "pass: a detect query whose refer score is >= --referred-refer is born down to it")
+    p.add_argument("--referred-refer", type=float, nargs="+", default=[0.5],
+                   help="tracker.referred_det_refer values to try, each a model pass (only with --referred-det)")
     p.add_argument("--refer", type=float, nargs="+", default=[0.2, 0.3, 0.4, 0.5])
     p.add_argument("--momentum", type=float, nargs="+", default=[0.0],
                    help="tracker.refer_momentum values to try (0: the paper's per-frame refer decision)")
@@ -90,14 +104,23 @@ def main() -> None:
         if earlier["data"] != args.data:
             raise SystemExit(f"--merge: {args.merge} was tuned on {earlier['data']}, not on {args.data}")
         # rows from before a setting was tuned ran at its default (the miss tolerance: the run's)
-        grid = [{"momentum": 0.0, "report": None, "overlap": 1.0, "keep_gap": 0.1, "miss": run_miss, **row}
-                for row in earlier["grid"]]
-    for det, keep_gap, miss in itertools.product(args.det, args.keep_gap, args.miss or [run_miss]):
+        grid = [{"momentum": 0.0, "report": None, "overlap": 1.0, "keep_gap": 0.1, "miss": run_miss,
+                 "referred_det": None, "referred_refer": 0.5, **row} for row in earlier["grid"]]
+    births = [(d, r) for d, r in itertools.product(args.referred_det, args.referred_refer)
+              if d is not None or r == args.referred_refer[0]]  # off is one pass, whatever --referred-refer
+    for det, keep_gap, miss, (referred_det, referred_refer) in itertools.product(
+            args.det, args.keep_gap, args.miss or [run_miss], births):
         recorded: dict[str, dict] = {}
-        t0 = time.perf_counter()
         keep = _keep(det, keep_gap)
         lifecycle = f"det {det:g} keep {keep:g} miss {miss}"
-        passing = cfg.replace(**_tracker_fields(det, 0.5, 0.0, keep_gap=keep_gap, miss=miss))
+        if referred_det is not None:
+            if referred_det > det:
+                print(f"{lifecycle}: referred det {referred_det:g} skipped (above det)")
+                continue
+            lifecycle += f" referred det {referred_det:g} at refer {referred_refer:g}"
+        t0 = time.perf_counter()
+        passing = cfg.replace(**_tracker_fields(det, 0.5, 0.0, keep_gap=keep_gap, miss=miss,
+                                                referred_det=referred_det, referred_refer=referred_refer))
         with tempfile.TemporaryDirectory() as tmp:  # one model pass; its reporting rule does not matter
             predict_split(TorchTracker(model, passing), args.data, args.split, tmp, progress=False, record=recorded)
         print(f"{lifecycle}: tracked {len(recorded)} sequences in {time.perf_counter() - t0:.0f} s", flush=True)
@@ -110,20 +133,23 @@ def main() -> None:
             with tempfile.TemporaryDirectory() as tmp:
                 write_replayed(recorded, tmp, report_at, refer, momentum, overlap)
                 combined = evaluate_predictions_dir(args.data, args.split, tmp)["combined"]
-            grid.append({"det": det, "keep_gap": keep_gap, "miss": miss, "refer": refer, "momentum": momentum,
+            grid.append({"det": det, "keep_gap": keep_gap, "miss": miss, "referred_det": referred_det,
+                         "referred_refer": referred_refer, "refer": refer, "momentum": momentum,
                          "report": report, "overlap": overlap,
                          **{k: combined[k] for k in ("HOTA", "DetA", "AssA", "MOTA")}})
             print(f"{lifecycle} refer {refer:g} momentum {momentum:g} report {report_at:g} overlap {overlap:g}: "
                   f"HOTA {combined['HOTA']:.2f} DetA {combined['DetA']:.2f} AssA {combined['AssA']:.2f}", flush=True)
     best = max(grid, key=lambda row: row["HOTA"])
     print(f"best on {args.data}: det {best['det']} keep {_keep(best['det'], best['keep_gap'])} "
-          f"miss {best['miss']} refer {best['refer']} momentum {best['momentum']} "
+          f"miss {best['miss']} referred det {best['referred_det']} at refer {best['referred_refer']} "
+          f"refer {best['refer']} momentum {best['momentum']} "
           f"report {best['report'] if best['report'] is not None else 'det'} overlap {best['overlap']} "
           f"(HOTA {best['HOTA']:.2f})")
     (args.run / "thresholds.json").write_text(json.dumps({"data": args.data, "grid": grid, "best": best}, indent=2))
     if args.write:
         tuned = cfg.replace(**_tracker_fields(best["det"], best["refer"], best["momentum"], best["report"],
-                                              best["overlap"], best["keep_gap"], best["miss"]))
+                                              best["overlap"], best["keep_gap"], best["miss"],
+                                              best["referred_det"], best["referred_refer"]))
         tuned.to_json(args.run / CONFIG)
         state = torch.load(args.run / WEIGHTS, map_location="cpu", weights_only=False)
         state["config"] = tuned.to_dict()

@@ -174,3 +174,36 @@ def test_report_overlap_from_config_and_validated():
     assert TrackLifecycle.from_config(TrackerConfig()).refer_filter.report_overlap_iou == 1.0
     with pytest.raises(ValueError, match="report_overlap_iou"):
         TrackerConfig(report_overlap_iou=1.5).validate()
+
+
+def test_referred_birth_threshold():
+    """A detect query under det_threshold is born when its refer score reaches referred_det_refer and its
+    class score the lower referred_det_threshold; without the option, MOTR's single threshold."""
+    scores = np.array([0.9, 0.55, 0.55, 0.45, 0.3])
+    refer = np.array([0.1, 0.6, 0.39, 0.9, 0.9])
+    assert TrackLifecycle(det_threshold=0.75, keep_threshold=0.65).step(scores, refer, _boxes(5)).born == [1]
+    lc = TrackLifecycle(det_threshold=0.75, keep_threshold=0.65, report_threshold=0.65,
+                        referred_det_threshold=0.4, referred_det_refer=0.4)
+    step = lc.step(scores, refer, _boxes(5))
+    # query 0 by class; 1 (class 0.55, refer 0.6) and 3 (0.45, 0.9) by the referred rule; 2's refer (0.39)
+    # and 4's class (0.3) are short of it
+    assert step.keep_query_idx.tolist() == [0, 1, 3] and step.born == [1, 2, 3]
+    # born is not reported: a track is reported only above report_threshold, like any other
+    assert [r.track_id for r in step.referred] == []
+    # once tracked it lives by keep_threshold: here it counts a miss (0.55 < 0.65) but stays for now
+    step = lc.step(np.array([0.9, 0.7, 0.55, 0.0]), np.array([0.1, 0.6, 0.9, 0.0]), _boxes(4))
+    assert [t.track_id for t in lc.tracks] == [1, 2, 3] and lc.tracks[2].misses == 1
+    assert [r.track_id for r in step.referred] == [2]
+    cfg = TrackerConfig(det_threshold=0.75, keep_threshold=0.65, referred_det_threshold=0.5, referred_det_refer=0.45)
+    cfg.validate()
+    from_cfg = TrackLifecycle.from_config(cfg)
+    assert (from_cfg.referred_det_threshold, from_cfg.referred_det_refer) == (0.5, 0.45)
+    assert TrackLifecycle.from_config(TrackerConfig()).referred_det_threshold is None
+    with pytest.raises(ValueError, match="referred_det_threshold"):
+        TrackerConfig(det_threshold=0.7, referred_det_threshold=0.8).validate()
+    with pytest.raises(ValueError, match="referred_det_refer"):
+        TrackerConfig(referred_det_refer=1.5).validate()
+    with pytest.raises(ValueError, match="referred_det_threshold"):
+        TrackLifecycle(det_threshold=0.7, referred_det_threshold=0.8)
+    with pytest.raises(ValueError, match="referred_det_refer"):
+        TrackLifecycle(referred_det_refer=-0.1)

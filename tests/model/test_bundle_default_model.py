@@ -53,7 +53,8 @@ def test_bundle_then_retune_the_tracker(tmp_path):
     assert "(HOTA 40.00)" in card and "| 1 | 1 | 3.500 |" in card and "NOTE-1" in card
     assert "overlap by IoU" not in card  # off (1.0) by default: no such sentence
     printed = _bundle("--retune", "--out", str(out), "--set-tracker", "refer_momentum=0.7", "report_threshold=0.65",
-                      "miss_tolerance_frames=6", "report_overlap_iou=0.3",
+                      "miss_tolerance_frames=6", "report_overlap_iou=0.3", "referred_det_threshold=0.5",
+                      "referred_det_refer=0.4",
                       "--eval", str(_metrics(tmp_path / "m2.json", 43.5)), "--tune-command", "TUNE-2",
                       "--eval-command", "EVAL-2", "--eval-note", "NOTE-2")
     assert "re-export" in printed
@@ -68,6 +69,8 @@ def test_bundle_then_retune_the_tracker(tmp_path):
     assert card.index("EVAL-1") < card.index("TUNE-2") < card.index("EVAL-2") < card.index("## Training loss")
     assert "> 0.65 to be reported once tracked" in card
     assert written.tracker.report_overlap_iou == 0.3 and "overlap by IoU > 0.3, only the older" in card
+    assert (written.tracker.referred_det_threshold, written.tracker.referred_det_refer) == (0.5, 0.4)
+    assert "(or > 0.5 when its own refer score is >= 0.4)" in card
 
 
 def test_a_run_bundled_on_a_card_whose_runs_are_gone_keeps_its_history(tmp_path):

@@ -54,3 +54,22 @@ def test_grid_merge_and_write(synth_data, tmp_path):
     assert written.tracker.report_threshold == 0.001
     assert written.tracker.report_overlap_iou == best["overlap"]
     assert written.tracker.miss_tolerance_frames == 2 == best["miss"]
+
+
+def test_referred_birth_passes(synth_data, tmp_path):
+    """--referred-det: each value (and 'none') is a model pass of its own, and the rule reaches it: with a
+    birth threshold no score reaches, only the referred births (refer score >= 0) track anything."""
+    cfg = load_config("tiny")
+    run = tmp_path / "run"
+    run.mkdir()
+    torch.save({"model": build_echotrack(cfg).state_dict(), "config": cfg.to_dict(), "epoch": 0}, run / "model.pt")
+    cfg.to_json(run / "config.json")
+    printed = _tune("--run", str(run), "--data", str(synth_data), "--det", "0.99", "--keep-gap", "0.99",
+                    "--referred-det", "none", "0.001", "1.0", "--referred-refer", "0", "--refer", "0.001",
+                    "--report", "0.001", "--write", "--threads", "1")
+    assert printed.count("tracked") == 2 and "referred det 1 skipped (above det)" in printed
+    grid = json.loads((run / "thresholds.json").read_text())["grid"]
+    assert [row["referred_det"] for row in grid] == [None, 0.001]
+    assert grid[0]["HOTA"] == 0.0 < grid[1]["HOTA"]
+    _, written = load_trained(run)
+    assert (written.tracker.referred_det_threshold, written.tracker.referred_det_refer) == (0.001, 0.0)

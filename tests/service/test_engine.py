@@ -399,9 +399,12 @@ def test_the_manifest_tracker_settings_reach_each_query_lifecycle(setup, tiny_au
                                                                    tmp_path):
     """Every tracker setting is the manifest's: the same graphs under other reporting settings (the overlap
     rule among them) give each query's lifecycle those settings."""
-    cfg = setup.cfg.replace(**{"tracker.report_overlap_iou": 0.4, "tracker.refer_momentum": 0.6})
+    referred_det = round(setup.cfg.tracker.det_threshold / 2, 3)
+    cfg = setup.cfg.replace(**{"tracker.report_overlap_iou": 0.4, "tracker.refer_momentum": 0.6,
+                               "tracker.referred_det_threshold": referred_det, "tracker.referred_det_refer": 0.45})
     stream = Engine(export_under_config(tiny_audio_export, cfg, tmp_path).dir, threads=1).new_stream()
     stream.add_query("a", setup.engine.encode_query(setup.waves[0]))
     lifecycle = stream._queries["a"].lifecycle
     assert (lifecycle.refer_filter.report_overlap_iou, lifecycle.refer_momentum) == (0.4, 0.6)
+    assert (lifecycle.referred_det_threshold, lifecycle.referred_det_refer) == (referred_det, 0.45)
     assert lifecycle.det_threshold == setup.cfg.tracker.det_threshold
