@@ -78,8 +78,6 @@ def test_score_tracks_counts_hits_misses_and_false_tracks():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="the bundled model (HOTA 50.2 on Echo-Synth test) misses small objects: "
-                   "recall 0.47, precision 0.98, id purity 1.00 on the demo clip; strict, so it fails once it passes")
 def test_the_default_model_tracks_the_referred_objects_of_the_demo_clip():
     from fastapi.testclient import TestClient
 
