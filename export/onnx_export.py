@@ -52,6 +52,9 @@ from model.query_encoder import ByteTokenizer
 OPSET = 18
 # MatMul/Gemm-heavy graphs, quantized by --int8; the Conv backbone stays fp32
 INT8_GRAPHS = ("audio_encoder", "text_encoder", "fusion", "decoder")
+# of those, the graphs that run on every frame: only their products over the visual tokens are quantized
+# (export/quantize.py, few_row_products); the query encoders run once per query
+PER_FRAME_INT8_GRAPHS = ("fusion", "decoder")
 EXAMPLE_SENTENCE = "the red cars turning left"  # example input of the text encoder; any length runs
 
 
@@ -286,7 +289,8 @@ def export_model(model: EchoTrack, cfg: EchoTrackConfig, out_dir: str | Path,
 
     ``source_checkpoint``: the ``model.pt`` the weights came from (its sha256 goes into the manifest).
     ``int8``: dynamic int8 quantization (MatMul / Gemm weights) of the audio (or text) encoder, fusion and
-    decoder graphs (``export.quantize``); the backbone stays fp32.
+    decoder graphs (``export.quantize``; in fusion and decoder only the products over the visual tokens);
+    the backbone stays fp32.
     """
     query = query_spec(model, cfg)  # refuses an unexportable tokenizer before any graph is written
     out_dir = Path(out_dir)
@@ -299,7 +303,7 @@ def export_model(model: EchoTrack, cfg: EchoTrackConfig, out_dir: str | Path,
                 from export.quantize import quantize_graph
 
                 fp32 = export_graph(spec, Path(tmp) / spec.file)
-                quantize_graph(fp32, target)
+                quantize_graph(fp32, target, few_rows=spec.name in PER_FRAME_INT8_GRAPHS)
             else:
                 export_graph(spec, target)
             files[spec.name] = target

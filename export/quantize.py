@@ -8,12 +8,24 @@ max error relative to their range is 0.044 against 0.077 per tensor. The backbon
 fp32: dynamic ``ConvInteger`` is not known to beat ORT's fp32 convolutions on CPU; quantize them only
 once measured faster.
 
-Narrow products stay fp32: a ``MatMul`` / ``Gemm`` whose weight has fewer than ``MIN_INNER_DIM`` input
-features costs nothing, and quantizing its few inputs with one per-run scale is where int8 hurts most. In
-the bundled model these are the motion descriptor's first layer (``model/heads.py``, 5 inputs: a track's
-few-pixel shift next to the 1 that marks it). On the demo clip's recorded decoder inputs, keeping that
-layer fp32 cuts the mean refer-probability error of the int8 decoder from 0.021 to 0.0067; no other of
-the decoder's 88 products, kept fp32 alone, moved it by more than 0.0005 (``scripts/int8_sensitivity.py``).
+Which products stay fp32 (:func:`fp32_products`):
+
+- *Narrow products*: a ``MatMul`` / ``Gemm`` whose weight has fewer than ``MIN_INNER_DIM`` input features
+  costs nothing, and quantizing its few inputs with one per-run scale is where int8 hurts most. In the
+  bundled model these are the motion descriptor's first layer (``model/heads.py``, 5 inputs: a track's
+  few-pixel shift next to the 1 that marks it).
+- *Few-row products of the per-frame graphs* (``few_rows=True``: fusion and decoder): int8 pays only on the
+  products over the frame's visual tokens (a static ``1,275 x 128`` input at ``edge``). The others run on
+  the queries (``T + 40`` rows), the audio tokens or a single row: they cost little, and one per-run scale
+  over a handful of query rows is where the class and refer scores move. A product stays fp32 unless its
+  input's row count is static and at least ``MIN_ROWS``. On recorded ``echosynth-val-20`` decoder inputs
+  (``scripts/int8_sensitivity.py`` measures the demo clip's) this cut the class-probability error of the
+  int8 decoder's detect queries from 0.048 to 0.004 and the box error from 0.0057 to 0.0018 (normalised),
+  with the decoder graph as fast (DEVELOPERS.md, "Performance notes").
+
+``onnxruntime.quantization`` rewrites every ``Gemm`` into ``<name>_MatMul`` + ``Add`` before it reads
+``nodes_to_exclude``, so a ``Gemm`` excluded by its own name was quantized anyway (until session 27 every
+``Gemm`` of the int8 exports was). :func:`quantize_graph` passes both names and checks the result.
 The accuracy cost (HOTA) is measured by ``echotrack eval --backend onnx`` on the int8 export.
 """
 
@@ -22,35 +34,79 @@ from __future__ import annotations
 from pathlib import Path
 
 MIN_INNER_DIM = 16
+MIN_ROWS = 256
+
+
+def _products(model):
+    """``(node, weight dims)`` of the ``MatMul`` / ``Gemm`` nodes of ``model`` with a constant 2-D weight."""
+    weights = {init.name: list(init.dims) for init in model.graph.initializer}
+    for node in model.graph.node:
+        if node.op_type in ("MatMul", "Gemm") and len(node.input) >= 2 and len(weights.get(node.input[1], [])) == 2:
+            yield node, weights[node.input[1]]
 
 
 def narrow_products(model, min_inner: int = MIN_INNER_DIM) -> list[str]:
     """Names of the ``MatMul`` / ``Gemm`` nodes of ``model`` (an ``onnx.ModelProto``) whose constant weight
     has fewer than ``min_inner`` input features."""
-    weights = {init.name: list(init.dims) for init in model.graph.initializer}
     narrow = []
-    for node in model.graph.node:
-        if node.op_type not in ("MatMul", "Gemm") or len(node.input) < 2 or node.input[1] not in weights:
-            continue
-        dims = weights[node.input[1]]
-        if len(dims) != 2:
-            continue
+    for node, dims in _products(model):
         trans_b = node.op_type == "Gemm" and any(a.name == "transB" and a.i for a in node.attribute)
         if (dims[1] if trans_b else dims[0]) < min_inner:
             narrow.append(node.name)
     return narrow
 
 
-def quantize_graph(fp32_path: str | Path, int8_path: str | Path, keep_fp32: list[str] | None = None) -> Path:
+def few_row_products(model, min_rows: int | None = None) -> list[str]:
+    """Names of the ``MatMul`` / ``Gemm`` nodes of ``model`` with a constant weight whose input does not have
+    a static row count (the product of all but its last dimension) of at least ``min_rows`` (default
+    ``MIN_ROWS``), by ONNX shape inference."""
+    import onnx
+
+    min_rows = MIN_ROWS if min_rows is None else min_rows
+    inferred = onnx.shape_inference.infer_shapes(model).graph
+    shapes = {}
+    for value in list(inferred.input) + list(inferred.value_info):
+        dims = value.type.tensor_type.shape.dim
+        shapes[value.name] = [d.dim_value if d.HasField("dim_value") else None for d in dims]
+    few = []
+    for node, _ in _products(model):
+        shape = shapes.get(node.input[0])
+        rows = None
+        if shape and all(d is not None for d in shape[:-1]):
+            rows = 1
+            for d in shape[:-1]:
+                rows *= d
+        if rows is None or rows < min_rows:
+            few.append(node.name)
+    return few
+
+
+def fp32_products(model, few_rows: bool = False) -> list[str]:
+    """The products the int8 export keeps fp32: the narrow ones, and with ``few_rows`` the few-row ones."""
+    keep = set(narrow_products(model))
+    if few_rows:
+        keep |= set(few_row_products(model))
+    return [node.name for node, _ in _products(model) if node.name in keep]
+
+
+def quantize_graph(fp32_path: str | Path, int8_path: str | Path, keep_fp32: list[str] | None = None,
+                   few_rows: bool = False) -> Path:
     """Write the int8 version of the ONNX file ``fp32_path`` to ``int8_path``; the nodes named in ``keep_fp32``
-    stay fp32 (default: the narrow products)."""
+    stay fp32 (default: :func:`fp32_products` with ``few_rows``). Raises ``RuntimeError`` if one of them
+    was quantized all the same."""
     import onnx
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     int8_path = Path(int8_path)
     if keep_fp32 is None:
-        keep_fp32 = narrow_products(onnx.load(str(fp32_path)))
+        keep_fp32 = fp32_products(onnx.load(str(fp32_path)), few_rows=few_rows)
+    # quantize_dynamic renames each Gemm to "<name>_MatMul" before it matches nodes_to_exclude
+    exclude = sorted({name for kept in keep_fp32 for name in (kept, f"{kept}_MatMul")})
     quantize_dynamic(str(fp32_path), str(int8_path), op_types_to_quantize=["MatMul", "Gemm"],
-                     weight_type=QuantType.QInt8, per_channel=True, nodes_to_exclude=keep_fp32)
+                     weight_type=QuantType.QInt8, per_channel=True, nodes_to_exclude=exclude)
     onnx.checker.check_model(str(int8_path), full_check=True)
+    float_products = {node.name for node in onnx.load(str(int8_path)).graph.node if node.op_type in ("MatMul", "Gemm")}
+    quantized = [kept for kept in keep_fp32 if kept not in float_products and f"{kept}_MatMul" not in float_products]
+    if quantized:
+        raise RuntimeError(f"{int8_path}: products meant to stay fp32 were quantized: {quantized}")
     return int8_path

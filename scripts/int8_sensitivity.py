@@ -3,9 +3,9 @@
 Records the inputs ``--graph`` receives on the demo clip (as ``scripts/profile_graph.py`` does), runs the
 fp32 graph and int8 versions of it on them, and prints each output's error against fp32: for a
 ``*logits`` output the mean absolute difference of the probabilities (sigmoid), for the others the
-mean absolute difference. Versions: every ``MatMul`` / ``Gemm`` quantized; the export's rule
-(``export/quantize.py``: narrow products stay fp32); and with ``--per-node``, each product alone kept
-fp32, the ones that lower the error most first.
+mean absolute difference. Versions: every ``MatMul`` / ``Gemm`` quantized; narrow products fp32; the
+export's rule (``export/quantize.py``: for fusion and decoder, also every product off the visual tokens);
+and with ``--per-node``, each product alone kept fp32, the ones that lower the error most first.
 
     python scripts/int8_sensitivity.py --graph decoder --per-node --top 10
 
@@ -22,7 +22,8 @@ import numpy as np
 import onnx
 
 from echotrack.models import DEFAULT_DIR
-from export.quantize import narrow_products, quantize_graph
+from export.onnx_export import PER_FRAME_INT8_GRAPHS
+from export.quantize import fp32_products, narrow_products, quantize_graph
 from profile_graph import graph_session, record_feeds
 
 
@@ -69,6 +70,8 @@ def main(argv: list[str] | None = None) -> None:
         show("all quantized", errors([]))
         narrow = narrow_products(proto)
         show(f"narrow products fp32 ({len(narrow)})", errors(narrow))
+        rule = fp32_products(proto, few_rows=args.graph in PER_FRAME_INT8_GRAPHS)
+        show(f"export's rule, fp32 ({len(rule)})", errors(rule))
         if args.per_node:
             key = next((n for n in names if n.startswith("refer")), names[0])
             rows = sorted(((errors([n]), n) for n in products), key=lambda row: row[0][key])

@@ -17,6 +17,7 @@ import onnxruntime as ort
 import pytest
 import torch
 
+import export.quantize
 from echotrack.audio import load_audio
 from echotrack.cli import build_parser
 from echotrack.config import EchoTrackConfig, load_config
@@ -24,6 +25,7 @@ from echotrack.preprocess import preprocess_rgb, read_image
 from export import onnx_export
 from export.manifest import file_sha256
 from export.onnx_export import OPSET, export_model
+from export.quantize import few_row_products
 from model.data.datasets import detect_layout, list_sequences
 from model.data.synth import generate
 from model.echotrack import TrackQueries, build_echotrack
@@ -280,6 +282,8 @@ def test_int8_export_quantizes_matmuls_and_loads_in_the_engine(exported, tmp_pat
         return path
 
     monkeypatch.setattr(onnx_export, "export_graph", reuse_fp32)
+    tokens = exported.manifest["graphs"]["fusion"]["inputs"][0]["shape"][1]  # the tiny model's visual tokens
+    monkeypatch.setattr(export.quantize, "MIN_ROWS", tokens)  # the bundle's is 1,275 > MIN_ROWS
     manifest = json.loads(export_model(exported.model, exported.cfg, tmp_path, int8=True).read_text())
     assert manifest["int8"] is True
     fp32 = exported.manifest["graphs"]
@@ -293,6 +297,12 @@ def test_int8_export_quantizes_matmuls_and_loads_in_the_engine(exported, tmp_pat
         assert matmuls and all(list(constants[n.input[3]].dims) == [constants[n.input[1]].dims[-1]]
                                for n in matmuls)  # B (the weight) quantized per output channel
         assert manifest["graphs"][name]["sha256"] != fp32[name]["sha256"]
+        if name != "audio_encoder":  # per-frame graphs: only the products over the visual tokens are int8
+            source = onnx.load(str(exported.dir / f"{name}.onnx"))
+            few = set(few_row_products(source))
+            over_tokens = {node.name for node, _ in export.quantize._products(source)} - few
+            still_fp32 = {n.name.removesuffix("_MatMul") for n in graph.node if n.op_type in ("MatMul", "Gemm")}
+            assert few and over_tokens and few <= still_fp32 and not over_tokens & still_fp32
     engine = Engine(tmp_path, threads=1)
     stream = engine.new_stream()
     stream.add_query("q", engine.encode_query(exported.wave))

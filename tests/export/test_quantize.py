@@ -1,25 +1,27 @@
-"""export/quantize.py: dynamic int8 of MatMul / Gemm weights, with narrow products kept fp32."""
+"""export/quantize.py: dynamic int8 of MatMul / Gemm weights; narrow and few-row products kept fp32."""
 
 import numpy as np
 import onnx
 import onnxruntime as ort
+import pytest
 from onnx import TensorProto, helper, numpy_helper
 
+import export.quantize
 import int8_sensitivity
-from export.quantize import MIN_INNER_DIM, narrow_products, quantize_graph
+from export.quantize import MIN_INNER_DIM, few_row_products, fp32_products, narrow_products, quantize_graph
 from int8_sensitivity import output_errors
 
 
-def _two_layer_model(path, narrow_in: int = 5, wide: int = 64):
-    """``x [N, narrow_in] -> MatMul(narrow_in x wide) -> Relu -> Gemm(transB, wide x wide) -> y``."""
+def _two_layer_model(path, narrow_in: int = 5, wide: int = 64, rows=None):
+    """``x [rows, narrow_in] -> MatMul(narrow_in x wide) -> Relu -> Gemm(transB, wide x wide) -> y``."""
     rng = np.random.default_rng(0)
     w1 = numpy_helper.from_array(rng.normal(size=(narrow_in, wide)).astype(np.float32), "w_narrow")
     w2 = numpy_helper.from_array(rng.normal(size=(wide, wide)).astype(np.float32) / 8, "w_wide")
     nodes = [helper.make_node("MatMul", ["x", "w_narrow"], ["h"], name="narrow"),
              helper.make_node("Relu", ["h"], ["r"], name="relu"),
              helper.make_node("Gemm", ["r", "w_wide"], ["y"], name="wide", transB=1)]
-    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [None, narrow_in])],
-                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [None, wide])], [w1, w2])
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [rows, narrow_in])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [rows, wide])], [w1, w2])
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
     onnx.save(model, str(path))
@@ -59,6 +61,51 @@ def test_sensitivity_script_prints_the_errors_of_each_int8_version_on_recorded_i
     assert "2 recorded inputs" in lines[0] and "MatMul/Gemm" in lines[0]
     assert lines[1].lstrip().startswith("all quantized") and "fused_visual" in lines[1]
     assert lines[2].lstrip().startswith("narrow products fp32 (0)")  # the fusion graph has none
-    errors = [float(line.split("fused_visual ")[1].split()[0]) for line in lines[1:3]]
+    assert lines[3].lstrip().startswith("export's rule, fp32 (6)")  # all but its two products over the frame
+    errors = [float(line.split("fused_visual ")[1].split()[0]) for line in lines[1:4]]
     assert errors[0] > 0 and errors[0] == errors[1]  # no product kept fp32 either way: the same int8 graph
-    assert lines[3].startswith("each product alone kept fp32") and len(lines) == 6
+    assert errors[2] != errors[0]
+    assert lines[4].startswith("each product alone kept fp32") and len(lines) == 7
+
+
+def _int8_ops(path):
+    return {n.name: n.op_type for n in onnx.load(str(path)).graph.node}
+
+
+def test_a_gemm_kept_fp32_by_its_name_stays_fp32(tmp_path):
+    # onnxruntime.quantization renames every Gemm to "<name>_MatMul" before it reads nodes_to_exclude
+    _two_layer_model(tmp_path / "fp32.onnx", narrow_in=32)
+    quantize_graph(tmp_path / "fp32.onnx", tmp_path / "int8.onnx", keep_fp32=["wide"])
+    ops = _int8_ops(tmp_path / "int8.onnx")
+    assert ops.get("wide", ops.get("wide_MatMul")) in ("Gemm", "MatMul")
+    assert "MatMulInteger" in ops.values()  # the other product was quantized
+    x = np.random.default_rng(1).normal(size=(7, 32)).astype(np.float32)
+    fp32, int8 = (ort.InferenceSession(str(tmp_path / f), providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
+                  for f in ("fp32.onnx", "int8.onnx"))
+    assert not np.array_equal(fp32, int8)
+
+
+def test_quantize_graph_refuses_an_export_that_quantized_a_kept_product(tmp_path, monkeypatch):
+    import onnxruntime.quantization as q
+
+    real = q.quantize_dynamic
+    monkeypatch.setattr(q, "quantize_dynamic", lambda *a, nodes_to_exclude=None, **k: real(*a, **k))
+    _two_layer_model(tmp_path / "fp32.onnx", narrow_in=32)
+    with pytest.raises(RuntimeError, match="wide"):
+        quantize_graph(tmp_path / "fp32.onnx", tmp_path / "int8.onnx", keep_fp32=["wide"])
+
+
+def test_few_row_products_are_those_without_a_static_row_count_of_min_rows(tmp_path):
+    rows = export.quantize.MIN_ROWS
+    assert few_row_products(_two_layer_model(tmp_path / "a.onnx", rows=None)) == ["narrow", "wide"]  # dynamic
+    assert few_row_products(_two_layer_model(tmp_path / "b.onnx", rows=rows - 1)) == ["narrow", "wide"]
+    assert few_row_products(_two_layer_model(tmp_path / "c.onnx", rows=rows)) == []
+    assert few_row_products(_two_layer_model(tmp_path / "d.onnx", rows="N")) == ["narrow", "wide"]  # symbolic
+
+
+def test_fp32_products_adds_the_few_row_ones_only_when_asked(tmp_path):
+    model = _two_layer_model(tmp_path / "a.onnx", rows=8)
+    assert fp32_products(model) == ["narrow"]
+    assert fp32_products(model, few_rows=True) == ["narrow", "wide"]
+    quantize_graph(tmp_path / "a.onnx", tmp_path / "int8.onnx", few_rows=True)
+    assert "MatMulInteger" not in _int8_ops(tmp_path / "int8.onnx").values()  # nothing ran over enough rows
