@@ -18,14 +18,15 @@ Which products stay fp32 (:func:`fp32_products`):
   products over the frame's visual tokens (a static ``1,275 x 128`` input at ``edge``). The others run on
   the queries (``T + 40`` rows), the audio tokens or a single row: they cost little, and one per-run scale
   over a handful of query rows is where the class and refer scores move. A product stays fp32 unless its
-  input's row count is static and at least ``MIN_ROWS``. On recorded ``echosynth-val-20`` decoder inputs
-  (``scripts/int8_sensitivity.py`` measures the demo clip's) this cut the class-probability error of the
-  int8 decoder's detect queries from 0.048 to 0.004 and the box error from 0.0057 to 0.0018 (normalised),
-  with the decoder graph as fast (DEVELOPERS.md, "Performance notes").
+  input's row count is static and at least ``MIN_ROWS``. On the demo clip's recorded decoder inputs
+  (``scripts/int8_sensitivity.py --graph decoder``) this cut the int8 decoder's mean error against fp32 from
+  0.0056 to 0.0018 in the class probability, 0.0066 to 0.0040 in the refer probability and 0.0054 to 0.0025
+  in the boxes, with the decoder graph as fast; the test-set HOTA cost went from 1.15 to none
+  (DEVELOPERS.md, "Session 27").
 
 ``onnxruntime.quantization`` rewrites every ``Gemm`` into ``<name>_MatMul`` + ``Add`` before it reads
-``nodes_to_exclude``, so a ``Gemm`` excluded by its own name was quantized anyway (until session 27 every
-``Gemm`` of the int8 exports was). :func:`quantize_graph` passes both names and checks the result.
+``nodes_to_exclude``, so a ``Gemm`` excluded by its own name was quantized anyway (session 25's per-product
+search kept Gemms "fp32" that were not). :func:`quantize_graph` passes both names and checks the result.
 The accuracy cost (HOTA) is measured by ``echotrack eval --backend onnx`` on the int8 export.
 """
 

@@ -1,0 +1,175 @@
+"""How much faster int8 can make the model on this CPU: ONNX Runtime's integer kernels against fp32.
+
+Issue 4 asks for int8 >= 1.3x fp32 end to end. This prints what bounds it:
+
+1. *Products.* For each ``MxKxN`` shape (default: a 1024-cube and the decoder's products over the 1,275
+   visual tokens), ONNX Runtime's fp32 ``MatMul``; the int8 kernel alone (``MatMulInteger``, uint8 x int8,
+   its input already quantized: what a statically quantized graph runs); and ``DynamicQuantizeMatMul``
+   (fp32 in and out, the input quantized on every call: what ``echotrack export --int8`` runs). GFLOP/s
+   (GOP/s for the integer kernel) and the ratio to fp32, best of ``--reps`` runs.
+2. *Backbone* (``--backbone``): the export's backbone graph quantized statically (``quantize_static``, QDQ,
+   per-channel int8 weights, uint8 activations with MinMax ranges from the first half of the demo clip's
+   frames; convolutions, ReLUs, residual additions and max-pooling), timed against fp32 on the other half
+   in interleaved rounds, with the features' mean error relative to their mean magnitude.
+
+    python scripts/int8_ceiling.py --backbone
+
+Findings (DEVELOPERS.md, "Performance notes"): the integer kernel is about 2x fp32, but quantizing the
+activations on every call costs that back on the decoder's shapes, and the ``edge`` backbone's GroupNorm
+after every convolution keeps it in fp32 between the integer convolutions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+from onnx import TensorProto, helper, numpy_helper
+
+from echotrack.models import DEFAULT_DIR
+from profile_graph import graph_session, record_feeds
+from service.engine import session_options
+
+DEFAULT_SHAPES = ("1024x1024x1024", "1275x128x128", "1275x128x512", "1275x512x128")
+
+
+def _session(nodes, inputs, outputs, initializers, threads: int) -> ort.InferenceSession:
+    graph = helper.make_graph(nodes, "product", inputs, outputs, initializers)
+    opsets = [helper.make_opsetid("", 17), helper.make_opsetid("com.microsoft", 1)]
+    model = helper.make_model(graph, opset_imports=opsets)
+    model.ir_version = 8
+    return ort.InferenceSession(model.SerializeToString(), session_options(threads, "product"),
+                                providers=["CPUExecutionProvider"])
+
+
+def _best_ms(session: ort.InferenceSession, feed: dict[str, np.ndarray], reps: int) -> float:
+    for _ in range(2):
+        session.run(None, feed)
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        session.run(None, feed)
+        times.append(1e3 * (time.perf_counter() - t0))
+    return min(times)
+
+
+def product_rates(m: int, k: int, n: int, threads: int, reps: int = 20) -> dict[str, float]:
+    """G(FL)OP/s of ``[m, k] x [k, n]`` as fp32 ``MatMul``, ``MatMulInteger`` and ``DynamicQuantizeMatMul``."""
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(m, k)).astype(np.float32)
+    x_u8 = rng.integers(0, 256, size=(m, k)).astype(np.uint8)
+    w = numpy_helper.from_array(rng.normal(size=(k, n)).astype(np.float32), "w")
+    w_s8 = numpy_helper.from_array(rng.integers(-127, 128, size=(k, n)).astype(np.int8), "w_s8")
+    scale = numpy_helper.from_array(np.full(n, 0.01, np.float32), "scale")
+    zero = numpy_helper.from_array(np.zeros(n, np.int8), "zero")
+
+    def io(name, dtype, shape):
+        return helper.make_tensor_value_info(name, dtype, shape)
+
+    sessions = {
+        "fp32": (_session([helper.make_node("MatMul", ["x", "w"], ["y"])], [io("x", TensorProto.FLOAT, [m, k])],
+                          [io("y", TensorProto.FLOAT, [m, n])], [w], threads), {"x": x}),
+        "MatMulInteger": (_session([helper.make_node("MatMulInteger", ["x", "w_s8"], ["y"])],
+                                   [io("x", TensorProto.UINT8, [m, k])], [io("y", TensorProto.INT32, [m, n])],
+                                   [w_s8], threads), {"x": x_u8}),
+        "DynamicQuantizeMatMul": (_session([helper.make_node("DynamicQuantizeMatMul", ["x", "w_s8", "scale", "zero"],
+                                                             ["y"], domain="com.microsoft")],
+                                           [io("x", TensorProto.FLOAT, [m, k])], [io("y", TensorProto.FLOAT, [m, n])],
+                                           [w_s8, scale, zero], threads), {"x": x}),
+    }
+    ops = 2.0 * m * k * n
+    return {name: ops / (1e6 * _best_ms(s, feed, reps)) for name, (s, feed) in sessions.items()}
+
+
+def calibration_reader(feeds: list[dict[str, np.ndarray]]):
+    from onnxruntime.quantization import CalibrationDataReader
+
+    class Reader(CalibrationDataReader):
+        def __init__(self) -> None:
+            self._feeds = iter(feeds)
+
+        def get_next(self):
+            return next(self._feeds, None)
+
+    return Reader()
+
+
+def static_backbone(model_dir: Path, out_path: Path, calibration: list[dict[str, np.ndarray]]) -> Path:
+    """``model_dir``'s backbone graph, quantized statically (QDQ) with ranges from ``calibration``."""
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    prepared = out_path.with_name("backbone-prepared.onnx")
+    quant_pre_process(str(model_dir / "backbone.onnx"), str(prepared), skip_symbolic_shape=True)
+    quantize_static(str(prepared), str(out_path), calibration_reader(calibration), quant_format=QuantFormat.QDQ,
+                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
+                    calibrate_method=CalibrationMethod.MinMax, op_types_to_quantize=["Conv", "Relu", "Add", "MaxPool"])
+    return out_path
+
+
+def backbone_comparison(model_dir: Path, threads: int, frames: int, rounds: int) -> dict[str, Any]:
+    """fp32 and static-int8 backbone: median ms per frame over interleaved rounds, and the relative error."""
+    feeds = record_feeds(model_dir, "backbone", threads, frames)
+    calibration, measured = feeds[: len(feeds) // 2], feeds[len(feeds) // 2:]
+    with tempfile.TemporaryDirectory(prefix="echotrack-int8-") as tmp:
+        int8_path = static_backbone(model_dir, Path(tmp) / "backbone.onnx", calibration)
+        ops = {n.op_type for n in onnx.load(str(int8_path)).graph.node}
+        sessions = {"fp32": graph_session(model_dir / "backbone.onnx", threads),
+                    "int8": graph_session(int8_path, threads)}
+        outputs = {name: [s.run(None, f)[0] for f in measured] for name, s in sessions.items()}
+        times: dict[str, list[float]] = {name: [] for name in sessions}
+        for _ in range(rounds):
+            for name, s in sessions.items():
+                t0 = time.perf_counter()
+                for f in measured:
+                    s.run(None, f)
+                times[name].append(1e3 * (time.perf_counter() - t0) / len(measured))
+    error = float(np.mean([np.abs(q - r).mean() / np.abs(r).mean() for q, r in zip(outputs["int8"], outputs["fp32"])]))
+    fp32_ms, int8_ms = float(np.median(times["fp32"])), float(np.median(times["int8"]))
+    return {"fp32_ms": fp32_ms, "int8_ms": int8_ms, "speedup": fp32_ms / int8_ms, "relative_error": error,
+            "fp32_norms": bool(ops & {"InstanceNormalization", "GroupNormalization"}),
+            "calibration_frames": len(calibration), "measured_frames": len(measured)}
+
+
+def parse_shape(text: str) -> tuple[int, int, int]:
+    try:
+        m, k, n = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"shape must be MxKxN, got {text!r}") from None
+    return m, k, n
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--shapes", type=parse_shape, nargs="+", default=[parse_shape(s) for s in DEFAULT_SHAPES])
+    p.add_argument("--reps", type=int, default=20)
+    p.add_argument("--backbone", action="store_true", help="also quantize the backbone statically and time it")
+    p.add_argument("--model", type=Path, default=DEFAULT_DIR, help="an fp32 export directory (default: the bundle)")
+    p.add_argument("--frames", type=int, default=40, help="demo frames for --backbone: half calibrate, half measure")
+    p.add_argument("--rounds", type=int, default=5)
+    args = p.parse_args(argv)
+
+    for threads in args.threads:
+        print(f"{threads} thread(s): G(FL)OP/s, and the ratio to fp32")
+        for m, k, n in args.shapes:
+            rates = product_rates(m, k, n, threads, args.reps)
+            cells = [f"fp32 {rates['fp32']:6.1f}"] + [f"{name} {rates[name]:6.1f} ({rates[name] / rates['fp32']:.2f}x)"
+                                                     for name in ("MatMulInteger", "DynamicQuantizeMatMul")]
+            print(f"  {m}x{k}x{n}: " + "  ".join(cells))
+        if args.backbone:
+            b = backbone_comparison(args.model, threads, args.frames, args.rounds)
+            print(f"  backbone, static int8 (QDQ, {b['calibration_frames']} calibration frames):"
+                  f" fp32 {b['fp32_ms']:.2f} ms, int8 {b['int8_ms']:.2f} ms ({b['speedup']:.2f}x),"
+                  f" features' relative error {b['relative_error']:.4f} over {b['measured_frames']} frames"
+                  + ("; fp32 normalisation between the convolutions" if b["fp32_norms"] else ""))
+
+
+if __name__ == "__main__":
+    main()

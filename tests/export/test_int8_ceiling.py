@@ -1,0 +1,30 @@
+"""scripts/int8_ceiling.py: fp32 against ONNX Runtime's integer kernels, and a statically quantized backbone."""
+
+import argparse
+
+import pytest
+
+import int8_ceiling
+from echotrack.models import DEFAULT_DIR
+
+
+def test_product_rates_times_the_three_kernels_on_one_shape():
+    rates = int8_ceiling.product_rates(64, 32, 16, threads=1, reps=2)
+    assert set(rates) == {"fp32", "MatMulInteger", "DynamicQuantizeMatMul"} and all(r > 0 for r in rates.values())
+
+
+def test_shapes_parse_as_m_k_n():
+    assert int8_ceiling.parse_shape("1275x128X512") == (1275, 128, 512)
+    with pytest.raises(argparse.ArgumentTypeError, match="MxKxN"):
+        int8_ceiling.parse_shape("1275x128")
+
+
+def test_the_static_backbone_runs_on_frames_it_was_not_calibrated_on(capsys):
+    b = int8_ceiling.backbone_comparison(DEFAULT_DIR, threads=1, frames=4, rounds=1)
+    assert b["calibration_frames"] == 2 and b["measured_frames"] == 2
+    assert b["fp32_ms"] > 0 and b["int8_ms"] > 0 and 0 < b["relative_error"] < 1
+    assert b["fp32_norms"]  # the edge backbone's GroupNorm stays fp32 between the integer convolutions
+    int8_ceiling.main(["--threads", "1", "--shapes", "32x16x8", "--reps", "2"])
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("1 thread(s)") and lines[1].lstrip().startswith("32x16x8: fp32")
+    assert "MatMulInteger" in lines[1] and "DynamicQuantizeMatMul" in lines[1] and len(lines) == 2
