@@ -14,9 +14,10 @@ Issue 4 asks for int8 >= 1.3x fp32 end to end. This prints what bounds it:
 
     python scripts/int8_ceiling.py --backbone
 
-Findings (DEVELOPERS.md, "Performance notes"): the integer kernel is about 2x fp32, but quantizing the
-activations on every call costs that back on the decoder's shapes, and the ``edge`` backbone's GroupNorm
-after every convolution keeps it in fp32 between the integer convolutions.
+Findings (DEVELOPERS.md, "Performance notes"): the integer kernel is about 2x fp32 and the per-call
+quantization keeps 1.4-1.7x of it on the decoder's shapes, but the products are only about 30 % of the
+decoder graph's time; the ``edge`` backbone's GroupNorm after every convolution stays fp32 between the
+integer convolutions, which holds its static int8 version to about 1.2x with a 15 % feature error.
 """
 
 from __future__ import annotations
