@@ -191,6 +191,11 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--int8", action="store_true",
                    help="dynamic int8 quantization of MatMul/Gemm in the audio encoder, fusion and decoder")
+    p.add_argument("--hota-cost", default=None, metavar="DATA",
+                   help="with --int8: also track a split of this dataset with the int8 and the fp32 graphs and "
+                        "write the HOTA cost into manifest.json (int8_hota)")
+    p.add_argument("--hota-split", default="test", help="the split --hota-cost tracks (default: test)")
+    p.add_argument("--threads", type=int, default=2, help="ONNX Runtime threads for --hota-cost (default: 2)")
 
     def run(args: argparse.Namespace) -> int:
         if not _has_torch():

@@ -344,8 +344,30 @@ def export_from_args(args: argparse.Namespace) -> dict[str, Any]:
         weights = resolve_weights(args.weights)
         model, cfg = load_trained(weights)
         checkpoint = weights_file(weights)
+    hota_data = getattr(args, "hota_cost", None)
+    if hota_data is not None:
+        if not args.int8:
+            raise SystemExit("--hota-cost measures what --int8 costs: add --int8")
+        from model.data.datasets import list_sequences
+
+        if not list_sequences(hota_data, args.hota_split):  # a wrong path fails here, before the export
+            raise SystemExit(f"--hota-cost: no sequences in split {args.hota_split!r} of {hota_data}")
     manifest_path = export_model(model, cfg, args.out, source_checkpoint=checkpoint, int8=args.int8)
     manifest = json.loads(manifest_path.read_text())
+    if hota_data is not None:
+        from export.quantize import hota_cost
+
+        with tempfile.TemporaryDirectory(prefix="echotrack-fp32-") as fp32_dir:
+            print("exporting the fp32 graphs to compare with ...")
+            export_model(model, cfg, fp32_dir, source_checkpoint=checkpoint)
+            cost = hota_cost(fp32_dir, manifest_path.parent, hota_data, args.hota_split,
+                             Path(args.out) / "hota-cost", threads=args.threads)
+        manifest["int8_hota"] = cost
+        write_manifest(manifest, manifest_path.parent)
+        low, high = cost["cost_ci95"]
+        print(f"int8 HOTA {cost['int8']:.2f} against fp32 {cost['fp32']:.2f} on {cost['num_sequences']} sequences "
+              f"of {hota_data} ({args.hota_split}): cost {cost['cost']:+.2f} (95 % interval {low:+.2f} to "
+              f"{high:+.2f}); in manifest.json as int8_hota, predictions in {cost['out']}")
     sizes = {name: (manifest_path.parent / g["file"]).stat().st_size for name, g in manifest["graphs"].items()}
     for name, size in sizes.items():
         print(f"{manifest['graphs'][name]['file']:<20} {size / 2**20:8.2f} MiB")

@@ -111,3 +111,27 @@ def quantize_graph(fp32_path: str | Path, int8_path: str | Path, keep_fp32: list
     if quantized:
         raise RuntimeError(f"{int8_path}: products meant to stay fp32 were quantized: {quantized}")
     return int8_path
+
+
+def hota_cost(fp32_dir: str | Path, int8_dir: str | Path, data: str | Path, split: str, out_dir: str | Path,
+              threads: int = 2, progress: bool = True, resamples: int = 1000) -> dict:
+    """The HOTA that the int8 export ``int8_dir`` loses against the fp32 export ``fp32_dir`` on ``split`` of
+    ``data`` (``echotrack export --int8 --hota-cost DATA``).
+
+    Both are tracked by the engine exactly as ``echotrack eval --backend onnx`` does, their metrics and
+    predictions written to ``out_dir/fp32`` and ``out_dir/int8``; a paired bootstrap over the sequences
+    (``model.evaluation.paired_bootstrap``) gives the cost's 95 % interval. Returns ``{"data", "split",
+    "fp32", "int8", "cost" (fp32 - int8), "cost_ci95": [low, high], "num_sequences", "out"}``.
+    """
+    from model.evaluation import evaluate_predictions_dir, paired_bootstrap, run_eval
+
+    out_dir = Path(out_dir)
+    raw = {}
+    for name, model_dir in (("fp32", fp32_dir), ("int8", int8_dir)):
+        report = run_eval(data, split, out=out_dir / name, threads=threads, progress=progress, backend="onnx",
+                          model_dir=model_dir)
+        raw[name] = evaluate_predictions_dir(data, split, report["predictions"], include_raw=True)["raw"]
+    boot = paired_bootstrap(raw["fp32"], raw["int8"], resamples=resamples)
+    return {"data": str(data), "split": split, "fp32": boot["a"], "int8": boot["b"], "cost": -boot["diff"],
+            "cost_ci95": [-boot["ci_high"], -boot["ci_low"]], "num_sequences": boot["num_sequences"],
+            "out": str(out_dir)}

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -47,7 +48,8 @@ def exported(tmp_path_factory, tiny_audio_export):
     i = cfg.input
     images = [preprocess_rgb(f, (i.image_height, i.image_width), i.pixel_mean, i.pixel_std)[None] for f in frames]
     return SimpleNamespace(cfg=cfg, model=model, dir=tiny_audio_export.dir, manifest=tiny_audio_export.manifest,
-                           checkpoint=tiny_audio_export.checkpoint, wave=load_audio(seq.audio_path), images=images)
+                           checkpoint=tiny_audio_export.checkpoint, wave=load_audio(seq.audio_path), images=images,
+                           data=data)
 
 
 def _run(exported, name: str, **feeds) -> list[np.ndarray]:
@@ -387,3 +389,66 @@ def test_a_pretrained_hf_tokenizer_is_refused_naming_the_path(tmp_path):
     with pytest.raises(ValueError, match="query_encoder.pretrained_path"):
         export_model(model, cfg, tmp_path / "onnx")
     assert not (tmp_path / "onnx").exists()  # refused before anything was written
+
+
+def test_hota_cost_tracks_a_split_with_both_exports_and_bootstraps_the_difference(tiny_text_export, tmp_path,
+                                                                                   monkeypatch):
+    from export.quantize import hota_cost
+    from model.evaluation import evaluate_predictions_dir
+
+    def reuse_fp32(spec, path):
+        shutil.copy(tiny_text_export.dir / spec.file, path)
+        return path
+
+    monkeypatch.setattr(onnx_export, "export_graph", reuse_fp32)
+    export_model(tiny_text_export.model, tiny_text_export.cfg, tmp_path / "int8", int8=True)
+    cost = hota_cost(tiny_text_export.dir, tmp_path / "int8", tiny_text_export.data, "test", tmp_path / "cost",
+                     threads=1, progress=False, resamples=20)
+    sequences = list_sequences(tiny_text_export.data, "test")
+    assert cost["num_sequences"] == len(sequences) and cost["split"] == "test"
+    for name in ("fp32", "int8"):
+        predictions = tmp_path / "cost" / name / "predictions"
+        assert sorted(p.stem for p in predictions.glob("*.txt")) == sorted(s.seq_name for s in sequences)
+        assert any(p.stat().st_size for p in predictions.glob("*.txt"))  # the own-score thresholds give tracks
+        scored = evaluate_predictions_dir(tiny_text_export.data, "test", predictions)["combined"]["HOTA"]
+        assert abs(cost[name] - scored) < 1e-9
+        assert json.loads((tmp_path / "cost" / name / "metrics.json").read_text())["backend"] == "onnx"
+    assert abs(cost["cost"] - (cost["fp32"] - cost["int8"])) < 1e-9
+    assert cost["cost_ci95"][0] <= cost["cost_ci95"][1]
+
+
+def test_export_cli_hota_cost_needs_int8_and_writes_the_cost_into_the_manifest(exported, tmp_path, monkeypatch,
+                                                                                capsys):
+    import export.quantize
+
+    exports, costs = [], []
+
+    def fake_export(model, cfg, out_dir, source_checkpoint=None, int8=False):
+        exports.append((Path(out_dir), int8))
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        (Path(out_dir) / "manifest.json").write_text(json.dumps({**exported.manifest, "int8": int8}))
+        for graph in exported.manifest["graphs"].values():
+            shutil.copy(exported.dir / graph["file"], out_dir)
+        return Path(out_dir) / "manifest.json"
+
+    def fake_cost(fp32_dir, int8_dir, data, split, out_dir, threads=2, **_):
+        costs.append((json.loads((Path(fp32_dir) / "manifest.json").read_text())["int8"], Path(int8_dir), split))
+        return {"data": str(data), "split": split, "fp32": 40.0, "int8": 39.5, "cost": 0.5, "cost_ci95": [0.1, 0.9],
+                "num_sequences": 3, "out": str(out_dir)}
+
+    monkeypatch.setattr(onnx_export, "export_model", fake_export)
+    monkeypatch.setattr(export.quantize, "hota_cost", fake_cost)
+    data = exported.data
+    no_int8 = build_parser().parse_args(["export", "--weights", str(exported.checkpoint), "--out", str(tmp_path),
+                                         "--hota-cost", str(data)])
+    with pytest.raises(SystemExit, match="add --int8"):
+        no_int8.func(no_int8)
+    assert not exports
+    args = build_parser().parse_args(["export", "--weights", str(exported.checkpoint), "--out", str(tmp_path / "q"),
+                                      "--int8", "--hota-cost", str(data), "--threads", "1"])
+    assert args.func(args) == 0
+    assert exports[0] == (tmp_path / "q", True) and exports[1][1] is False  # then the fp32 graphs, elsewhere
+    assert costs == [(False, tmp_path / "q", "test")]
+    manifest = json.loads((tmp_path / "q" / "manifest.json").read_text())
+    assert manifest["int8_hota"]["cost"] == 0.5 and manifest["int8"] is True
+    assert "int8 HOTA 39.50 against fp32 40.00" in capsys.readouterr().out
