@@ -12,7 +12,8 @@ Written by ``export.onnx_export.export_model``, read (and its hashes verified) b
      "preprocessing": {"image_hw", "pixel_mean", "pixel_std", "sample_rate_hz"},
      "thresholds": TrackerConfig fields,
      "source_checkpoint": {"path", "sha256"} | null,
-     "int8": bool, "exported_at": ISO time, "exporter": {"torch", "onnx"}}
+     "int8": bool, "exported_at": ISO time, "exporter": {"torch", "onnx"},
+     "int8_hota": {"data", "split", "fp32", "int8", "cost", "cost_ci95", ...}  (only with --int8 --hota-cost)}
 
 A shape lists ints and symbolic names (``"M"``, ``"T"``, ``"T + 8"``), as the ONNX graph declares them.
 ``query`` is ``echotrack.model_format.query_entry`` (documented there).
