@@ -254,6 +254,16 @@ class TrackLifecycle:
             referred_det_refer=getattr(tracker_cfg, "referred_det_refer", 0.5),
         )
 
+    def births(self, scores: np.ndarray, refer_scores: np.ndarray) -> np.ndarray:
+        """Which detect queries (class and refer probabilities, ``[D]`` each) may start a track: class score
+        ``>= det_threshold``, or ``>= referred_det_threshold`` with a refer score ``>= referred_det_refer``
+        (before the ``max_tracks`` cap)."""
+        born = np.asarray(scores) >= self.det_threshold
+        if self.referred_det_threshold is not None:
+            born |= (np.asarray(scores) >= self.referred_det_threshold) & (
+                np.asarray(refer_scores) >= self.referred_det_refer)
+        return born
+
     @property
     def num_track_queries(self) -> int:
         return len(self.tracks)
@@ -326,11 +336,7 @@ class TrackLifecycle:
             kept_tracks.append(track)
 
         detect_idx = np.arange(num_tracks, num_queries)
-        born = scores[num_tracks:] >= self.det_threshold
-        if self.referred_det_threshold is not None:
-            born |= ((scores[num_tracks:] >= self.referred_det_threshold)
-                     & (refer_scores[num_tracks:] >= self.referred_det_refer))
-        candidates = detect_idx[born]
+        candidates = detect_idx[self.births(scores[num_tracks:], refer_scores[num_tracks:])]
         candidates = candidates[np.argsort(-scores[candidates], kind="stable")]
         room = max(self.max_tracks - len(kept_tracks), 0)
         for i in candidates[:room]:

@@ -9,7 +9,16 @@ and with ``--per-node``, each product alone kept fp32, the ones that lower the e
 
     python scripts/int8_sensitivity.py --graph decoder --per-node --top 10
 
-The findings are in ``export/quantize.py``'s docstring. One decoder quantization and run takes ~4 s.
+``--data DIR`` records the inputs on a dataset split instead (every ``--every``-th call of the graph, as
+``echotrack eval --backend onnx`` tracks it). For the decoder, each version also counts the decisions that
+int8 changes against fp32 on the same inputs: detect queries whose birth differs (the model's own
+``TrackLifecycle.births`` rule and thresholds), and track queries whose refer score crosses the refer
+threshold on one side only::
+
+    python scripts/int8_sensitivity.py --graph decoder --data data/echosynth-val-20 --every 4
+
+The findings are in ``export/quantize.py``'s docstring. One decoder quantization and run takes ~4 s on the
+demo clip's 40 inputs, ~20 s on val-20's ~1,400.
 """
 
 from __future__ import annotations
@@ -39,6 +48,53 @@ def output_errors(got: list[list[np.ndarray]], ref: list[list[np.ndarray]], name
     return errors
 
 
+def record_split_feeds(model_dir: Path, graph: str, data: Path, split: str, every: int,
+                       threads: int = 2) -> list[dict[str, np.ndarray]]:
+    """The inputs of every ``every``-th call of ``graph`` while the engine of ``model_dir`` tracks ``split``
+    of ``data``."""
+    from model.inference import predict_split
+    from service.engine import Engine, EngineTracker
+
+    engine = Engine(model_dir, threads=threads)
+    feeds: list[dict[str, np.ndarray]] = []
+    calls = 0
+    run = engine.run
+
+    def recording_run(name, inputs):
+        nonlocal calls
+        if name == graph:
+            if calls % every == 0:
+                feeds.append({k: v.copy() for k, v in inputs.items()})
+            calls += 1
+        return run(name, inputs)
+
+    engine.run = recording_run
+    with tempfile.TemporaryDirectory() as tmp:
+        predict_split(EngineTracker(engine), data, split, tmp, progress=False)
+    return feeds
+
+
+def decision_flips(got: list[list[np.ndarray]], ref: list[list[np.ndarray]], feeds: list[dict[str, np.ndarray]],
+                   names: list[str], lifecycle) -> dict[str, float]:
+    """Decoder decisions of ``got`` that differ from ``ref``'s on the same inputs: ``births`` (fp32's count),
+    ``births_differ`` (detect queries born in one only, by ``lifecycle.births``) and ``refer_flips`` (track
+    queries whose refer probability is on the two sides of ``lifecycle.refer_threshold``)."""
+    from echotrack.tracking import sigmoid
+
+    cls, refer = names.index("pred_logits"), names.index("refer_logits")
+    births = differ = flips = 0
+    for g, r, feed in zip(got, ref, feeds):
+        tracks = feed["track_hs"].shape[1]
+        scores = [(sigmoid(o[cls][0]).max(-1), sigmoid(o[refer][0])) for o in (g, r)]
+        (c_g, r_g), (c_r, r_r) = scores
+        born_g = lifecycle.births(c_g[tracks:], r_g[tracks:])
+        born_r = lifecycle.births(c_r[tracks:], r_r[tracks:])
+        births += int(born_r.sum())
+        differ += int((born_g != born_r).sum())
+        flips += int(((r_g[:tracks] >= lifecycle.refer_threshold) != (r_r[:tracks] >= lifecycle.refer_threshold)).sum())
+    return {"births": births, "births_differ": differ, "refer_flips": flips}
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", type=Path, default=DEFAULT_DIR, help="an fp32 export directory (default: the bundle)")
@@ -46,10 +102,26 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--frames", type=int, default=40)
     p.add_argument("--per-node", action="store_true", help="also keep each product alone fp32")
     p.add_argument("--top", type=int, default=10)
+    p.add_argument("--data", type=Path, default=None, help="record the inputs on this dataset instead of the demo")
+    p.add_argument("--split", default="test")
+    p.add_argument("--every", type=int, default=4, help="with --data: keep every N-th call of the graph")
     args = p.parse_args(argv)
+    if args.every < 1:
+        raise SystemExit("--every must be >= 1")
 
-    feeds = record_feeds(args.model, args.graph, 1, args.frames)
+    if args.data is None:
+        feeds = record_feeds(args.model, args.graph, 1, args.frames)
+    else:
+        feeds = record_split_feeds(args.model, args.graph, args.data, args.split, args.every)
     source = args.model / f"{args.graph}.onnx"
+    lifecycle = None
+    if args.graph == "decoder":
+        from echotrack.config import EchoTrackConfig
+        from echotrack.tracking import TrackLifecycle
+        from service.engine import read_manifest
+
+        config = EchoTrackConfig.from_dict(read_manifest(args.model)["config"])
+        lifecycle = TrackLifecycle.from_config(config.tracker)
 
     def run(path: Path) -> list[list[np.ndarray]]:
         session = graph_session(path, threads=1)  # as the engine runs it
@@ -61,10 +133,13 @@ def main(argv: list[str] | None = None) -> None:
     products = [n.name for n in proto.graph.node if n.op_type in ("MatMul", "Gemm")]
     with tempfile.TemporaryDirectory() as tmp:
         def errors(keep_fp32: list[str]) -> dict[str, float]:
-            return output_errors(run(quantize_graph(source, Path(tmp) / "int8.onnx", keep_fp32)), ref, names)
+            got = run(quantize_graph(source, Path(tmp) / "int8.onnx", keep_fp32))
+            e = output_errors(got, ref, names)
+            return e if lifecycle is None else {**e, **decision_flips(got, ref, feeds, names, lifecycle)}
 
         def show(label: str, e: dict[str, float]) -> None:
-            print(f"  {label:40s} " + "  ".join(f"{k} {v:.4g}" for k, v in e.items()))
+            print(f"  {label:40s} " + "  ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
+                                                for k, v in e.items()))
 
         print(f"{source}: {len(feeds)} recorded inputs, {len(products)} MatMul/Gemm; error against fp32:")
         show("all quantized", errors([]))

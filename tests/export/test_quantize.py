@@ -109,3 +109,34 @@ def test_fp32_products_adds_the_few_row_ones_only_when_asked(tmp_path):
     assert fp32_products(model, few_rows=True) == ["narrow", "wide"]
     quantize_graph(tmp_path / "a.onnx", tmp_path / "int8.onnx", few_rows=True)
     assert "MatMulInteger" not in _int8_ops(tmp_path / "int8.onnx").values()  # nothing ran over enough rows
+
+
+def test_decision_flips_count_births_and_refer_crossings_that_differ():
+    from echotrack.tracking import TrackLifecycle
+
+    def logit(p):
+        p = np.asarray(p, dtype=np.float64)
+        return np.log(p / (1 - p))
+
+    names = ["pred_logits", "pred_boxes_cxcywh", "refer_logits"]
+    lifecycle = TrackLifecycle(det_threshold=0.75, refer_threshold=0.25, referred_det_threshold=0.5,
+                               referred_det_refer=0.4)
+
+    def outputs(cls, refer):  # one track query, then the detect queries
+        return [logit(cls)[None, :, None], np.zeros((1, len(cls), 4)), logit(refer)[None]]
+
+    feeds = [{"track_hs": np.zeros((1, 1, 8), np.float32)}]
+    ref = [outputs([0.9, 0.8, 0.6, 0.3], [0.3, 0.1, 0.5, 0.9])]  # detect queries 1 and 2 are born
+    got = [outputs([0.9, 0.7, 0.6, 0.6], [0.2, 0.1, 0.5, 0.9])]  # 1 is not, 3 is; the track's refer drops
+    flips = int8_sensitivity.decision_flips(got, ref, feeds, names, lifecycle)
+    assert flips == {"births": 2, "births_differ": 2, "refer_flips": 1}
+    assert int8_sensitivity.decision_flips(ref, ref, feeds, names, lifecycle)["births_differ"] == 0
+
+
+def test_split_inputs_are_recorded_every_nth_call(tiny_text_export):
+    every_call = int8_sensitivity.record_split_feeds(tiny_text_export.dir, "decoder", tiny_text_export.data, "test",
+                                                     every=1, threads=1)
+    every_other = int8_sensitivity.record_split_feeds(tiny_text_export.dir, "decoder", tiny_text_export.data,
+                                                      "test", every=2, threads=1)
+    assert len(every_call) > 2 and len(every_other) == (len(every_call) + 1) // 2
+    assert all(np.array_equal(a["fused_visual"], b["fused_visual"]) for a, b in zip(every_other, every_call[::2]))
