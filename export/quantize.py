@@ -32,6 +32,7 @@ The accuracy cost (HOTA) is measured by ``echotrack eval --backend onnx`` on the
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 MIN_INNER_DIM = 16
@@ -72,12 +73,7 @@ def few_row_products(model, min_rows: int | None = None) -> list[str]:
     few = []
     for node, _ in _products(model):
         shape = shapes.get(node.input[0])
-        rows = None
-        if shape and all(d is not None for d in shape[:-1]):
-            rows = 1
-            for d in shape[:-1]:
-                rows *= d
-        if rows is None or rows < min_rows:
+        if not shape or None in shape[:-1] or math.prod(shape[:-1]) < min_rows:
             few.append(node.name)
     return few
 

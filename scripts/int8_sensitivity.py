@@ -33,7 +33,7 @@ import onnx
 from echotrack.models import DEFAULT_DIR
 from export.onnx_export import PER_FRAME_INT8_GRAPHS
 from export.quantize import fp32_products, narrow_products, quantize_graph
-from profile_graph import graph_session, record_feeds
+from profile_graph import graph_session, record_calls, record_feeds
 
 
 def output_errors(got: list[list[np.ndarray]], ref: list[list[np.ndarray]], names: list[str]) -> dict[str, float]:
@@ -56,26 +56,14 @@ def record_split_feeds(model_dir: Path, graph: str, data: Path, split: str, ever
     from service.engine import Engine, EngineTracker
 
     engine = Engine(model_dir, threads=threads)
-    feeds: list[dict[str, np.ndarray]] = []
-    calls = 0
-    run = engine.run
-
-    def recording_run(name, inputs):
-        nonlocal calls
-        if name == graph:
-            if calls % every == 0:
-                feeds.append({k: v.copy() for k, v in inputs.items()})
-            calls += 1
-        return run(name, inputs)
-
-    engine.run = recording_run
+    feeds = record_calls(engine, graph, every)
     with tempfile.TemporaryDirectory() as tmp:
         predict_split(EngineTracker(engine), data, split, tmp, progress=False)
     return feeds
 
 
 def decision_flips(got: list[list[np.ndarray]], ref: list[list[np.ndarray]], feeds: list[dict[str, np.ndarray]],
-                   names: list[str], lifecycle) -> dict[str, float]:
+                   names: list[str], lifecycle) -> dict[str, int]:
     """Decoder decisions of ``got`` that differ from ``ref``'s on the same inputs: ``births`` (fp32's count),
     ``births_differ`` (detect queries born in one only, by ``lifecycle.births``) and ``refer_flips`` (track
     queries whose refer probability is on the two sides of ``lifecycle.refer_threshold``)."""
@@ -85,8 +73,7 @@ def decision_flips(got: list[list[np.ndarray]], ref: list[list[np.ndarray]], fee
     births = differ = flips = 0
     for g, r, feed in zip(got, ref, feeds):
         tracks = feed["track_hs"].shape[1]
-        scores = [(sigmoid(o[cls][0]).max(-1), sigmoid(o[refer][0])) for o in (g, r)]
-        (c_g, r_g), (c_r, r_r) = scores
+        (c_g, r_g), (c_r, r_r) = ((sigmoid(o[cls][0]).max(-1), sigmoid(o[refer][0])) for o in (g, r))
         born_g = lifecycle.births(c_g[tracks:], r_g[tracks:])
         born_r = lifecycle.births(c_r[tracks:], r_r[tracks:])
         births += int(born_r.sum())

@@ -31,18 +31,29 @@ from service.demo import find_clip
 from service.engine import DISABLED_OPTIMIZERS, Engine, create_session, session_options
 
 
-def record_feeds(model_dir: Path, graph: str, threads: int, frames: int) -> list[dict[str, np.ndarray]]:
-    """The inputs ``graph`` receives on the first ``frames`` frames of the demo clip."""
-    engine = Engine(model_dir, threads=threads)
+def record_calls(engine: Engine, graph: str, every: int = 1) -> list[dict[str, np.ndarray]]:
+    """From now on, a copy of the inputs of every ``every``-th call of ``graph`` on ``engine`` is appended to
+    the returned list."""
     feeds: list[dict[str, np.ndarray]] = []
+    calls = 0
     run = engine.run
 
     def recording_run(name, inputs):
+        nonlocal calls
         if name == graph:
-            feeds.append({k: v.copy() for k, v in inputs.items()})
+            if calls % every == 0:
+                feeds.append({k: v.copy() for k, v in inputs.items()})
+            calls += 1
         return run(name, inputs)
 
     engine.run = recording_run
+    return feeds
+
+
+def record_feeds(model_dir: Path, graph: str, threads: int, frames: int) -> list[dict[str, np.ndarray]]:
+    """The inputs ``graph`` receives on the first ``frames`` frames of the demo clip."""
+    engine = Engine(model_dir, threads=threads)
+    feeds = record_calls(engine, graph)
     clip = find_clip(DEFAULT_DIR / "demo")
     stream = engine.new_stream()
     stream.add_query("q", engine.encode_query(load_audio(clip.audio_path)))
