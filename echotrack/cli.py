@@ -218,6 +218,8 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", default="1,2", help="comma-separated thread counts, each backend at each")
     p.add_argument("--frames", type=int, default=60, help="measured frames per run (the demo clip, cycled)")
     p.add_argument("--warmup", type=int, default=None, help="warm-up frames, not counted (default min(5, N/4))")
+    p.add_argument("--block", type=int, default=5,
+                   help="frames per backend per round: the backends take turns, so machine drift hits them alike")
     p.add_argument("--out", default="echotrack-bench", help="directory for bench.json, bench.md, bench.png")
     p.add_argument("--spin", action=argparse.BooleanOptionalAction, default=True,
                    help="ONNX Runtime threads spin within a run (--no-spin: as the server does by default)")

@@ -1,7 +1,10 @@
 """``echotrack bench``: CPU latency of the PyTorch model and of its ONNX Runtime export (issue 4, "Benchmark").
 
 Every backend runs the same frames (the bundled demo clip, cycled) and the same spoken query, in one
-process, one after another:
+process. At each thread count the backends take turns in rounds of ``block`` frames (``--block``, default
+5; the order rotates each round), so a drift of the machine's speed, common on a shared CPU, hits them
+alike and the ratios between them are paired. Each ratio comes with a 95 % bootstrap interval over the
+rounds. The backends:
 
 - ``torch``: PyTorch eager under ``inference_mode``, ``torch.set_num_threads(threads)``, the stages of
   ``model.inference.TorchTracker.step`` timed one by one (:class:`TorchStream`);
@@ -35,8 +38,9 @@ import platform
 import tempfile
 import time
 from collections.abc import Callable, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -67,6 +71,7 @@ class BenchOptions:
     threads: tuple[int, ...] = (1, 2)
     frames: int = 60
     warmup: int | None = None
+    block: int = 5  # frames per backend per round: backends take turns (interleaved), see the module doc
     audio_reps: int = 10
     scaling: bool = True
     scaling_frames: int = 8
@@ -88,6 +93,8 @@ class BenchOptions:
             self.warmup = min(5, max(1, self.frames // 4))
         if self.warmup < 0:
             raise ValueError(f"warmup must be >= 0, got {self.warmup}")
+        if self.block < 1:
+            raise ValueError(f"block must be >= 1, got {self.block}")
 
 
 @dataclass
@@ -225,41 +232,97 @@ class TorchStream:
         return dict(zip(FRAME_STAGES, (1e3 * (b - a) for a, b in zip((t0, t1, t2, t3, t4), (t1, t2, t3, t4, t5)))))
 
 
-def _run_frames(step: Callable[[np.ndarray], dict[str, float]], num_tracks: Callable[[], int],
-                frames: list[np.ndarray], measured: int, warmup: int) -> dict[str, Any]:
-    """``warmup + measured`` frames (cycling ``frames``) -> per-stage and whole-frame stats, FPS."""
-    per_stage: dict[str, list[float]] = {s: [] for s in FRAME_STAGES}
-    whole, tracks = [], []
-    for k in range(warmup + measured):
-        live = num_tracks()
-        t0 = time.perf_counter()
-        timings = step(frames[k % len(frames)])
-        elapsed = 1e3 * (time.perf_counter() - t0)
-        if k < warmup:
-            continue
-        for stage in FRAME_STAGES:
-            per_stage[stage].append(timings[stage])
-        whole.append(elapsed)
-        tracks.append(live)
-    frame = latency_stats(whole)
-    return {"stages": {s: latency_stats(v) for s, v in per_stage.items()}, "frame": frame,
-            "fps": 1e3 / frame["p50"], "fps_mean": 1e3 / frame["mean"],
-            "live_tracks": {"mean": float(np.mean(tracks)), "max": int(np.max(tracks)),
-                            "median": float(np.median(tracks))}}
+class FrameRunner:
+    """One backend's frames, run in blocks: ``step(rgb) -> stage times`` over ``frames`` (cycled, each
+    backend continuing its own sequence, so its tracks live on across blocks). ``context()`` wraps every
+    block (the torch thread count). Warm-up frames are run and not recorded."""
+
+    def __init__(self, step: Callable[[np.ndarray], dict[str, float]], num_tracks: Callable[[], int],
+                 frames: list[np.ndarray], context: Callable[[], Any] | None = None) -> None:
+        self.step, self.num_tracks, self.frames = step, num_tracks, frames
+        self.context = context or nullcontext
+        self.next_frame = 0
+        self.per_stage: dict[str, list[float]] = {s: [] for s in FRAME_STAGES}
+        self.whole: list[float] = []
+        self.tracks: list[int] = []
+        self.blocks: list[list[float]] = []  # whole-frame ms of each recorded block
+
+    def run(self, count: int, record: bool = True) -> None:
+        block = []
+        with self.context():
+            for _ in range(count):
+                live = self.num_tracks()
+                t0 = time.perf_counter()
+                timings = self.step(self.frames[self.next_frame % len(self.frames)])
+                elapsed = 1e3 * (time.perf_counter() - t0)
+                self.next_frame += 1
+                if not record:
+                    continue
+                for stage in FRAME_STAGES:
+                    self.per_stage[stage].append(timings[stage])
+                block.append(elapsed)
+                self.tracks.append(live)
+        if block:
+            self.whole.extend(block)
+            self.blocks.append(block)
+
+    def result(self) -> dict[str, Any]:
+        """Per-stage and whole-frame stats, FPS, live tracks, and the whole-frame ms of each block."""
+        frame = latency_stats(self.whole)
+        return {"stages": {s: latency_stats(v) for s, v in self.per_stage.items()}, "frame": frame,
+                "fps": 1e3 / frame["p50"], "fps_mean": 1e3 / frame["mean"],
+                "live_tracks": {"mean": float(np.mean(self.tracks)), "max": int(np.max(self.tracks)),
+                                "median": float(np.median(self.tracks))},
+                "blocks_ms": self.blocks}
 
 
-def bench_torch(model: EchoTrack, cfg: EchoTrackConfig, frames: list[np.ndarray], query_16k: np.ndarray,
-                query_3s: np.ndarray, threads: int, options: BenchOptions) -> dict[str, Any]:
-    """The ``torch`` backend at ``threads``."""
+def run_interleaved(runners: dict[str, FrameRunner], measured: int, warmup: int, block: int) -> None:
+    """Warm each runner up, then ``measured`` frames each in rounds of ``block`` frames per runner; the
+    order rotates every round (round r starts with runner r mod n), so no runner always follows another."""
+    for runner in runners.values():
+        runner.run(warmup, record=False)
+    names = list(runners)
+    done = 0
+    for r in range(-(-measured // block)):
+        count = min(block, measured - done)
+        for name in names[r % len(names):] + names[: r % len(names)]:
+            runners[name].run(count)
+        done += count
+
+
+def paired_ratio(num_blocks: list[list[float]], den_blocks: list[list[float]], resamples: int = 2000,
+                 seed: int = 0) -> dict[str, float]:
+    """FPS ratio ``num / den`` = p50 frame time of ``den`` over that of ``num``, with a 95 % bootstrap interval
+    that resamples the rounds (block ``i`` of both ran in the same round, so each draw keeps them paired)."""
+    if len(num_blocks) != len(den_blocks) or not num_blocks:
+        raise ValueError(f"need the same number of rounds for both, got {len(num_blocks)} and {len(den_blocks)}")
+
+    def ratio(rounds: Sequence[int]) -> float:
+        num = np.concatenate([num_blocks[i] for i in rounds])
+        den = np.concatenate([den_blocks[i] for i in rounds])
+        return float(np.median(den) / np.median(num))
+
+    rng = np.random.default_rng(seed)
+    n = len(num_blocks)
+    draws = [ratio(rng.integers(0, n, size=n)) for _ in range(resamples)]
+    low, high = np.percentile(draws, [2.5, 97.5])
+    return {"ratio": ratio(range(n)), "low": float(low), "high": float(high), "rounds": n}
+
+
+def torch_runner(model: EchoTrack, cfg: EchoTrackConfig, frames: list[np.ndarray], query_16k: np.ndarray,
+                 threads: int) -> FrameRunner:
+    """The ``torch`` backend's frames at ``threads`` (set around each block)."""
     with torch_threads(threads):
         stream = TorchStream(model, cfg, query_16k)
-        result = _run_frames(stream.step, lambda: stream.num_tracks, frames, options.frames, options.warmup)
-        wave = torch.from_numpy(query_3s)[None]  # [1, S]
-        mask = torch.zeros_like(wave, dtype=torch.bool)
-        with torch.inference_mode():
-            audio = _timed(lambda: model.encode_query(wave, mask), options.audio_reps)
-    result["stages"] = {"audio_encode": latency_stats(audio), **result["stages"]}
-    return result
+    return FrameRunner(stream.step, lambda: stream.num_tracks, frames, lambda: torch_threads(threads))
+
+
+def torch_audio_ms(model: EchoTrack, query_3s: np.ndarray, threads: int, reps: int) -> list[float]:
+    """Audio encode of ``query_3s`` in eager PyTorch at ``threads``: ms per run."""
+    wave = torch.from_numpy(query_3s)[None]  # [1, S]
+    mask = torch.zeros_like(wave, dtype=torch.bool)
+    with torch_threads(threads), torch.inference_mode():
+        return _timed(lambda: model.encode_query(wave, mask), reps)
 
 
 def _stream_tracks(stream) -> int:
@@ -267,18 +330,23 @@ def _stream_tracks(stream) -> int:
     return max((q.tracks["track_hs"].shape[1] for q in stream._queries.values()), default=0)
 
 
-def bench_engine(engine, frames: list[np.ndarray], query_16k: np.ndarray, query_3s: np.ndarray,
-                 measured: int, warmup: int, audio_reps: int, num_queries: int = 1) -> dict[str, Any]:
-    """``service.engine.Engine`` (an ``onnx`` / ``onnx-int8`` backend): ``num_queries`` copies of the
-    query on one stream; stage times are summed over the queries (``FrameResult.timings_ms``)."""
+def engine_runner(engine, frames: list[np.ndarray], query_16k: np.ndarray, num_queries: int = 1):
+    """A stream of ``engine`` with ``num_queries`` copies of the query, and its :class:`FrameRunner`."""
     stream = engine.new_stream()
     encoded = engine.encode_query(query_16k)
     for q in range(num_queries):
         stream.add_query(f"q{q}", encoded)
-    backbone_before = stream.backbone_runs
-    result = _run_frames(lambda rgb: stream.step(rgb).timings_ms, lambda: _stream_tracks(stream), frames,
-                         measured, warmup)
-    result["backbone_runs_per_frame"] = (stream.backbone_runs - backbone_before) / (measured + warmup)
+    return FrameRunner(lambda rgb: stream.step(rgb).timings_ms, lambda: _stream_tracks(stream), frames), stream
+
+
+def bench_engine(engine, frames: list[np.ndarray], query_16k: np.ndarray, query_3s: np.ndarray,
+                 measured: int, warmup: int, audio_reps: int, num_queries: int = 1) -> dict[str, Any]:
+    """``service.engine.Engine`` (an ``onnx`` / ``onnx-int8`` backend): ``num_queries`` copies of the
+    query on one stream; stage times are summed over the queries (``FrameResult.timings_ms``)."""
+    runner, stream = engine_runner(engine, frames, query_16k, num_queries)
+    run_interleaved({"only": runner}, measured, warmup, max(measured, 1))
+    result = runner.result()
+    result["backbone_runs_per_frame"] = stream.backbone_runs / (measured + warmup)
     audio = _timed(lambda: engine.encode_query(query_3s), audio_reps) if audio_reps else []
     if audio:
         result["stages"] = {"audio_encode": latency_stats(audio), **result["stages"]}
@@ -391,7 +459,7 @@ def run_bench(bm: BenchModel, out_dir: str | Path, options: BenchOptions | None 
         "frames": options.frames, "warmup": options.warmup, "query_s": len(query) / i.sample_rate_hz,
         "machine": {"cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine(),
                     "torch": torch.__version__, "onnxruntime": ort.__version__},
-        "ort_spin": options.spin, "gemm_peak": {}, "runs": [], "export_s": {},
+        "ort_spin": options.spin, "block": options.block, "gemm_peak": {}, "runs": [], "export_s": {},
     }
     with tempfile.TemporaryDirectory(prefix="echotrack-bench-") as tmp:
         exports: dict[str, Path] = {}
@@ -409,14 +477,23 @@ def run_bench(bm: BenchModel, out_dir: str | Path, options: BenchOptions | None 
             exports[backend] = Path(tmp) / backend
         for threads in options.threads:
             before = gemm_peak(threads)
+            log(f"{', '.join(options.backends)}, {threads} thread(s), taking turns in blocks of "
+                f"{options.block}: {options.warmup} + {options.frames} frames each ...")
+            runners, engines = {}, {}
             for backend in options.backends:
-                log(f"{backend}, {threads} thread(s): {options.warmup} + {options.frames} frames ...")
                 if backend == "torch":
-                    r = bench_torch(bm.model, bm.cfg, frames, query, query_3s, threads, options)
+                    runners[backend] = torch_runner(bm.model, bm.cfg, frames, query, threads)
                 else:
-                    engine = Engine(exports[backend], threads=threads, spin=options.spin)
-                    r = bench_engine(engine, frames, query, query_3s, options.frames, options.warmup,
-                                     options.audio_reps)
+                    engines[backend] = Engine(exports[backend], threads=threads, spin=options.spin)
+                    runners[backend], _ = engine_runner(engines[backend], frames, query)
+            run_interleaved(runners, options.frames, options.warmup, options.block)
+            for backend, runner in runners.items():
+                r = runner.result()
+                if backend == "torch":
+                    audio = torch_audio_ms(bm.model, query_3s, threads, options.audio_reps)
+                else:
+                    audio = _timed(partial(engines[backend].encode_query, query_3s), options.audio_reps)
+                r["stages"] = {"audio_encode": latency_stats(audio), **r["stages"]}
                 report["runs"].append({"backend": backend, "threads": threads, **r})
             # measured before and after the runs: on a shared machine the better of the two is the peak
             after = gemm_peak(threads)
@@ -435,6 +512,7 @@ def run_bench(bm: BenchModel, out_dir: str | Path, options: BenchOptions | None 
                                       "share_of_peak": frame_flops / (1e6 * run["frame"]["p50"]) / peak}
         top = max(options.threads)
         report["fps"] = {r["backend"]: r["fps"] for r in report["runs"] if r["threads"] == top}
+        report["ratios_paired"] = _paired(report["runs"])
         report["ratios"] = _ratios(report["runs"])
         if bm.cfg.name == "edge":
             report["targets"] = _edge_targets(report)
@@ -462,13 +540,19 @@ def run_bench(bm: BenchModel, out_dir: str | Path, options: BenchOptions | None 
 
 def _ratios(runs: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
     """FPS ratios at each thread count: onnx/torch, onnx-int8/onnx, onnx-int8/torch."""
-    fps = {(r["backend"], r["threads"]): r["fps"] for r in runs}
-    ratios: dict[str, dict[str, float]] = {}
+    return {name: {t: v["ratio"] for t, v in by_threads.items()} for name, by_threads in _paired(runs).items()}
+
+
+def _paired(runs: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, float]]]:
+    """:func:`paired_ratio` of onnx/torch, onnx-int8/onnx and onnx-int8/torch at each thread count."""
+    by_key = {(r["backend"], r["threads"]): r for r in runs}
+    out: dict[str, dict[str, dict[str, float]]] = {}
     for num, den in (("onnx", "torch"), ("onnx-int8", "onnx"), ("onnx-int8", "torch")):
-        for (backend, threads), value in fps.items():
-            if backend == num and (den, threads) in fps:
-                ratios.setdefault(f"{num}/{den}", {})[str(threads)] = value / fps[(den, threads)]
-    return ratios
+        for (backend, threads), run in by_key.items():
+            if backend == num and (den, threads) in by_key:
+                out.setdefault(f"{num}/{den}", {})[str(threads)] = paired_ratio(
+                    run["blocks_ms"], by_key[(den, threads)]["blocks_ms"])
+    return out
 
 
 def _edge_targets(report: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -484,6 +568,9 @@ def _edge_targets(report: dict[str, Any]) -> dict[str, dict[str, Any]]:
         value = report["ratios"].get(key, {}).get("2")
         if value is not None:
             targets[name] = {"target": f">= {bound}", "value": value, "met": value >= bound}
+            paired = report.get("ratios_paired", {}).get(key, {}).get("2")
+            if paired is not None:
+                targets[name]["interval_95"] = [paired["low"], paired["high"]]
     return targets
 
 
@@ -496,6 +583,8 @@ def format_markdown(report: dict[str, Any]) -> str:
              f"on {QUERY_SECONDS:g} s of speech; {report['machine']['cpu_count']} CPUs, torch "
              f"{report['machine']['torch']}, onnxruntime {report['machine']['onnxruntime']} (threads "
              f"{'spinning within runs' if report.get('ort_spin', True) else 'not spinning'}).", "",
+             f"The backends took turns in rounds of {report.get('block', '?')} frames each, the order rotating "
+             "(interleaved, so drift of the machine's speed hits them alike).", "",
              "Latency in ms, p50 / p90 / p99; FPS = 1000 / p50 of the whole frame (mean in brackets).", "",
              "| backend | threads | " + " | ".join(STAGES) + " | frame | FPS |",
              "|---|---:|" + "---:|" * (len(STAGES) + 2)]
@@ -524,16 +613,25 @@ def format_markdown(report: dict[str, Any]) -> str:
             {t for v in report["ratios"].values() for t in v})) + " |"]
         columns = sorted({t for v in report["ratios"].values() for t in v})
         lines.append("|---|" + "---:|" * len(columns))
+        paired = report.get("ratios_paired", {})
         for name, values in report["ratios"].items():
-            lines.append(f"| {name} | " + " | ".join(f"{values[t]:.2f}x" if t in values else "-" for t in columns)
-                         + " |")
+            lines.append(f"| {name} | " + " | ".join(_ratio_cell(values[t], paired.get(name, {}).get(t))
+                                                      if t in values else "-" for t in columns) + " |")
+        if paired:
+            lines += ["", "In brackets: 95 % bootstrap interval over the rounds (each draw keeps a round's blocks "
+                      "of both backends together)."]
     if report.get("targets"):
         lines += ["", "| target (issue 4, edge, 2 threads) | required | measured | met |", "|---|---|---:|---|"]
         for name, t in report["targets"].items():
-            lines.append(f"| {name} | {t['target']} | {t['value']:.2f} | {'yes' if t['met'] else 'no'} |")
+            interval = " ({:.2f}-{:.2f})".format(*t["interval_95"]) if "interval_95" in t else ""
+            lines.append(f"| {name} | {t['target']} | {t['value']:.2f}{interval} | {'yes' if t['met'] else 'no'} |")
     if "scaling" in report:
         lines += _scaling_markdown(report["scaling"])
     return "\n".join(lines) + "\n"
+
+
+def _ratio_cell(value: float, paired: dict[str, float] | None) -> str:
+    return f"{value:.2f}x" if paired is None else f"{value:.2f}x ({paired['low']:.2f}-{paired['high']:.2f})"
 
 
 def _fps(fps: float) -> str:
@@ -639,7 +737,7 @@ def bench_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """``echotrack bench``: build the options, run, print the markdown and where the files are."""
     options = BenchOptions(
         backends=tuple(b.strip() for b in args.backends.split(",") if b.strip()),
-        threads=_int_list(args.threads, "--threads"), frames=args.frames, warmup=args.warmup,
+        threads=_int_list(args.threads, "--threads"), frames=args.frames, warmup=args.warmup, block=args.block,
         scaling=args.scaling, spin=args.spin,
     )
     bm = load_bench_model(args.weights, args.config, args.model)

@@ -101,28 +101,56 @@ def calibration_reader(feeds: list[dict[str, np.ndarray]]):
     return Reader()
 
 
-def static_backbone(model_dir: Path, out_path: Path, calibration: list[dict[str, np.ndarray]]) -> Path:
-    """``model_dir``'s backbone graph, quantized statically (QDQ) with ranges from ``calibration``."""
+def static_backbone(fp32_path: Path, out_path: Path, calibration: list[dict[str, np.ndarray]]) -> Path:
+    """The backbone graph ``fp32_path``, quantized statically (QDQ) with ranges from ``calibration``."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
     prepared = out_path.with_name("backbone-prepared.onnx")
-    quant_pre_process(str(model_dir / "backbone.onnx"), str(prepared), skip_symbolic_shape=True)
+    quant_pre_process(str(fp32_path), str(prepared), skip_symbolic_shape=True)
     quantize_static(str(prepared), str(out_path), calibration_reader(calibration), quant_format=QuantFormat.QDQ,
                     activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
                     calibrate_method=CalibrationMethod.MinMax, op_types_to_quantize=["Conv", "Relu", "Add", "MaxPool"])
     return out_path
 
 
-def backbone_comparison(model_dir: Path, threads: int, frames: int, rounds: int) -> dict[str, Any]:
-    """fp32 and static-int8 backbone: median ms per frame over interleaved rounds, and the relative error."""
+def frozen_bn_backbone(model_dir: Path, out_path: Path, seed: int = 0) -> Path:
+    """The backbone graph of ``model_dir``'s config with ``backbone.norm = frozen_bn``: random weights and
+    BatchNorm statistics (variances 0.5-2, means +-0.1), for timing only. Its per-channel affine norm can
+    fold into the convolutions, which GroupNorm cannot; no such model is trained (``edge`` uses GroupNorm)."""
+    import torch
+
+    from echotrack.config import EchoTrackConfig
+    from export.onnx_export import export_graph, graph_specs
+    from model.backbone import FrozenBatchNorm2d
+    from model.echotrack import build_echotrack
+    from service.engine import read_manifest
+
+    cfg = EchoTrackConfig.from_dict(read_manifest(model_dir)["config"]).replace(**{"backbone.norm": "frozen_bn"})
+    torch.manual_seed(seed)
+    model = build_echotrack(cfg).eval()
+    for module in model.modules():
+        if isinstance(module, FrozenBatchNorm2d):
+            module.running_var.uniform_(0.5, 2.0)
+            module.running_mean.normal_(0.0, 0.1)
+    spec = next(s for s in graph_specs(model, cfg) if s.name == "backbone")
+    return export_graph(spec, out_path)
+
+
+def backbone_comparison(model_dir: Path, threads: int, frames: int, rounds: int,
+                        norm: str = "bundle") -> dict[str, Any]:
+    """fp32 and static-int8 backbone: median ms per frame over interleaved rounds, and the relative error.
+    ``norm="frozen_bn"``: a backbone of the same shape with foldable BatchNorm (:func:`frozen_bn_backbone`)
+    instead of ``model_dir``'s own, on the same frames."""
     feeds = record_feeds(model_dir, "backbone", threads, frames)
     calibration, measured = feeds[: len(feeds) // 2], feeds[len(feeds) // 2:]
     with tempfile.TemporaryDirectory(prefix="echotrack-int8-") as tmp:
-        int8_path = static_backbone(model_dir, Path(tmp) / "backbone.onnx", calibration)
-        ops = {n.op_type for n in onnx.load(str(int8_path)).graph.node}
-        sessions = {"fp32": graph_session(model_dir / "backbone.onnx", threads),
-                    "int8": graph_session(int8_path, threads)}
+        fp32_path = (frozen_bn_backbone(model_dir, Path(tmp) / "fp32-backbone.onnx") if norm == "frozen_bn"
+                     else model_dir / "backbone.onnx")
+        int8_path = static_backbone(fp32_path, Path(tmp) / "backbone.onnx", calibration)
+        norms = sum(n.op_type in ("InstanceNormalization", "GroupNormalization")
+                    for n in onnx.load(str(int8_path)).graph.node)
+        sessions = {"fp32": graph_session(fp32_path, threads), "int8": graph_session(int8_path, threads)}
         outputs = {name: [s.run(None, f)[0] for f in measured] for name, s in sessions.items()}
         times: dict[str, list[float]] = {name: [] for name in sessions}
         for _ in range(rounds):
@@ -134,7 +162,7 @@ def backbone_comparison(model_dir: Path, threads: int, frames: int, rounds: int)
     error = float(np.mean([np.abs(q - r).mean() / np.abs(r).mean() for q, r in zip(outputs["int8"], outputs["fp32"])]))
     fp32_ms, int8_ms = float(np.median(times["fp32"])), float(np.median(times["int8"]))
     return {"fp32_ms": fp32_ms, "int8_ms": int8_ms, "speedup": fp32_ms / int8_ms, "relative_error": error,
-            "fp32_norms": bool(ops & {"InstanceNormalization", "GroupNormalization"}),
+            "fp32_norms": norms, "norm": norm,
             "calibration_frames": len(calibration), "measured_frames": len(measured)}
 
 
@@ -152,6 +180,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--shapes", type=parse_shape, nargs="+", default=[parse_shape(s) for s in DEFAULT_SHAPES])
     p.add_argument("--reps", type=int, default=20)
     p.add_argument("--backbone", action="store_true", help="also quantize the backbone statically and time it")
+    p.add_argument("--backbone-norm", choices=("bundle", "frozen_bn"), default="bundle",
+                   help="frozen_bn: time a backbone of the same shape with foldable BatchNorm (random weights)")
     p.add_argument("--model", type=Path, default=DEFAULT_DIR, help="an fp32 export directory (default: the bundle)")
     p.add_argument("--frames", type=int, default=40, help="demo frames for --backbone: half calibrate, half measure")
     p.add_argument("--rounds", type=int, default=5)
@@ -165,11 +195,12 @@ def main(argv: list[str] | None = None) -> None:
                                                      for name in ("MatMulInteger", "DynamicQuantizeMatMul")]
             print(f"  {m}x{k}x{n}: " + "  ".join(cells))
         if args.backbone:
-            b = backbone_comparison(args.model, threads, args.frames, args.rounds)
-            print(f"  backbone, static int8 (QDQ, {b['calibration_frames']} calibration frames):"
+            b = backbone_comparison(args.model, threads, args.frames, args.rounds, args.backbone_norm)
+            what = "backbone" if b["norm"] == "bundle" else "frozen-BN backbone (random weights)"
+            print(f"  {what}, static int8 (QDQ, {b['calibration_frames']} calibration frames):"
                   f" fp32 {b['fp32_ms']:.2f} ms, int8 {b['int8_ms']:.2f} ms ({b['speedup']:.2f}x),"
-                  f" features' relative error {b['relative_error']:.4f} over {b['measured_frames']} frames"
-                  + ("; fp32 normalisation between the convolutions" if b["fp32_norms"] else ""))
+                  f" features' relative error {b['relative_error']:.4f} over {b['measured_frames']} frames;"
+                  f" {b['fp32_norms']} fp32 normalisations between the integer convolutions")
 
 
 if __name__ == "__main__":

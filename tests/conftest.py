@@ -2,13 +2,16 @@
 exported to ONNX once per session (the export, engine, service and bench tests use them; the dynamo
 exporter is the slow part: ~30 s for a tiny decoder graph on 2 cores); ``export_under_config`` serves the
 same graphs under other tracker thresholds without exporting again, and ``export_reusing`` exports a
-variant of a model that copies the graphs it shares with it."""
+variant of a model that copies the graphs it shares with it. Under pytest-xdist (``pyproject.toml``
+runs the suite on two or more workers) the exported models are built by the first worker that needs
+them and shared with the others (:func:`_shared_root`)."""
 
 from __future__ import annotations
 
 import json
 import os
 import shutil
+from contextlib import contextmanager
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -16,6 +19,10 @@ import numpy as np
 import pytest
 
 NUM_TEXT_FRAMES = 4
+
+if os.environ.get("PYTEST_XDIST_WORKER_COUNT") and "OMP_NUM_THREADS" not in os.environ:
+    # pytest-xdist workers share the cores: one torch thread each (torch reads this when it is first imported).
+    os.environ["OMP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
 
 
 def _save_and_export(model, cfg, root: Path, reuse_from: Path | None = None,
@@ -40,6 +47,45 @@ def _save_and_export(model, cfg, root: Path, reuse_from: Path | None = None,
         patch.setattr(onnx_export, "export_graph", export_graph)
         onnx_export.export_model(model, cfg, root / "onnx", source_checkpoint=checkpoint)
     return root / "onnx"
+
+
+@contextmanager
+def _shared_root(tmp_path_factory, name: str):
+    """``(root, built)`` for a session fixture's files. Alone, a fresh ``root`` (``built`` False). Under
+    pytest-xdist the workers share one ``root`` per test session, locked while a worker is inside the block:
+    the first builds the files (``built`` False) and the others find them (``built`` True) and rebuild only
+    their in-memory objects, which :func:`_check_same_export` compares with the saved ones."""
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:
+        yield tmp_path_factory.mktemp(name), False
+        return
+    from filelock import FileLock
+
+    root = tmp_path_factory.getbasetemp().parent / f"shared-{name}"  # the session's folder, above each worker's
+    with FileLock(str(root) + ".lock"):
+        done = root / ".built"
+        yield root, done.exists()
+        done.touch()
+
+
+def _check_same_export(model, cfg, root: Path) -> None:
+    """Raise unless ``root/model.pt`` (written by another worker) holds ``model``'s weights and ``cfg``."""
+    import torch
+
+    saved = torch.load(root / "model.pt", map_location="cpu", weights_only=True)
+    state = model.state_dict()
+    same = saved["config"] == cfg.to_dict() and saved["model"].keys() == state.keys() and all(
+        torch.equal(saved["model"][k], v) for k, v in state.items())
+    if not same:
+        raise RuntimeError(f"{root}: another test worker exported a different model; the fixture must be "
+                           "deterministic (seeded) to be shared between workers")
+
+
+def _export_once(model, cfg, root: Path, built: bool, **reusing) -> Path:
+    """:func:`_save_and_export` unless another worker has (``built``): then check that it exported this model."""
+    if built:
+        _check_same_export(model, cfg, root)
+        return root / "onnx"
+    return _save_and_export(model, cfg, root, **reusing)
 
 
 @pytest.fixture(scope="session")
@@ -82,20 +128,21 @@ def tiny_text_export(tmp_path_factory, own_score_thresholds):
     from model.data.synth import generate
     from model.echotrack import build_echotrack
 
-    root = tmp_path_factory.mktemp("text-model")
-    data = root / "synth"
-    generate(data, num_videos=1, num_frames=NUM_TEXT_FRAMES, seed=3, voices=["en-US"], speeds=[1.0],
-             snr_db=[None], size_hw=(64, 96), progress=False)
-    sequences = list_sequences(data, "test")
-    layout = detect_layout(data)
-    frames = [read_image(layout.image_path(sequences[0].video, f)) for f in range(NUM_TEXT_FRAMES)]
-    sentences = [s.sentence for s in sequences]
-    torch.manual_seed(0)
-    base = load_config("tiny").replace(**{"query_encoder.kind": "text"})
-    model = build_echotrack(base).eval()
-    cfg = base.replace(**own_score_thresholds(model, base, frames[0],
-                                              tuple(model.query_encoder.tokenize(sentences[:1]))))
-    onnx_dir = _save_and_export(model, cfg, root)
+    with _shared_root(tmp_path_factory, "text-model") as (root, built):
+        data = root / "synth"
+        if not built:
+            generate(data, num_videos=1, num_frames=NUM_TEXT_FRAMES, seed=3, voices=["en-US"], speeds=[1.0],
+                     snr_db=[None], size_hw=(64, 96), progress=False)
+        sequences = list_sequences(data, "test")
+        layout = detect_layout(data)
+        frames = [read_image(layout.image_path(sequences[0].video, f)) for f in range(NUM_TEXT_FRAMES)]
+        sentences = [s.sentence for s in sequences]
+        torch.manual_seed(0)
+        base = load_config("tiny").replace(**{"query_encoder.kind": "text"})
+        model = build_echotrack(base).eval()
+        cfg = base.replace(**own_score_thresholds(model, base, frames[0],
+                                                  tuple(model.query_encoder.tokenize(sentences[:1]))))
+        onnx_dir = _export_once(model, cfg, root, built)
     return SimpleNamespace(model=model, cfg=cfg, dir=onnx_dir, checkpoint=root / "model.pt", data=data,
                            frames=frames, sentences=sentences)
 
@@ -108,11 +155,11 @@ def tiny_audio_export(tmp_path_factory):
     from echotrack.config import load_config
     from model.echotrack import build_echotrack
 
-    root = tmp_path_factory.mktemp("audio-model")
     torch.manual_seed(0)
     cfg = load_config("tiny")
     model = build_echotrack(cfg).eval()
-    onnx_dir = _save_and_export(model, cfg, root)
+    with _shared_root(tmp_path_factory, "audio-model") as (root, built):
+        onnx_dir = _export_once(model, cfg, root, built)
     return SimpleNamespace(model=model, cfg=cfg, dir=onnx_dir, checkpoint=root / "model.pt",
                            manifest=json.loads((onnx_dir / "manifest.json").read_text()))
 
@@ -163,7 +210,7 @@ def export_reusing():
 
 
 @pytest.fixture(scope="session")
-def tiny_pixel_export(tmp_path_factory, tiny_audio_export, export_reusing):
+def tiny_pixel_export(tmp_path_factory, tiny_audio_export):
     """``tiny_audio_export`` with a refer head on the pixels (``heads.refer_box_grid = 3``,
     ``refer_box_source = "image"``): its weights, and a box descriptor that has learned something (its last
     layer starts at zero); the decoder graph is exported, the other three are ``tiny_audio_export``'s."""
@@ -176,7 +223,8 @@ def tiny_pixel_export(tmp_path_factory, tiny_audio_export, export_reusing):
     model.load_state_dict(tiny_audio_export.model.state_dict(), strict=False)
     with torch.no_grad():
         torch.nn.init.normal_(model.box_descriptor.mlp.layers[-1].weight, std=0.5)
-    root = tmp_path_factory.mktemp("pixel-model")
-    onnx_dir = export_reusing(model, cfg, root, tiny_audio_export, reuse={"audio_encoder", "backbone", "fusion"})
+    with _shared_root(tmp_path_factory, "pixel-model") as (root, built):
+        onnx_dir = _export_once(model, cfg, root, built, reuse_from=tiny_audio_export.dir,
+                                reuse=frozenset({"audio_encoder", "backbone", "fusion"}))
     return SimpleNamespace(model=model, cfg=cfg, dir=onnx_dir, checkpoint=root / "model.pt",
                            manifest=json.loads((onnx_dir / "manifest.json").read_text()))

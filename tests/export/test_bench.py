@@ -12,7 +12,16 @@ import torch
 
 from echotrack.cli import build_parser
 from export import onnx_export
-from export.bench import BenchModel, BenchOptions, _count_flops, latency_stats, run_bench
+from export.bench import (
+    BenchModel,
+    BenchOptions,
+    FrameRunner,
+    _count_flops,
+    latency_stats,
+    paired_ratio,
+    run_bench,
+    run_interleaved,
+)
 
 
 def test_latency_stats_closed_form():
@@ -30,6 +39,40 @@ def test_flop_count_of_a_linear_layer():
     assert _count_flops(lambda: layer(x)) == 2 * 5 * 16 * 8  # multiply-adds of a [5, 16] x [16, 8] GEMM
 
 
+def test_interleaved_rounds_rotate_and_count():
+    """Backends take turns in blocks; the order rotates each round; warm-up frames are run, not recorded."""
+    calls = []
+
+    def runner(name):
+        def step(rgb):
+            calls.append((name, int(rgb[0])))
+            return {s: 1.0 for s in ("preprocess", "backbone", "fusion", "decoder", "lifecycle")}
+        return FrameRunner(step, lambda: 0, [np.array([k]) for k in range(4)])
+
+    runners = {"a": runner("a"), "b": runner("b")}
+    run_interleaved(runners, measured=5, warmup=1, block=2)
+    assert [name for name, _ in calls] == ["a", "b"] + ["a", "a", "b", "b"] + ["b", "b", "a", "a"] + ["a", "b"]
+    assert [k for name, k in calls if name == "a"] == [0, 1, 2, 3, 0, 1]  # each continues its own clip
+    for r in runners.values():
+        assert [len(b) for b in r.blocks] == [2, 2, 1]
+        assert r.result()["frame"]["n"] == 5 and len(r.per_stage["decoder"]) == 5
+
+
+def test_paired_ratio_is_exact_for_a_constant_speed_up():
+    """A backend exactly 2x faster in every round gives 2x with a zero-width interval, whatever the drift;
+    the point ratio is that of the pooled medians."""
+    drift = [10.0, 30.0, 20.0, 50.0]
+    slow = [[d, d * 1.1] for d in drift]
+    fast = [[d / 2, d * 1.1 / 2] for d in drift]
+    r = paired_ratio(fast, slow)
+    assert r["ratio"] == pytest.approx(2.0) and r["low"] == pytest.approx(2.0) and r["high"] == pytest.approx(2.0)
+    assert r["rounds"] == 4
+    noisy = paired_ratio([[d / 2 * (1 + 0.2 * (i % 2))] for i, d in enumerate(drift)], [[d] for d in drift])
+    assert noisy["low"] <= noisy["ratio"] <= noisy["high"] and noisy["low"] < noisy["high"]
+    with pytest.raises(ValueError, match="same number of rounds"):
+        paired_ratio(fast, slow[:3])
+
+
 def test_options_reject_unknown_backend():
     with pytest.raises(ValueError, match="backends"):
         BenchOptions(backends=("torch", "tensorrt"))
@@ -42,7 +85,8 @@ def test_cli_parses_bench():
                                       "--frames", "4", "--out", "x", "--no-scaling"])
     assert (args.config, args.backends, args.threads, args.frames, args.scaling) == ("tiny", "torch,onnx", "1", 4,
                                                                                      False)
-    assert args.spin is True
+    assert args.spin is True and args.block == 5
+    assert build_parser().parse_args(["bench", "--config", "tiny", "--block", "3"]).block == 3
     assert build_parser().parse_args(["bench", "--config", "tiny", "--no-spin"]).spin is False
 
 
@@ -59,7 +103,7 @@ def test_run_bench_tiny(tmp_path, tiny_audio_export, monkeypatch):
     monkeypatch.setattr(onnx_export, "export_model", export_copy)
     cfg = tiny_audio_export.cfg
     bm = BenchModel(tiny_audio_export.model, cfg, "random init (tiny)")
-    options = BenchOptions(backends=("torch", "onnx"), threads=(1,), frames=3, warmup=1, audio_reps=2,
+    options = BenchOptions(backends=("torch", "onnx"), threads=(1,), frames=3, warmup=1, block=2, audio_reps=2,
                            scaling_frames=2, resolutions_hw=((64, 96),), tracks=(0, 5), audio_seconds=(1.0, 2.0),
                            queries=(1, 2), spin=False)
     report = run_bench(bm, tmp_path, options, log=lambda _: None)
@@ -79,6 +123,10 @@ def test_run_bench_tiny(tmp_path, tiny_audio_export, monkeypatch):
     peak = saved["gemm_peak"]["1"]
     assert peak["gflops"] == max(peak["gflops_before"], peak["gflops_after"]) > 0
     assert saved["ratios"]["onnx/torch"]["1"] == pytest.approx(saved["fps"]["onnx"] / saved["fps"]["torch"])
+    paired = saved["ratios_paired"]["onnx/torch"]["1"]
+    assert paired["rounds"] == 2 and paired["low"] <= paired["ratio"] <= paired["high"]
+    assert paired["ratio"] == pytest.approx(saved["ratios"]["onnx/torch"]["1"])
+    assert [len(b) for b in saved["runs"][0]["blocks_ms"]] == [2, 1]
     assert saved["flops"]["per_stage"]["backbone"] > 0
 
     scaling = saved["scaling"]

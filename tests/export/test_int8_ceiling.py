@@ -23,7 +23,10 @@ def test_the_static_backbone_runs_on_frames_it_was_not_calibrated_on(capsys):
     b = int8_ceiling.backbone_comparison(DEFAULT_DIR, threads=1, frames=4, rounds=1)
     assert b["calibration_frames"] == 2 and b["measured_frames"] == 2
     assert b["fp32_ms"] > 0 and b["int8_ms"] > 0 and 0 < b["relative_error"] < 1
-    assert b["fp32_norms"]  # the edge backbone's GroupNorm stays fp32 between the integer convolutions
+    assert b["fp32_norms"] == 24  # the edge backbone's GroupNorms stay fp32 between the integer convolutions
+    folded = int8_ceiling.backbone_comparison(DEFAULT_DIR, threads=1, frames=2, rounds=1, norm="frozen_bn")
+    assert folded["norm"] == "frozen_bn" and folded["fp32_ms"] > 0 and folded["int8_ms"] > 0
+    assert folded["fp32_norms"] == 4  # BatchNorm folds into the convolutions; only the input projection's stay
     int8_ceiling.main(["--threads", "1", "--shapes", "32x16x8", "--reps", "2"])
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].startswith("1 thread(s)") and lines[1].lstrip().startswith("32x16x8: fp32")

@@ -207,20 +207,43 @@ except ImportError:  # optional dev dependency
     schemathesis = None
 
 if schemathesis is not None:
-    from hypothesis import HealthCheck, settings
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+    from schemathesis import GenerationMode
     from schemathesis.checks import not_a_server_error
 
-    _schema = schemathesis.openapi.from_asgi("/openapi.json", create_app(Settings(), engine=FakeEngine()))
+    def _operations(app, path_regex: str | None = None) -> list:
+        """Every operation of ``app``'s schema with valid requests, and those with a body or a query string
+        with invalid ones too (a path-only string parameter has no invalid value): one pytest item each.
+        (``schema.parametrize()`` reports its operations as subtests of one item, and under pytest-xdist,
+        which runs this suite, that item ran only the first operation.)"""
+        schema = schemathesis.openapi.from_asgi("/openapi.json", app)
+        if path_regex is not None:
+            schema = schema.include(path_regex=path_regex)
+        operations = [result.ok() for result in schema.get_all_operations()]
+        return [pytest.param(op, mode, id=f"{op.label}-{mode.value}") for op in operations for mode in GenerationMode
+                if mode is GenerationMode.POSITIVE or len(op.body) or len(op.query)]
 
-    @_schema.parametrize()
+    _OPERATIONS = _operations(create_app(Settings(), engine=FakeEngine()))
+    _TEXT_OPERATIONS = _operations(create_app(Settings(), engine=FakeEngine(query_kind="text")),
+                                   "^/v1/(queries|track)")
+
+    def test_the_schema_tests_cover_every_operation():
+        assert {p.values[0].label for p in _OPERATIONS} == {
+            "GET /healthz", "GET /readyz", "GET /metrics", "GET /v1/model", "POST /v1/queries",
+            "DELETE /v1/queries/{query_id}", "POST /v1/track"}
+        negative = {p.values[0].label for p in _OPERATIONS + _TEXT_OPERATIONS if p.values[1] is GenerationMode.NEGATIVE}
+        assert negative == {"POST /v1/queries", "POST /v1/track"}
+        assert len(_OPERATIONS) == 7 + 2 and len(_TEXT_OPERATIONS) == 3 + 2
+
+    @pytest.mark.parametrize(("operation", "mode"), _OPERATIONS)
     @settings(max_examples=15, deadline=None, suppress_health_check=list(HealthCheck), database=None)
-    def test_schemathesis_finds_no_server_error(case):
-        case.call_and_validate(checks=[not_a_server_error])
+    @given(data=st.data())
+    def test_schemathesis_finds_no_server_error(operation, mode, data):
+        data.draw(operation.as_strategy(mode)).call_and_validate(checks=[not_a_server_error])
 
-    _text_schema = schemathesis.openapi.from_asgi(
-        "/openapi.json", create_app(Settings(), engine=FakeEngine(query_kind="text")))
-
-    @_text_schema.include(path_regex="^/v1/(queries|track)").parametrize()
+    @pytest.mark.parametrize(("operation", "mode"), _TEXT_OPERATIONS)
     @settings(max_examples=15, deadline=None, suppress_health_check=list(HealthCheck), database=None)
-    def test_schemathesis_finds_no_server_error_on_a_text_model(case):
-        case.call_and_validate(checks=[not_a_server_error])
+    @given(data=st.data())
+    def test_schemathesis_finds_no_server_error_on_a_text_model(operation, mode, data):
+        data.draw(operation.as_strategy(mode)).call_and_validate(checks=[not_a_server_error])
