@@ -18,6 +18,8 @@ Findings (DEVELOPERS.md, "Performance notes"): the integer kernel is about 2x fp
 quantization keeps 1.4-1.7x of it on the decoder's shapes, but the products are only about 30 % of the
 decoder graph's time; the ``edge`` backbone's GroupNorm after every convolution stays fp32 between the
 integer convolutions, which holds its static int8 version to about 1.2x with a 15 % feature error.
+``--backbone-norm frozen_bn`` times a backbone of the same shape whose BatchNorm folds into the convolutions
+(random weights): about 1.37x over its own fp32, which is itself about 1.4x faster than the GroupNorm one.
 """
 
 from __future__ import annotations
