@@ -216,7 +216,9 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--config", default=None, help="an untrained model of this preset or config JSON")
     p.add_argument("--backends", default="torch,onnx,onnx-int8", help="comma-separated: torch, onnx, onnx-int8")
     p.add_argument("--threads", default="1,2", help="comma-separated thread counts, each backend at each")
-    p.add_argument("--frames", type=int, default=60, help="measured frames per run (the demo clip, cycled)")
+    p.add_argument("--frames", type=int, default=60, help="measured frames per run (the clip, cycled)")
+    p.add_argument("--clip", default=None,
+                   help="clip directory, as for demo --clip: frames/ and query.wav (default: the bundled demo clip)")
     p.add_argument("--warmup", type=int, default=None, help="warm-up frames, not counted (default min(5, N/4))")
     p.add_argument("--block", type=int, default=5,
                    help="frames per backend per round: the backends take turns, so machine drift hits them alike")

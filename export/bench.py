@@ -1,6 +1,6 @@
 """``echotrack bench``: CPU latency of the PyTorch model and of its ONNX Runtime export (issue 4, "Benchmark").
 
-Every backend runs the same frames (the bundled demo clip, cycled) and the same spoken query, in one
+Every backend runs the same frames (the bundled demo clip or ``--clip``, cycled) and the same spoken query, in one
 process. At each thread count the backends take turns in rounds of ``block`` frames (``--block``, default
 5; the order rotates each round), so a drift of the machine's speed, common on a shared CPU, hits them
 alike and the ratios between them are paired. Each ratio comes with a 95 % bootstrap interval over the
@@ -431,12 +431,13 @@ def scale_queries(engine, frames, query_16k: np.ndarray, options: BenchOptions) 
 
 # ---- the whole benchmark ---------------------------------------------------------------------------
 def load_demo(clip_dir: str | Path = DEMO_DIR) -> tuple[list[np.ndarray], np.ndarray]:
-    """The demo clip's RGB frames (``frames/*.png``) and its spoken query (``query.wav``, 16 kHz)."""
-    clip_dir = Path(clip_dir)
-    paths = sorted((clip_dir / "frames").glob("*.png"))
-    if not paths:
-        raise FileNotFoundError(f"no frames/*.png in the demo clip {clip_dir}")
-    return [read_image(p) for p in paths], load_audio(clip_dir / "query.wav")
+    """A clip's RGB frames and its spoken query at 16 kHz: the bundled demo clip, or any directory that
+    ``echotrack demo --clip`` takes (``service.demo.find_clip``: ``frames/*.png|jpg`` and ``query.wav|flac|
+    ogg|mp3``, or an Echo-KITTI root)."""
+    from service.demo import find_clip
+
+    clip = find_clip(clip_dir)
+    return [read_image(p) for p in clip.frame_paths], load_audio(clip.audio_path)
 
 
 def run_bench(bm: BenchModel, out_dir: str | Path, options: BenchOptions | None = None,
@@ -456,7 +457,8 @@ def run_bench(bm: BenchModel, out_dir: str | Path, options: BenchOptions | None 
     query_3s = np.resize(query, int(QUERY_SECONDS * i.sample_rate_hz)).astype(np.float32)  # tiled: [S]
     report: dict[str, Any] = {
         "config": bm.cfg.name, "weights": bm.source, "image_hw": [i.image_height, i.image_width],
-        "frames": options.frames, "warmup": options.warmup, "query_s": len(query) / i.sample_rate_hz,
+        "clip": str(clip_dir), "frames": options.frames, "warmup": options.warmup,
+        "query_s": len(query) / i.sample_rate_hz,
         "machine": {"cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine(),
                     "torch": torch.__version__, "onnxruntime": ort.__version__},
         "ort_spin": options.spin, "block": options.block, "gemm_peak": {}, "runs": [], "export_s": {},
@@ -579,7 +581,7 @@ def format_markdown(report: dict[str, Any]) -> str:
     """The report as markdown tables: latency per stage, FPS, GFLOP/s, ratios, scaling curves."""
     h, w = report["image_hw"]
     lines = [f"## echotrack bench: `{report['config']}` ({h}x{w}), {report['weights']}", "",
-             f"{report['frames']} measured frames (+{report['warmup']} warm-up) of the demo clip; audio encode "
+             f"{report['frames']} measured frames (+{report['warmup']} warm-up) of {_clip_name(report)}; audio encode "
              f"on {QUERY_SECONDS:g} s of speech; {report['machine']['cpu_count']} CPUs, torch "
              f"{report['machine']['torch']}, onnxruntime {report['machine']['onnxruntime']} (threads "
              f"{'spinning within runs' if report.get('ort_spin', True) else 'not spinning'}).", "",
@@ -628,6 +630,11 @@ def format_markdown(report: dict[str, Any]) -> str:
     if "scaling" in report:
         lines += _scaling_markdown(report["scaling"])
     return "\n".join(lines) + "\n"
+
+
+def _clip_name(report: dict[str, Any]) -> str:
+    clip = report.get("clip")
+    return "the demo clip" if clip is None or Path(clip).resolve() == DEMO_DIR.resolve() else f"the clip `{clip}`"
 
 
 def _ratio_cell(value: float, paired: dict[str, float] | None) -> str:
@@ -741,7 +748,7 @@ def bench_from_args(args: argparse.Namespace) -> dict[str, Any]:
         scaling=args.scaling, spin=args.spin,
     )
     bm = load_bench_model(args.weights, args.config, args.model)
-    report = run_bench(bm, args.out, options)
+    report = run_bench(bm, args.out, options, clip_dir=args.clip if args.clip is not None else DEMO_DIR)
     out = Path(args.out)
     print(format_markdown(report))
     print(f"JSON: {out / 'bench.json'}")

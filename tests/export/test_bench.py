@@ -13,11 +13,13 @@ import torch
 from echotrack.cli import build_parser
 from export import onnx_export
 from export.bench import (
+    DEMO_DIR,
     BenchModel,
     BenchOptions,
     FrameRunner,
     _count_flops,
     latency_stats,
+    load_demo,
     paired_ratio,
     run_bench,
     run_interleaved,
@@ -71,6 +73,24 @@ def test_paired_ratio_is_exact_for_a_constant_speed_up():
     assert noisy["low"] <= noisy["ratio"] <= noisy["high"] and noisy["low"] < noisy["high"]
     with pytest.raises(ValueError, match="same number of rounds"):
         paired_ratio(fast, slow[:3])
+
+
+def test_a_clip_of_ones_own_loads_as_the_demo_command_reads_it(tmp_path):
+    """``--clip``: JPEG frames in order and a FLAC query at 16 kHz; a directory without them is named."""
+    import cv2
+    import soundfile as sf
+
+    (tmp_path / "frames").mkdir()
+    for k, value in enumerate((10, 200)):
+        cv2.imwrite(str(tmp_path / "frames" / f"{k:06d}.jpg"), np.full((24, 32, 3), value, np.uint8))
+    sf.write(tmp_path / "query.flac", 0.1 * np.sin(np.arange(8000) / 5.0), 8000)
+    frames, query = load_demo(tmp_path)
+    assert [f.shape for f in frames] == [(24, 32, 3)] * 2 and frames[0].mean() < 50 < frames[1].mean()
+    assert query.dtype == np.float32 and abs(len(query) - 16000) <= 1  # 1 s, resampled to 16 kHz
+    with pytest.raises(FileNotFoundError, match="neither frames"):
+        load_demo(tmp_path / "frames")
+    args = build_parser().parse_args(["bench", "--config", "tiny", "--clip", str(tmp_path)])
+    assert args.clip == str(tmp_path)
 
 
 def test_options_reject_unknown_backend():
@@ -139,6 +159,7 @@ def test_run_bench_tiny(tmp_path, tiny_audio_export, monkeypatch):
 
     markdown = (tmp_path / "bench.md").read_text()
     assert saved["ort_spin"] is False and "not spinning" in markdown
+    assert saved["clip"] == str(DEMO_DIR) and "of the demo clip" in markdown
     assert "| torch | 1 |" in markdown and "| onnx | 1 |" in markdown
     assert (tmp_path / "bench.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert report["fps"] == saved["fps"]
