@@ -4,7 +4,7 @@ Every backend runs the same frames (the bundled demo clip or ``--clip``, cycled)
 process. At each thread count the backends take turns in rounds of ``block`` frames (``--block``, default
 5; the order rotates each round), so a drift of the machine's speed, common on a shared CPU, hits them
 alike and the ratios between them are paired. Each ratio comes with a 95 % bootstrap interval over the
-rounds. The backends:
+rounds. The audio encode's repetitions take turns the same way. The backends:
 
 - ``torch``: PyTorch eager under ``inference_mode``, ``torch.set_num_threads(threads)``, the stages of
   ``model.inference.TorchTracker.step`` timed one by one (:class:`TorchStream`);
@@ -118,13 +118,20 @@ def latency_stats(values_ms: Sequence[float]) -> dict[str, float]:
 
 
 def _timed(fn: Callable[[], Any], reps: int, warmup: int = 1) -> list[float]:
+    return timed_interleaved({"fn": fn}, reps, warmup)["fn"]
+
+
+def timed_interleaved(calls: dict[str, Callable[[], Any]], reps: int, warmup: int = 1) -> dict[str, list[float]]:
+    """ms per call of each of ``calls``, taking turns (``warmup`` untimed calls each first), ``reps`` each."""
     for _ in range(warmup):
-        fn()
-    times = []
+        for call in calls.values():
+            call()
+    times: dict[str, list[float]] = {name: [] for name in calls}
     for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        times.append(1e3 * (time.perf_counter() - t0))
+        for name, call in calls.items():
+            t0 = time.perf_counter()
+            call()
+            times[name].append(1e3 * (time.perf_counter() - t0))
     return times
 
 
@@ -317,12 +324,16 @@ def torch_runner(model: EchoTrack, cfg: EchoTrackConfig, frames: list[np.ndarray
     return FrameRunner(stream.step, lambda: stream.num_tracks, frames, lambda: torch_threads(threads))
 
 
-def torch_audio_ms(model: EchoTrack, query_3s: np.ndarray, threads: int, reps: int) -> list[float]:
-    """Audio encode of ``query_3s`` in eager PyTorch at ``threads``: ms per run."""
+def torch_audio_encoder(model: EchoTrack, query_3s: np.ndarray, threads: int) -> Callable[[], Any]:
+    """Audio encode of ``query_3s`` in eager PyTorch at ``threads``, as a call."""
     wave = torch.from_numpy(query_3s)[None]  # [1, S]
     mask = torch.zeros_like(wave, dtype=torch.bool)
-    with torch_threads(threads), torch.inference_mode():
-        return _timed(lambda: model.encode_query(wave, mask), reps)
+
+    def encode():
+        with torch_threads(threads), torch.inference_mode():
+            return model.encode_query(wave, mask)
+
+    return encode
 
 
 def _stream_tracks(stream) -> int:
@@ -489,13 +500,12 @@ def run_bench(bm: BenchModel, out_dir: str | Path, options: BenchOptions | None 
                     engines[backend] = Engine(exports[backend], threads=threads, spin=options.spin)
                     runners[backend], _ = engine_runner(engines[backend], frames, query)
             run_interleaved(runners, options.frames, options.warmup, options.block)
+            encoders = {backend: torch_audio_encoder(bm.model, query_3s, threads) if backend == "torch"
+                        else partial(engines[backend].encode_query, query_3s) for backend in options.backends}
+            audio = timed_interleaved(encoders, options.audio_reps)
             for backend, runner in runners.items():
                 r = runner.result()
-                if backend == "torch":
-                    audio = torch_audio_ms(bm.model, query_3s, threads, options.audio_reps)
-                else:
-                    audio = _timed(partial(engines[backend].encode_query, query_3s), options.audio_reps)
-                r["stages"] = {"audio_encode": latency_stats(audio), **r["stages"]}
+                r["stages"] = {"audio_encode": latency_stats(audio[backend]), **r["stages"]}
                 report["runs"].append({"backend": backend, "threads": threads, **r})
             # measured before and after the runs: on a shared machine the better of the two is the peak
             after = gemm_peak(threads)

@@ -23,6 +23,7 @@ from export.bench import (
     paired_ratio,
     run_bench,
     run_interleaved,
+    timed_interleaved,
 )
 
 
@@ -58,6 +59,12 @@ def test_interleaved_rounds_rotate_and_count():
     for r in runners.values():
         assert [len(b) for b in r.blocks] == [2, 2, 1]
         assert r.result()["frame"]["n"] == 5 and len(r.per_stage["decoder"]) == 5
+
+
+def test_timed_calls_take_turns_after_their_warm_up():
+    calls = []
+    times = timed_interleaved({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, reps=2, warmup=1)
+    assert calls == ["a", "b"] * 3 and [len(v) for v in times.values()] == [2, 2]
 
 
 def test_paired_ratio_is_exact_for_a_constant_speed_up():
