@@ -525,7 +525,8 @@ def run_bench(bm: BenchModel, out_dir: str | Path, options: BenchOptions | None 
         top = max(options.threads)
         report["fps"] = {r["backend"]: r["fps"] for r in report["runs"] if r["threads"] == top}
         report["ratios_paired"] = _paired(report["runs"])
-        report["ratios"] = _ratios(report["runs"])
+        report["ratios"] = {name: {t: v["ratio"] for t, v in by_threads.items()}  # FPS ratios, for reading
+                            for name, by_threads in report["ratios_paired"].items()}
         if bm.cfg.name == "edge":
             report["targets"] = _edge_targets(report)
         if options.scaling:
@@ -548,11 +549,6 @@ def run_bench(bm: BenchModel, out_dir: str | Path, options: BenchOptions | None 
     if "scaling" in report:
         plot_scaling(report, out_dir / "bench.png")
     return report
-
-
-def _ratios(runs: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
-    """FPS ratios at each thread count: onnx/torch, onnx-int8/onnx, onnx-int8/torch."""
-    return {name: {t: v["ratio"] for t, v in by_threads.items()} for name, by_threads in _paired(runs).items()}
 
 
 def _paired(runs: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, float]]]:
