@@ -146,18 +146,45 @@ def torch_threads(threads: int):
         torch.set_num_threads(previous)
 
 
-def gemm_peak(threads: int, size: int = GEMM_SIZE, reps: int = 10) -> dict[str, float]:
-    """GFLOP/s of a ``size x size`` fp32 matmul (``2 size^3`` FLOPs) on ``threads`` torch threads:
-    the best and the median of ``reps`` runs."""
+def _ort_matmul(a: np.ndarray, b: np.ndarray, threads: int) -> Callable[[], Any]:
+    """A call of ONNX Runtime's fp32 ``MatMul`` on ``a @ b`` (a one-node graph, both operands inputs), in a
+    session with the engine's options on ``threads`` threads."""
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    from service.engine import session_options
+
+    inputs = [helper.make_tensor_value_info(name, TensorProto.FLOAT, list(x.shape)) for name, x in (("a", a), ("b", b))]
+    output = helper.make_tensor_value_info("c", TensorProto.FLOAT, [a.shape[0], b.shape[1]])
+    graph = helper.make_graph([helper.make_node("MatMul", ["a", "b"], ["c"])], "gemm_peak", inputs, [output])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    session = ort.InferenceSession(model.SerializeToString(), session_options(threads, "gemm_peak"),
+                                   providers=["CPUExecutionProvider"])
+    feed = {"a": a, "b": b}
+    return lambda: session.run(None, feed)
+
+
+def gemm_peak(threads: int, size: int = GEMM_SIZE, reps: int = 10) -> dict[str, Any]:
+    """GFLOP/s of a ``size x size`` fp32 matmul (``2 size^3`` FLOPs) on ``threads`` threads, with each library
+    the bench runs: ``torch.mm`` and ONNX Runtime's ``MatMul``, taking turns, ``reps`` runs each.
+
+    Their kernels differ by machine: on session 29's AVX-512 machine ONNX Runtime's ran 2.1x torch's at 1
+    thread, so a peak from torch alone was beaten by ONNX Runtime's backbone (154 %). The peak is the
+    better library's best run (``gflops``, ``library``); ``by_library`` has each one's best and median.
+    """
     generator = torch.Generator().manual_seed(0)
     a = torch.randn(size, size, generator=generator)
     b = torch.randn(size, size, generator=generator)
     out = torch.empty(size, size)
     with torch_threads(threads):
-        times = _timed(lambda: torch.mm(a, b, out=out), reps, warmup=3)
+        times = timed_interleaved({"torch": lambda: torch.mm(a, b, out=out),
+                                   "onnxruntime": _ort_matmul(a.numpy(), b.numpy(), threads)}, reps, warmup=3)
     flops = 2.0 * size**3
-    return {"size": size, "threads": threads, "gflops": flops / (1e6 * min(times)),
-            "gflops_median": flops / (1e6 * float(np.median(times)))}
+    by_library = {name: {"gflops": flops / (1e6 * min(t)), "gflops_median": flops / (1e6 * float(np.median(t)))}
+                  for name, t in times.items()}
+    library = max(by_library, key=lambda name: by_library[name]["gflops"])
+    return {"size": size, "threads": threads, "library": library, **by_library[library], "by_library": by_library}
 
 
 # ---- FLOP counting on the eager modules ------------------------------------------------------------
@@ -606,8 +633,9 @@ def format_markdown(report: dict[str, Any]) -> str:
     lines += ["", "Achieved GFLOP/s per stage (FLOPs counted on the eager model: "
               + ", ".join(f"{s} {flops[s] / 1e9:.2f}" for s in ("audio_encode", "backbone", "fusion", "decoder"))
               + f" GFLOP; decoder with {report['flops']['decoder_tracks']} tracks) and share of the "
-              f"{GEMM_SIZE}x{GEMM_SIZE} fp32 GEMM peak "
-              + ", ".join(f"{v['gflops']:.1f} GFLOP/s at {t} thread(s)" for t, v in report["gemm_peak"].items())
+              f"{GEMM_SIZE}x{GEMM_SIZE} fp32 GEMM peak, the better of torch's and ONNX Runtime's: "
+              + ", ".join(f"{v['gflops']:.1f} GFLOP/s at {t} thread(s) ({_peak_libraries(v)})"
+                          for t, v in report["gemm_peak"].items())
               + ".", "",
               "| backend | threads | audio_encode | backbone | fusion | decoder | frame |",
               "|---|---:|---:|---:|---:|---:|---:|"]
@@ -645,6 +673,13 @@ def _clip_name(report: dict[str, Any]) -> str:
 
 def _ratio_cell(value: float, paired: dict[str, float] | None) -> str:
     return f"{value:.2f}x" if paired is None else f"{value:.2f}x ({paired['low']:.2f}-{paired['high']:.2f})"
+
+
+def _peak_libraries(peak: dict[str, Any]) -> str:
+    """``"onnxruntime 208.2, torch 98.0"``: each library's best GFLOP/s in the measurement kept as the peak."""
+    by_library = peak.get("by_library", {})
+    ranked = sorted(by_library.items(), key=lambda kv: -kv[1]["gflops"])
+    return ", ".join(f"{name} {v['gflops']:.1f}" for name, v in ranked)
 
 
 def _fps(fps: float) -> str:

@@ -18,6 +18,8 @@ from export.bench import (
     BenchOptions,
     FrameRunner,
     _count_flops,
+    _ort_matmul,
+    gemm_peak,
     latency_stats,
     load_demo,
     paired_ratio,
@@ -40,6 +42,16 @@ def test_flop_count_of_a_linear_layer():
     layer = torch.nn.Linear(16, 8)
     x = torch.randn(5, 16)
     assert _count_flops(lambda: layer(x)) == 2 * 5 * 16 * 8  # multiply-adds of a [5, 16] x [16, 8] GEMM
+
+
+def test_gemm_peak_times_both_libraries_on_the_same_product():
+    a, b = np.random.default_rng(0).standard_normal((2, 64, 64)).astype(np.float32)
+    np.testing.assert_allclose(_ort_matmul(a, b, threads=1)()[0], a @ b, rtol=1e-4, atol=1e-4)
+    peak = gemm_peak(threads=1, size=64, reps=2)
+    assert set(peak["by_library"]) == {"torch", "onnxruntime"}
+    assert peak["gflops"] == peak["by_library"][peak["library"]]["gflops"] == max(
+        v["gflops"] for v in peak["by_library"].values())
+    assert all(v["gflops"] >= v["gflops_median"] > 0 for v in peak["by_library"].values())
 
 
 def test_interleaved_rounds_rotate_and_count():
@@ -149,6 +161,10 @@ def test_run_bench_tiny(tmp_path, tiny_audio_export, monkeypatch):
         assert set(run["gflops"]) == {"audio_encode", "backbone", "fusion", "decoder", "frame"}
     peak = saved["gemm_peak"]["1"]
     assert peak["gflops"] == max(peak["gflops_before"], peak["gflops_after"]) > 0
+    # the peak is the better library's: torch's and ONNX Runtime's kernels differ by machine
+    assert set(peak["by_library"]) == {"torch", "onnxruntime"}
+    assert peak["gflops"] == max(v["gflops"] for v in peak["by_library"].values())
+    assert peak["by_library"][peak["library"]]["gflops"] == peak["gflops"]
     assert saved["ratios"]["onnx/torch"]["1"] == pytest.approx(saved["fps"]["onnx"] / saved["fps"]["torch"])
     paired = saved["ratios_paired"]["onnx/torch"]["1"]
     assert paired["rounds"] == 2 and paired["low"] <= paired["ratio"] <= paired["high"]
