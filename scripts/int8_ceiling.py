@@ -13,6 +13,7 @@ Issue 4 asks for int8 >= 1.3x fp32 end to end. This prints what bounds it:
    in interleaved rounds, with the features' mean error relative to their mean magnitude.
 
     python scripts/int8_ceiling.py --backbone
+    python scripts/int8_ceiling.py --write-static-backbone runs/static-backbone   # then echotrack eval on it
 
 Findings (DEVELOPERS.md, "Performance notes"): the integer kernel is about 2x fp32 and the per-call
 quantization keeps 1.4-1.7x of it on the decoder's shapes, but the products are only about 30 % of the
@@ -168,6 +169,32 @@ def backbone_comparison(model_dir: Path, threads: int, frames: int, rounds: int,
             "calibration_frames": len(calibration), "measured_frames": len(measured)}
 
 
+def write_static_backbone(model_dir: Path, out_dir: Path, threads: int, frames: int) -> Path:
+    """A copy of the export ``model_dir`` (its graphs and manifest) whose backbone alone is statically int8
+    (:func:`static_backbone`, ranges from ``frames`` demo frames), the manifest's hash updated: what the
+    backbone's int8 costs in accuracy, by ``echotrack eval --backend onnx --model out_dir``."""
+    import json
+    import shutil
+
+    from echotrack.model_format import MANIFEST, file_sha256
+    from service.engine import read_manifest
+
+    manifest = read_manifest(model_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for graph in manifest["graphs"].values():
+        if graph["file"] != "backbone.onnx":
+            shutil.copyfile(model_dir / graph["file"], out_dir / graph["file"])
+    calibration = record_feeds(model_dir, "backbone", threads, frames)
+    target = out_dir / manifest["graphs"]["backbone"]["file"]
+    static_backbone(model_dir / manifest["graphs"]["backbone"]["file"], target, calibration)
+    target.with_name("backbone-prepared.onnx").unlink()
+    manifest["graphs"]["backbone"]["sha256"] = file_sha256(target)
+    manifest["backbone_static_int8"] = {"calibration": f"the first {len(calibration)} demo frames",
+                                        "from": str(model_dir)}
+    (out_dir / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    return out_dir
+
+
 def parse_shape(text: str) -> tuple[int, int, int]:
     try:
         m, k, n = (int(v) for v in text.lower().split("x"))
@@ -187,7 +214,15 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--model", type=Path, default=DEFAULT_DIR, help="an fp32 export directory (default: the bundle)")
     p.add_argument("--frames", type=int, default=40, help="demo frames for --backbone: half calibrate, half measure")
     p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--write-static-backbone", type=Path, metavar="DIR",
+                   help="write a copy of --model with only its backbone statically int8 (calibrated on --frames "
+                        "demo frames) for `echotrack eval --backend onnx --model DIR`, and exit")
     args = p.parse_args(argv)
+    if args.write_static_backbone is not None:
+        out = write_static_backbone(args.model, args.write_static_backbone, max(args.threads), args.frames)
+        print(f"{out}: {args.model}'s graphs, the backbone statically int8; measure it with "
+              f"`echotrack eval --backend onnx --model {out}`")
+        return
 
     for threads in args.threads:
         print(f"{threads} thread(s): G(FL)OP/s, and the ratio to fp32")

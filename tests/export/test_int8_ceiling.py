@@ -31,3 +31,26 @@ def test_the_static_backbone_runs_on_frames_it_was_not_calibrated_on(capsys):
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].startswith("1 thread(s)") and lines[1].lstrip().startswith("32x16x8: fp32")
     assert "MatMulInteger" in lines[1] and "DynamicQuantizeMatMul" in lines[1] and len(lines) == 2
+
+
+def test_the_static_backbone_export_loads_and_differs_only_in_its_backbone(tmp_path):
+    import json
+
+    import numpy as np
+    import onnx
+
+    from service.engine import Engine
+
+    out = tmp_path / "static"
+    int8_ceiling.main(["--threads", "1", "--frames", "2", "--write-static-backbone", str(out)])
+    original = json.loads((DEFAULT_DIR / "manifest.json").read_text())
+    written = json.loads((out / "manifest.json").read_text())
+    for name, graph in written["graphs"].items():
+        same = graph["sha256"] == original["graphs"][name]["sha256"]
+        assert same == (name != "backbone"), name
+    ops = {node.op_type for node in onnx.load(str(out / "backbone.onnx")).graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops
+    engine = Engine(out, threads=1)  # the manifest's hashes verify
+    stream = engine.new_stream()
+    stream.add_query("q", engine.encode_query(np.zeros(16000, np.float32)))
+    stream.step(np.zeros((192, 320, 3), np.uint8))
