@@ -15,12 +15,14 @@ Issue 4 asks for int8 >= 1.3x fp32 end to end. This prints what bounds it:
     python scripts/int8_ceiling.py --backbone
     python scripts/int8_ceiling.py --write-static-backbone runs/static-backbone   # then echotrack eval on it
 
-Findings (DEVELOPERS.md, "Performance notes"): the integer kernel is about 2x fp32 and the per-call
-quantization keeps 1.4-1.7x of it on the decoder's shapes, but the products are only about 30 % of the
-decoder graph's time; the ``edge`` backbone's GroupNorm after every convolution stays fp32 between the
-integer convolutions, which holds its static int8 version to about 1.2x with a 15 % feature error.
-``--backbone-norm frozen_bn`` times a backbone of the same shape whose BatchNorm folds into the convolutions
-(random weights): about 1.37x over its own fp32, which is itself about 1.4x faster than the GroupNorm one.
+Findings (DEVELOPERS.md, "Performance notes"): the integer kernel is about 2x fp32 on session 28's CPU and
+3.6-4.2x on session 29's (AVX-512 VNNI); the per-call quantization keeps 1.4-1.7x (1.8-2.7x) of fp32 on the
+decoder's shapes, but the products are only about 30 % of the decoder graph's time. The ``edge`` backbone's
+GroupNorm after every convolution stays fp32 between the integer convolutions, which holds its static int8
+version to about 1.2x, with a 10-15 % feature error that costs 9 HOTA on the test set
+(``--write-static-backbone``). ``--backbone-norm frozen_bn`` times a backbone of the same shape whose
+BatchNorm folds into the convolutions (random weights): 1.37x (session 28) to 2.09x (session 29) over its own
+fp32, which is itself 1.4-1.5x faster than the GroupNorm one.
 """
 
 from __future__ import annotations
