@@ -81,7 +81,9 @@ class BackboneConfig:
 
     depth: int = 50  # 18, 34 or 50
     base_width: int = 64  # channels of conv1/layer1; 64 is torchvision's, smaller widths are for `edge`
-    norm: str = "frozen_bn"  # "frozen_bn" (DETR, for ImageNet weights) or "group_norm" (trained from scratch)
+    # "frozen_bn" (DETR, for ImageNet weights), "group_norm" (trained from scratch) or "affine_bn" (fixed
+    # statistics, trainable scale and shift: a GroupNorm model converted by scripts/swap_norm.py)
+    norm: str = "frozen_bn"
     weights_path: str | None = None  # torchvision-format state dict (.pth); None trains from scratch
     train_backbone: bool = True  # False freezes every backbone parameter
     lr_multiplier: float = 0.1  # backbone lr = lr * lr_multiplier (1e-5 with lr 1e-4, as in MOTR)
@@ -90,7 +92,7 @@ class BackboneConfig:
         if self.depth not in (18, 34, 50):
             _fail(f"{prefix}.depth", f"must be 18, 34 or 50, got {self.depth!r}")
         _positive(prefix, self, "base_width")
-        _choice(prefix, self, "norm", ("frozen_bn", "group_norm"))
+        _choice(prefix, self, "norm", ("frozen_bn", "affine_bn", "group_norm"))
         if self.norm == "group_norm" and self.weights_path is not None:
             _fail(f"{prefix}.norm", "torchvision weights need 'frozen_bn' (their BatchNorm statistics "
                   "do not fit GroupNorm); use group_norm only for a backbone trained from scratch")

@@ -61,12 +61,30 @@ class FrozenBatchNorm2d(nn.Module):
         return f"{self.weight.shape[0]}, eps={self.eps}"
 
 
+class AffineBatchNorm2d(FrozenBatchNorm2d):
+    """:class:`FrozenBatchNorm2d` whose ``weight`` and ``bias`` train (parameters); the statistics stay fixed.
+
+    The same function and state-dict keys as ``frozen_bn``, so it exports the same way and folds into the
+    convolution before it, which GroupNorm cannot (a GroupNorm model's int8 backbone stays fp32 between its
+    integer convolutions; DEVELOPERS.md, "Performance notes"). ``backbone.norm = "affine_bn"`` is what
+    ``scripts/swap_norm.py`` turns a GroupNorm model into: statistics calibrated on training frames, the
+    scale and shift free to adapt while the model is fine-tuned.
+    """
+
+    def __init__(self, num_features: int, eps: float = 1e-5) -> None:
+        super().__init__(num_features, eps)
+        del self.weight, self.bias
+        self.weight = nn.Parameter(torch.ones(num_features))
+        self.bias = nn.Parameter(torch.zeros(num_features))
+
+
 def group_norm(num_channels: int) -> nn.GroupNorm:
     """GroupNorm with up to 32 groups (Wu & He 2018); parameters named ``weight`` / ``bias`` like BatchNorm."""
     return nn.GroupNorm(_num_groups(num_channels), num_channels)
 
 
-NORM_LAYERS: dict[str, NormLayer] = {"frozen_bn": FrozenBatchNorm2d, "group_norm": group_norm}
+NORM_LAYERS: dict[str, NormLayer] = {"frozen_bn": FrozenBatchNorm2d, "affine_bn": AffineBatchNorm2d,
+                                     "group_norm": group_norm}
 
 
 def _conv3x3(in_channels: int, out_channels: int, stride: int = 1) -> nn.Conv2d:
@@ -331,6 +349,7 @@ def build_input_projection(cfg: EchoTrackConfig, backbone: Backbone) -> MultiSca
 
 
 __all__ = [
-    "NORM_LAYERS", "Backbone", "BasicBlock", "Bottleneck", "FrozenBatchNorm2d", "MultiScaleProjection", "ResNet",
+    "NORM_LAYERS", "AffineBatchNorm2d", "Backbone", "BasicBlock", "Bottleneck", "FrozenBatchNorm2d",
+    "MultiScaleProjection", "ResNet",
     "build_backbone", "build_fine_projection", "build_input_projection", "group_norm", "load_torchvision_state_dict",
 ]
