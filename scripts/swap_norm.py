@@ -51,9 +51,13 @@ FRAME_PATTERNS = ("*.png", "*.jpg", "*.jpeg")
 
 
 def training_frames(data: Path) -> list[Path]:
-    """Every frame image of the Echo-Synth (KITTI-layout) dataset ``data``: ``KITTI/training/image_02/*/``."""
+    """The frame images of the training sequences of the Echo-Synth (KITTI-layout) dataset ``data``
+    (``KITTI/training/image_02/<seq>/``, the sequences that ``split.json`` lists under ``train``; all of
+    them without a ``split.json``)."""
     root = data / "KITTI" / "training" / "image_02"
-    frames = sorted(p for pattern in FRAME_PATTERNS for p in root.glob(f"*/{pattern}"))
+    split = data / "split.json"
+    sequences = json.loads(split.read_text())["train"] if split.is_file() else ["*"]
+    frames = sorted(p for seq in sequences for pattern in FRAME_PATTERNS for p in root.glob(f"{seq}/{pattern}"))
     if not frames:
         raise SystemExit(f"no frames under {root} (expected an Echo-Synth dataset, `echotrack synth --out {data}`)")
     return frames
