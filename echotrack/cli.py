@@ -190,7 +190,11 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
                      help="export an untrained model of this preset or config JSON (for latency benchmarks)")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--int8", action="store_true",
-                   help="dynamic int8 quantization of MatMul/Gemm in the audio encoder, fusion and decoder")
+                   help="dynamic int8 quantization of MatMul/Gemm in the audio encoder, fusion and decoder; a "
+                        "backbone with frozen or affine BatchNorm is also quantized, statically")
+    p.add_argument("--calibration", default=None, metavar="CLIP",
+                   help="with --int8: the clip (frames/ + query, as `echotrack demo --clip` reads) whose first "
+                        "40 frames calibrate a static int8 backbone (default: the bundled demo clip)")
     p.add_argument("--hota-cost", default=None, metavar="DATA",
                    help="with --int8: also track a split of this dataset with the int8 and the fp32 graphs and "
                         "write the HOTA cost into manifest.json (int8_hota)")

@@ -46,6 +46,7 @@ from echotrack import text
 from echotrack.config import EchoTrackConfig
 from echotrack.model_format import backbone_output_names, decoder_input_names, query_entry
 from export.manifest import build_manifest, file_sha256, write_manifest
+from export.quantize import FOLDABLE_NORMS
 from model.echotrack import EchoTrack, TrackQueries
 from model.query_encoder import ByteTokenizer
 
@@ -284,18 +285,22 @@ def _name_dynamic_axes(graph: onnx.ModelProto, spec: GraphSpec) -> None:
 
 
 def export_model(model: EchoTrack, cfg: EchoTrackConfig, out_dir: str | Path,
-                 source_checkpoint: str | Path | None = None, int8: bool = False) -> Path:
+                 source_checkpoint: str | Path | None = None, int8: bool = False,
+                 calibration: str | Path | None = None) -> Path:
     """Export the four graphs and ``manifest.json`` into ``out_dir``; returns the manifest's path.
 
     ``source_checkpoint``: the ``model.pt`` the weights came from (its sha256 goes into the manifest).
     ``int8``: dynamic int8 quantization (MatMul / Gemm weights) of the audio (or text) encoder, fusion and
     decoder graphs (``export.quantize``; in fusion and decoder only the products over the visual tokens);
-    the backbone stays fp32.
+    the backbone is quantized statically when its normalisation folds into its convolutions
+    (``export.quantize.FOLDABLE_NORMS``), its ranges calibrated on the clip ``calibration`` (default: the
+    bundled demo clip), and stays fp32 otherwise (GroupNorm).
     """
     query = query_spec(model, cfg)  # refuses an unexportable tokenizer before any graph is written
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     files: dict[str, Path] = {}
+    int8_backbone: dict[str, Any] | None = None
     with tempfile.TemporaryDirectory(prefix="echotrack-export-") as tmp:
         for spec in graph_specs(model, cfg):
             target = out_dir / spec.file
@@ -304,6 +309,13 @@ def export_model(model: EchoTrack, cfg: EchoTrackConfig, out_dir: str | Path,
 
                 fp32 = export_graph(spec, Path(tmp) / spec.file)
                 quantize_graph(fp32, target, few_rows=spec.name in PER_FRAME_INT8_GRAPHS)
+            elif int8 and spec.name == "backbone" and cfg.backbone.norm in FOLDABLE_NORMS:
+                from export.quantize import calibration_feeds, quantize_backbone
+
+                feeds = calibration_feeds(cfg, calibration)
+                quantize_backbone(export_graph(spec, Path(tmp) / spec.file), target, feeds)
+                int8_backbone = {"static": True, "calibration_frames": len(feeds),
+                                 "calibration_clip": "bundled demo clip" if calibration is None else str(calibration)}
             else:
                 export_graph(spec, target)
             files[spec.name] = target
@@ -311,7 +323,8 @@ def export_model(model: EchoTrack, cfg: EchoTrackConfig, out_dir: str | Path,
     if source_checkpoint is not None:
         source_checkpoint = Path(source_checkpoint)
         checkpoint = {"path": _portable_path(source_checkpoint, out_dir), "sha256": file_sha256(source_checkpoint)}
-    manifest = build_manifest(cfg, files, opset=OPSET, query=query, source_checkpoint=checkpoint, int8=int8,
+    extra = {} if int8_backbone is None else {"int8_backbone": int8_backbone}
+    manifest = build_manifest(cfg, files, opset=OPSET, query=query, source_checkpoint=checkpoint, int8=int8, **extra,
                               exported_at=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                               exporter={"torch": torch.__version__, "onnx": onnx.__version__})
     return write_manifest(manifest, out_dir)
@@ -352,7 +365,11 @@ def export_from_args(args: argparse.Namespace) -> dict[str, Any]:
 
         if not list_sequences(hota_data, args.hota_split):  # a wrong path fails here, before the export
             raise SystemExit(f"--hota-cost: no sequences in split {args.hota_split!r} of {hota_data}")
-    manifest_path = export_model(model, cfg, args.out, source_checkpoint=checkpoint, int8=args.int8)
+    calibration = getattr(args, "calibration", None)
+    if calibration is not None and not args.int8:
+        raise SystemExit("--calibration sets the int8 backbone's ranges: add --int8")
+    manifest_path = export_model(model, cfg, args.out, source_checkpoint=checkpoint, int8=args.int8,
+                                 calibration=calibration)
     manifest = json.loads(manifest_path.read_text())
     if hota_data is not None:
         from export.quantize import hota_cost

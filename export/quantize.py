@@ -1,12 +1,10 @@
 """``echotrack export --int8``: dynamic int8 quantization with ``onnxruntime.quantization``.
 
-Only ``MatMul`` / ``Gemm`` weights are quantized (signed int8 with one scale per output channel;
+Only ``MatMul`` / ``Gemm`` weights are quantized dynamically (signed int8 with one scale per output channel;
 activations are quantized per run from their observed range), which is where the transformer-shaped
 graphs -- audio encoder, fusion, decoder -- spend their time. Per-channel scales cost nothing measurable
 against per-tensor ones and halve the error: on the demo clip's real decoder inputs, the class logits'
-max error relative to their range is 0.044 against 0.077 per tensor. The backbone's convolutions stay
-fp32: dynamic ``ConvInteger`` is not known to beat ORT's fp32 convolutions on CPU; quantize them only
-once measured faster.
+max error relative to their range is 0.044 against 0.077 per tensor.
 
 Which products stay fp32 (:func:`fp32_products`):
 
@@ -24,6 +22,14 @@ Which products stay fp32 (:func:`fp32_products`):
   in the boxes, with the decoder graph as fast; the test-set HOTA cost went from 1.15 to none
   (DEVELOPERS.md, "Session 27").
 
+*The backbone* is quantized only when its normalisation folds into its convolutions (``backbone.norm`` in
+``FOLDABLE_NORMS``: frozen or affine BatchNorm): then statically (:func:`quantize_backbone`: QDQ, int8 weights
+per channel, uint8 activations whose ranges are calibrated on ``CALIBRATION_FRAMES`` frames of a clip, by
+default the bundled demo clip's). Dynamic ``ConvInteger`` is not known to beat ORT's fp32 convolutions on CPU,
+and a GroupNorm backbone (the ``edge`` preset's) keeps a fp32 normalisation between every two integer
+convolutions: statically quantized it ran only 1.2x faster, and its 10 % feature error cost the bundle 9 HOTA
+on the test set (``scripts/int8_ceiling.py --write-static-backbone``; DEVELOPERS.md, "Session 29").
+
 ``onnxruntime.quantization`` rewrites every ``Gemm`` into ``<name>_MatMul`` + ``Add`` before it reads
 ``nodes_to_exclude``, so a ``Gemm`` excluded by its own name was quantized anyway (session 25's per-product
 search kept Gemms "fp32" that were not). :func:`quantize_graph` passes both names and checks the result.
@@ -37,6 +43,10 @@ from pathlib import Path
 
 MIN_INNER_DIM = 16
 MIN_ROWS = 256
+# Backbone normalisations that fold into the convolution before them; only such a backbone is quantized
+# (statically): a GroupNorm one stays fp32 (its static int8 cost the bundle 9 HOTA; module docstring).
+FOLDABLE_NORMS = ("frozen_bn", "affine_bn")
+CALIBRATION_FRAMES = 40
 
 
 def _products(model):
@@ -131,3 +141,56 @@ def hota_cost(fp32_dir: str | Path, int8_dir: str | Path, data: str | Path, spli
     return {"data": str(data), "split": split, "fp32": boot["a"], "int8": boot["b"], "cost": -boot["diff"],
             "cost_ci95": [-boot["ci_high"], -boot["ci_low"]], "num_sequences": boot["num_sequences"],
             "out": str(out_dir)}
+
+
+def calibration_feeds(cfg, clip_dir: str | Path | None = None, frames: int = CALIBRATION_FRAMES) -> list[dict]:
+    """The backbone graph's inputs (``{"image": [1, 3, H, W]}``) for the first ``frames`` frames of the clip
+    ``clip_dir`` (the layout ``echotrack demo --clip`` reads; default: the bundled demo clip), preprocessed as
+    the engine does for ``cfg``."""
+    import numpy as np
+
+    from echotrack.models import DEFAULT_DIR
+    from echotrack.preprocess import preprocess_rgb, read_image
+    from service.demo import find_clip
+
+    clip = find_clip(DEFAULT_DIR / "demo" if clip_dir is None else clip_dir)
+    hw = (cfg.input.image_height, cfg.input.image_width)
+    return [{"image": preprocess_rgb(read_image(path), hw, cfg.input.pixel_mean, cfg.input.pixel_std)[None]
+             .astype(np.float32)} for path in clip.frame_paths[:frames]]
+
+
+def quantize_backbone(fp32_path: str | Path, int8_path: str | Path, calibration: list[dict]) -> Path:
+    """The backbone graph ``fp32_path`` quantized statically into ``int8_path``: QDQ, int8 weights per channel,
+    uint8 activations with MinMax ranges over the ``calibration`` feeds; its convolutions, ReLUs, residual
+    additions and max-pooling."""
+    import tempfile
+
+    import onnx
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        CalibrationMethod,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    class Feeds(CalibrationDataReader):
+        def __init__(self) -> None:
+            self._feeds = iter(calibration)
+
+        def get_next(self):
+            return next(self._feeds, None)
+
+    if not calibration:
+        raise ValueError("quantize_backbone needs at least one calibration frame")
+    int8_path = Path(int8_path)
+    with tempfile.TemporaryDirectory(prefix="echotrack-quantize-") as tmp:
+        prepared = Path(tmp) / "backbone-prepared.onnx"
+        quant_pre_process(str(fp32_path), str(prepared), skip_symbolic_shape=True)
+        quantize_static(str(prepared), str(int8_path), Feeds(), quant_format=QuantFormat.QDQ,
+                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
+                        calibrate_method=CalibrationMethod.MinMax,
+                        op_types_to_quantize=["Conv", "Relu", "Add", "MaxPool"])
+    onnx.checker.check_model(str(int8_path), full_check=True)
+    return int8_path

@@ -93,30 +93,12 @@ def product_rates(m: int, k: int, n: int, threads: int, reps: int = 20) -> dict[
     return {name: ops / (1e6 * _best_ms(s, feed, reps)) for name, (s, feed) in sessions.items()}
 
 
-def calibration_reader(feeds: list[dict[str, np.ndarray]]):
-    from onnxruntime.quantization import CalibrationDataReader
-
-    class Reader(CalibrationDataReader):
-        def __init__(self) -> None:
-            self._feeds = iter(feeds)
-
-        def get_next(self):
-            return next(self._feeds, None)
-
-    return Reader()
-
-
 def static_backbone(fp32_path: Path, out_path: Path, calibration: list[dict[str, np.ndarray]]) -> Path:
-    """The backbone graph ``fp32_path``, quantized statically (QDQ) with ranges from ``calibration``."""
-    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
-    from onnxruntime.quantization.shape_inference import quant_pre_process
+    """The backbone graph ``fp32_path``, quantized statically (QDQ) with ranges from ``calibration``: what
+    ``echotrack export --int8`` does to a foldable backbone (``export.quantize.quantize_backbone``)."""
+    from export.quantize import quantize_backbone
 
-    prepared = out_path.with_name("backbone-prepared.onnx")
-    quant_pre_process(str(fp32_path), str(prepared), skip_symbolic_shape=True)
-    quantize_static(str(prepared), str(out_path), calibration_reader(calibration), quant_format=QuantFormat.QDQ,
-                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
-                    calibrate_method=CalibrationMethod.MinMax, op_types_to_quantize=["Conv", "Relu", "Add", "MaxPool"])
-    return out_path
+    return quantize_backbone(fp32_path, out_path, calibration)
 
 
 def frozen_bn_backbone(model_dir: Path, out_path: Path, seed: int = 0) -> Path:
@@ -189,7 +171,6 @@ def write_static_backbone(model_dir: Path, out_dir: Path, threads: int, frames: 
     calibration = record_feeds(model_dir, "backbone", threads, frames)
     target = out_dir / manifest["graphs"]["backbone"]["file"]
     static_backbone(model_dir / manifest["graphs"]["backbone"]["file"], target, calibration)
-    target.with_name("backbone-prepared.onnx").unlink()
     manifest["graphs"]["backbone"]["sha256"] = file_sha256(target)
     manifest["backbone_static_int8"] = {"calibration": f"the first {len(calibration)} demo frames",
                                         "from": str(model_dir)}

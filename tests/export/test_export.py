@@ -7,6 +7,7 @@ The tiny model is the session's ``tiny_audio_export`` (tests/conftest.py), expor
 
 from __future__ import annotations
 
+import copy
 import json
 import shutil
 from pathlib import Path
@@ -58,14 +59,20 @@ def _run(exported, name: str, **feeds) -> list[np.ndarray]:
     return session.run(None, {k: np.ascontiguousarray(v) for k, v in feeds.items()})
 
 
-def _assert_close(onnx_outputs, torch_outputs) -> None:
-    for got, want in zip(onnx_outputs, torch_outputs, strict=True):
+def _assert_close(onnx_outputs, torch_outputs, exact_outputs=None) -> None:
+    """Each ONNX Runtime output within ``TOL`` of PyTorch's. With ``exact_outputs`` (the same model in float64),
+    within twice PyTorch's own fp32 error where that is larger: on a real frame the tiny backbone's GroupNorms
+    amplify fp32 rounding (session 29's AVX-512 machine: PyTorch fp32 2.0e-4 from float64, ONNX Runtime 3.7e-4,
+    1.9e-4 apart), which no exporter can remove."""
+    exact_outputs = [None] * len(torch_outputs) if exact_outputs is None else exact_outputs
+    for got, want, exact in zip(onnx_outputs, torch_outputs, exact_outputs, strict=True):
         want = want.detach().numpy()
         assert got.shape == want.shape and got.dtype == want.dtype
         if want.dtype == bool:
             np.testing.assert_array_equal(got, want)
         else:
-            assert np.abs(got - want).max() <= TOL
+            bound = TOL if exact is None else max(TOL, 2 * float(np.abs(want - exact.detach().numpy()).max()))
+            assert np.abs(got - want).max() <= bound
 
 
 def _torch_audio(model, wave: np.ndarray):
@@ -103,9 +110,11 @@ def test_logmel_audio_encoder_exports_and_matches_pytorch(exported, tmp_path):
 
 def test_backbone_matches_pytorch(exported):
     rng = np.random.default_rng(1)
+    exact = copy.deepcopy(exported.model).double()
     for image in [rng.standard_normal((1, 3, 64, 96)).astype(np.float32), exported.images[0]]:
         (got,) = _run(exported, "backbone", image=image)
-        _assert_close([got], [_torch_visual(exported.model, image)[0]])
+        _assert_close([got], [_torch_visual(exported.model, image)[0]],
+                      [_torch_visual(exact, image.astype(np.float64))[0]])
 
 
 def test_fusion_matches_pytorch_with_padding_and_on_real_inputs(exported):
@@ -289,7 +298,13 @@ def test_int8_export_quantizes_matmuls_and_loads_in_the_engine(exported, tmp_pat
     manifest = json.loads(export_model(exported.model, exported.cfg, tmp_path, int8=True).read_text())
     assert manifest["int8"] is True
     fp32 = exported.manifest["graphs"]
-    assert manifest["graphs"]["backbone"]["sha256"] == fp32["backbone"]["sha256"]  # convolutions stay fp32
+    # the tiny model's frozen BatchNorm folds into its convolutions: its backbone is int8 too, statically
+    assert exported.cfg.backbone.norm == "frozen_bn"
+    assert manifest["int8_backbone"] == {"static": True, "calibration_frames": 40,
+                                         "calibration_clip": "bundled demo clip"}
+    backbone_ops = {n.op_type for n in onnx.load(str(tmp_path / "backbone.onnx")).graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear", "Conv"} <= backbone_ops
+    assert "DynamicQuantizeLinear" not in backbone_ops
     for name in ("audio_encoder", "fusion", "decoder"):
         graph = onnx.load(str(tmp_path / f"{name}.onnx")).graph
         ops = {n.op_type for n in graph.node}
@@ -312,11 +327,24 @@ def test_int8_export_quantizes_matmuls_and_loads_in_the_engine(exported, tmp_pat
     assert set(result.results) == {"q"}
 
 
+def test_int8_export_keeps_a_group_norm_backbone_fp32(exported, tmp_path, monkeypatch):
+    def reuse_fp32(spec, path):
+        shutil.copy(exported.dir / spec.file, path)
+        return path
+
+    monkeypatch.setattr(onnx_export, "export_graph", reuse_fp32)
+    cfg = exported.cfg.replace(**{"backbone.norm": "group_norm"})  # what decides; the graphs are reused anyway
+    manifest = json.loads(export_model(exported.model, cfg, tmp_path, int8=True).read_text())
+    assert manifest["graphs"]["backbone"]["sha256"] == exported.manifest["graphs"]["backbone"]["sha256"]
+    assert "int8_backbone" not in manifest
+
+
 def test_export_cli_loads_the_weights_and_names_the_checkpoint(exported, tmp_path, monkeypatch, capsys):
     calls = {}
 
-    def fake_export(model, cfg, out_dir, source_checkpoint=None, int8=False):
-        calls.update(model=model, cfg=cfg, out_dir=out_dir, checkpoint=source_checkpoint, int8=int8)
+    def fake_export(model, cfg, out_dir, source_checkpoint=None, int8=False, calibration=None):
+        calls.update(model=model, cfg=cfg, out_dir=out_dir, checkpoint=source_checkpoint, int8=int8,
+                     calibration=calibration)
         (tmp_path / "manifest.json").write_text(json.dumps(exported.manifest))
         for graph in exported.manifest["graphs"].values():
             shutil.copy(exported.dir / graph["file"], tmp_path)
@@ -326,7 +354,14 @@ def test_export_cli_loads_the_weights_and_names_the_checkpoint(exported, tmp_pat
     args = build_parser().parse_args(["export", "--weights", str(exported.checkpoint), "--out", str(tmp_path),
                                       "--int8"])
     assert args.func(args) == 0
-    assert calls["checkpoint"] == exported.checkpoint and calls["int8"] is True
+    assert calls["checkpoint"] == exported.checkpoint and calls["int8"] is True and calls["calibration"] is None
+    with_clip = build_parser().parse_args(["export", "--weights", str(exported.checkpoint), "--out", str(tmp_path),
+                                           "--int8", "--calibration", "my-clip"])
+    assert with_clip.func(with_clip) == 0 and calls["calibration"] == "my-clip"
+    no_int8 = build_parser().parse_args(["export", "--weights", str(exported.checkpoint), "--out", str(tmp_path),
+                                         "--calibration", "my-clip"])
+    with pytest.raises(SystemExit, match="add --int8"):
+        no_int8.func(no_int8)
     assert calls["cfg"] == exported.cfg
     state = exported.model.state_dict()
     assert all(torch.equal(v, state[k]) for k, v in calls["model"].state_dict().items())
@@ -423,7 +458,7 @@ def test_export_cli_hota_cost_needs_int8_and_writes_the_cost_into_the_manifest(e
 
     exports, costs = [], []
 
-    def fake_export(model, cfg, out_dir, source_checkpoint=None, int8=False):
+    def fake_export(model, cfg, out_dir, source_checkpoint=None, int8=False, calibration=None):
         exports.append((Path(out_dir), int8))
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         (Path(out_dir) / "manifest.json").write_text(json.dumps({**exported.manifest, "int8": int8}))
