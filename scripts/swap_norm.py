@@ -14,7 +14,8 @@ start for fine-tuning (``echotrack train --init-from OUT``):
    (one pass: each normalises its batch by the batch's statistics while it accumulates them).
 3. *Distil.* The backbone and its input projection (everything ``EchoTrack.encode_frame`` runs) are trained
    for ``--steps`` steps to give the teacher's multi-scale features: the mean over levels of
-   ``||student - teacher||^2 / ||teacher||^2`` on batches of ``--batch`` random training frames (Adam).
+   ``||student - teacher||^2 / ||teacher||^2`` on batches of ``--batch`` random training frames (Adam, its
+   learning rate decayed from ``--lr`` to ``--lr-final`` on a cosine).
    The rest of the model is untouched. Every ``--save-every`` steps ``OUT/checkpoint.pt`` is written;
    ``--resume`` goes on from it.
 
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import random
 import time
 from pathlib import Path
@@ -137,6 +139,11 @@ def distilled_parameters(model: EchoTrack) -> list[nn.Parameter]:
     return [p for module in modules for p in module.parameters()]
 
 
+def learning_rate(step: int, steps: int, lr: float, lr_final: float) -> float:
+    """Cosine decay from ``lr`` at step 0 to ``lr_final`` at step ``steps``."""
+    return lr_final + (lr - lr_final) * 0.5 * (1 + math.cos(math.pi * min(step, steps) / max(steps, 1)))
+
+
 def save(out: Path, student: EchoTrack, cfg: EchoTrackConfig, source_state: dict, extra: dict) -> None:
     """``OUT/model.pt`` (the source's entries, the model and config replaced) and ``OUT/config.json``."""
     out.mkdir(parents=True, exist_ok=True)
@@ -156,6 +163,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--steps", type=int, default=1500)
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--lr-final", type=float, default=1e-5, help="the learning rate at the last step (cosine decay)")
     p.add_argument("--calibrate-frames", type=int, default=512)
     p.add_argument("--eval-frames", type=int, default=32, help="held-out frames the relative error is printed on")
     p.add_argument("--save-every", type=int, default=100)
@@ -226,6 +234,8 @@ def main(argv: list[str] | None = None) -> None:
         with torch.no_grad():
             target = teacher.encode_frame(batch)
         loss = distillation_loss(student.encode_frame(batch), target)
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate(step, args.steps, args.lr, args.lr_final)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()

@@ -1,6 +1,7 @@
 """scripts/swap_norm.py: a GroupNorm model's backbone turned into one with fixed, foldable statistics."""
 
 import onnx
+import pytest
 import torch
 
 import swap_norm
@@ -92,3 +93,10 @@ def test_its_backbone_graph_keeps_no_normalisation_between_the_convolutions(tmp_
     # only the input projection's GroupNorms stay (one per feature level); the ResNet's are per-channel affines
     assert norms(student, student_cfg, "affine") == cfg.transformer.num_feature_levels
     assert norms(teacher, cfg, "group") > cfg.transformer.num_feature_levels
+
+
+def test_the_learning_rate_decays_on_a_cosine_from_lr_to_lr_final():
+    lr = [swap_norm.learning_rate(s, 100, 3e-4, 1e-5) for s in range(101)]
+    assert lr[0] == pytest.approx(3e-4) and lr[100] == pytest.approx(1e-5)
+    assert lr[50] == pytest.approx((3e-4 + 1e-5) / 2)
+    assert all(a > b for a, b in zip(lr, lr[1:]))
