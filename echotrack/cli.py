@@ -192,9 +192,10 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--int8", action="store_true",
                    help="dynamic int8 quantization of MatMul/Gemm in the audio encoder, fusion and decoder; a "
                         "backbone with frozen or affine BatchNorm is also quantized, statically")
-    p.add_argument("--calibration", default=None, metavar="CLIP",
-                   help="with --int8: the clip (frames/ + query, as `echotrack demo --clip` reads) whose first "
-                        "40 frames calibrate a static int8 backbone (default: the bundled demo clip)")
+    p.add_argument("--calibration", default=None, metavar="DATA|CLIP",
+                   help="with --int8: where the 64 frames that calibrate a static int8 backbone come from: a "
+                        "dataset root (frames spread over its training sequences) or a clip (its first frames; "
+                        "one scene calibrates poorly). Default: 16 rendered Echo-Synth scenes")
     p.add_argument("--hota-cost", default=None, metavar="DATA",
                    help="with --int8: also track a split of this dataset with the int8 and the fp32 graphs and "
                         "write the HOTA cost into manifest.json (int8_hota)")

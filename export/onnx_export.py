@@ -293,8 +293,9 @@ def export_model(model: EchoTrack, cfg: EchoTrackConfig, out_dir: str | Path,
     ``int8``: dynamic int8 quantization (MatMul / Gemm weights) of the audio (or text) encoder, fusion and
     decoder graphs (``export.quantize``; in fusion and decoder only the products over the visual tokens);
     the backbone is quantized statically when its normalisation folds into its convolutions
-    (``export.quantize.FOLDABLE_NORMS``), its ranges calibrated on the clip ``calibration`` (default: the
-    bundled demo clip), and stays fp32 otherwise (GroupNorm).
+    (``export.quantize.FOLDABLE_NORMS``), its ranges calibrated on ``calibration`` (a dataset root or a clip;
+    default: rendered Echo-Synth scenes; ``export.quantize.calibration_images``), and stays fp32 otherwise
+    (GroupNorm).
     """
     query = query_spec(model, cfg)  # refuses an unexportable tokenizer before any graph is written
     out_dir = Path(out_dir)
@@ -312,10 +313,10 @@ def export_model(model: EchoTrack, cfg: EchoTrackConfig, out_dir: str | Path,
             elif int8 and spec.name == "backbone" and cfg.backbone.norm in FOLDABLE_NORMS:
                 from export.quantize import calibration_feeds, quantize_backbone
 
-                feeds = calibration_feeds(cfg, calibration)
+                feeds, source = calibration_feeds(cfg, calibration)
                 quantize_backbone(export_graph(spec, Path(tmp) / spec.file), target, feeds)
-                int8_backbone = {"static": True, "calibration_frames": len(feeds),
-                                 "calibration_clip": "bundled demo clip" if calibration is None else str(calibration)}
+                int8_backbone = {"static": True, "calibration_frames": len(feeds), "calibration": source,
+                                 "calibration_method": "percentile"}
             else:
                 export_graph(spec, target)
             files[spec.name] = target

@@ -24,8 +24,9 @@ Which products stay fp32 (:func:`fp32_products`):
 
 *The backbone* is quantized only when its normalisation folds into its convolutions (``backbone.norm`` in
 ``FOLDABLE_NORMS``: frozen or affine BatchNorm): then statically (:func:`quantize_backbone`: QDQ, int8 weights
-per channel, uint8 activations whose ranges are calibrated on ``CALIBRATION_FRAMES`` frames of a clip, by
-default the bundled demo clip's). Dynamic ``ConvInteger`` is not known to beat ORT's fp32 convolutions on CPU,
+per channel, uint8 activations whose percentile ranges are calibrated on ``CALIBRATION_FRAMES`` frames: by
+default rendered Echo-Synth scenes, or a dataset's training frames, or a clip; :func:`calibration_images`).
+Dynamic ``ConvInteger`` is not known to beat ORT's fp32 convolutions on CPU,
 and a GroupNorm backbone (the ``edge`` preset's) keeps a fp32 normalisation between every two integer
 convolutions: statically quantized it ran only 1.2x faster, and its 10 % feature error cost the bundle 9 HOTA
 on the test set (``scripts/int8_ceiling.py --write-static-backbone``; DEVELOPERS.md, "Session 29").
@@ -46,7 +47,10 @@ MIN_ROWS = 256
 # Backbone normalisations that fold into the convolution before them; only such a backbone is quantized
 # (statically): a GroupNorm one stays fp32 (its static int8 cost the bundle 9 HOTA; module docstring).
 FOLDABLE_NORMS = ("frozen_bn", "affine_bn")
-CALIBRATION_FRAMES = 40
+CALIBRATION_FRAMES = 64
+CALIBRATION_FRAMES_PER_SCENE = 4
+CALIBRATION_SEED = 3000  # the test set is seed 1000, validation 2000
+CALIBRATION_SIZE_HW = (192, 320)  # Echo-Synth's frame size; frames are resized to the model's input
 
 
 def _products(model):
@@ -143,26 +147,58 @@ def hota_cost(fp32_dir: str | Path, int8_dir: str | Path, data: str | Path, spli
             "out": str(out_dir)}
 
 
-def calibration_feeds(cfg, clip_dir: str | Path | None = None, frames: int = CALIBRATION_FRAMES) -> list[dict]:
-    """The backbone graph's inputs (``{"image": [1, 3, H, W]}``) for the first ``frames`` frames of the clip
-    ``clip_dir`` (the layout ``echotrack demo --clip`` reads; default: the bundled demo clip), preprocessed as
-    the engine does for ``cfg``."""
-    import numpy as np
+def calibration_images(source: str | Path | None = None, frames: int = CALIBRATION_FRAMES) -> tuple[list, str]:
+    """``frames`` RGB uint8 images for a static int8 backbone's ranges, and what they are.
 
-    from echotrack.models import DEFAULT_DIR
-    from echotrack.preprocess import preprocess_rgb, read_image
+    ``source``: ``None`` renders them (``frames / CALIBRATION_FRAMES_PER_SCENE`` Echo-Synth scenes of seed
+    ``CALIBRATION_SEED``, none of the test or validation sets', ``model.data.synth.render_frames``: the
+    bundled model's domain); an Echo-KITTI dataset root (``KITTI/training/image_02``) gives frames evenly
+    spaced over its training sequences (``model.data.datasets.training_frames``); any other directory is a
+    clip (the layout ``echotrack demo --clip`` reads) whose first ``frames`` frames are taken. A single clip
+    is one scene: on the bundle's affine-BatchNorm derivative, the demo clip's ranges gave the test set's
+    features a 52 % error, against 6 % from training frames (DEVELOPERS.md, "Sessions 29-31").
+    """
+    from echotrack.preprocess import read_image
+
+    if source is None:
+        from model.data.synth import render_frames
+
+        scenes = max(1, math.ceil(frames / CALIBRATION_FRAMES_PER_SCENE))
+        images = render_frames(scenes, CALIBRATION_FRAMES_PER_SCENE, CALIBRATION_SIZE_HW, seed=CALIBRATION_SEED)
+        return images[:frames], f"{scenes} Echo-Synth scenes rendered (seed {CALIBRATION_SEED})"
+    source = Path(source)
+    if (source / "KITTI" / "training" / "image_02").is_dir():
+        from model.data.datasets import training_frames
+
+        paths = training_frames(source)
+        picked = [paths[i * len(paths) // min(frames, len(paths))] for i in range(min(frames, len(paths)))]
+        return [read_image(path) for path in picked], f"training frames of {source}"
     from service.demo import find_clip
 
-    clip = find_clip(DEFAULT_DIR / "demo" if clip_dir is None else clip_dir)
+    return [read_image(path) for path in find_clip(source).frame_paths[:frames]], f"clip {source}"
+
+
+def calibration_feeds(cfg, source: str | Path | None = None,
+                      frames: int = CALIBRATION_FRAMES) -> tuple[list[dict], str]:
+    """The backbone graph's inputs (``{"image": [1, 3, H, W]}``) for :func:`calibration_images` of ``source``,
+    preprocessed as the engine does for ``cfg``, and what they are."""
+    import numpy as np
+
+    from echotrack.preprocess import preprocess_rgb
+
+    images, what = calibration_images(source, frames)
     hw = (cfg.input.image_height, cfg.input.image_width)
-    return [{"image": preprocess_rgb(read_image(path), hw, cfg.input.pixel_mean, cfg.input.pixel_std)[None]
-             .astype(np.float32)} for path in clip.frame_paths[:frames]]
+    return [{"image": preprocess_rgb(image, hw, cfg.input.pixel_mean, cfg.input.pixel_std)[None].astype(np.float32)}
+            for image in images], what
 
 
-def quantize_backbone(fp32_path: str | Path, int8_path: str | Path, calibration: list[dict]) -> Path:
+def quantize_backbone(fp32_path: str | Path, int8_path: str | Path, calibration: list[dict],
+                      method: str = "percentile") -> Path:
     """The backbone graph ``fp32_path`` quantized statically into ``int8_path``: QDQ, int8 weights per channel,
-    uint8 activations with MinMax ranges over the ``calibration`` feeds; its convolutions, ReLUs, residual
-    additions and max-pooling."""
+    uint8 activations whose ranges are measured on the ``calibration`` feeds (``method``: ``"percentile"``,
+    each range the 0.001 to 99.999 percentile, or ``"minmax"``); its convolutions, ReLUs, residual additions
+    and max-pooling. On the test set's frames the affine-BatchNorm model's features moved 5.8 % with
+    percentile ranges and 6.9 % with min-max ones, both from 64 training frames."""
     import tempfile
 
     import onnx
@@ -184,13 +220,16 @@ def quantize_backbone(fp32_path: str | Path, int8_path: str | Path, calibration:
 
     if not calibration:
         raise ValueError("quantize_backbone needs at least one calibration frame")
+    methods = {"percentile": CalibrationMethod.Percentile, "minmax": CalibrationMethod.MinMax}
+    if method not in methods:
+        raise ValueError(f"calibration method {method!r}: expected one of {sorted(methods)}")
     int8_path = Path(int8_path)
     with tempfile.TemporaryDirectory(prefix="echotrack-quantize-") as tmp:
         prepared = Path(tmp) / "backbone-prepared.onnx"
         quant_pre_process(str(fp32_path), str(prepared), skip_symbolic_shape=True)
         quantize_static(str(prepared), str(int8_path), Feeds(), quant_format=QuantFormat.QDQ,
                         activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
-                        calibrate_method=CalibrationMethod.MinMax,
+                        calibrate_method=methods[method],
                         op_types_to_quantize=["Conv", "Relu", "Add", "MaxPool"])
     onnx.checker.check_model(str(int8_path), full_check=True)
     return int8_path

@@ -46,23 +46,9 @@ from echotrack.config import EchoTrackConfig
 from echotrack.models import DEFAULT_DIR
 from echotrack.preprocess import preprocess_rgb, read_image
 from model.backbone import AffineBatchNorm2d
+from model.data.datasets import training_frames
 from model.echotrack import EchoTrack, build_echotrack
 from model.train import CHECKPOINT, WEIGHTS, read_source
-
-FRAME_PATTERNS = ("*.png", "*.jpg", "*.jpeg")
-
-
-def training_frames(data: Path) -> list[Path]:
-    """The frame images of the training sequences of the Echo-Synth (KITTI-layout) dataset ``data``
-    (``KITTI/training/image_02/<seq>/``, the sequences that ``split.json`` lists under ``train``; all of
-    them without a ``split.json``)."""
-    root = data / "KITTI" / "training" / "image_02"
-    split = data / "split.json"
-    sequences = json.loads(split.read_text())["train"] if split.is_file() else ["*"]
-    frames = sorted(p for seq in sequences for pattern in FRAME_PATTERNS for p in root.glob(f"{seq}/{pattern}"))
-    if not frames:
-        raise SystemExit(f"no frames under {root} (expected an Echo-Synth dataset, `echotrack synth --out {data}`)")
-    return frames
 
 
 def load_batch(paths: list[Path], cfg: EchoTrackConfig) -> Tensor:
@@ -186,7 +172,10 @@ def main(argv: list[str] | None = None) -> None:
     student, student_cfg = swapped_model(teacher, cfg)
     student.eval()  # no dropout; the normalisations have no training mode
 
-    frames = training_frames(args.data)
+    try:
+        frames = training_frames(args.data)
+    except FileNotFoundError as err:
+        raise SystemExit(str(err)) from None
     rng = random.Random(args.seed)
     order = frames[:]
     rng.shuffle(order)

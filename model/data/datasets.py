@@ -557,3 +557,22 @@ def build_clip_dataset(cfg: EchoTrackConfig, root: str | Path, split: str) -> Cl
         min_audio_s=cfg.input.min_audio_s,
         max_audio_s=cfg.input.max_audio_s,
     )
+
+
+TRAINING_FRAME_PATTERNS = ("*.png", "*.jpg", "*.jpeg")
+
+
+def training_frames(data: str | Path) -> list[Path]:
+    """The frame images of the training sequences of the Echo-Synth (KITTI-layout) dataset ``data``
+    (``KITTI/training/image_02/<seq>/``, the sequences that ``split.json`` lists under ``train``; all of
+    them without a ``split.json``)."""
+    data = Path(data)
+    root = data / "KITTI" / "training" / "image_02"
+    split = data / "split.json"
+    sequences = json.loads(split.read_text())["train"] if split.is_file() else ["*"]
+    frames = sorted(p for seq in sequences for pattern in TRAINING_FRAME_PATTERNS
+                    for p in root.glob(f"{seq}/{pattern}"))
+    if not frames:
+        raise FileNotFoundError(f"no frames under {root} "
+                                f"(expected an Echo-Synth dataset, `echotrack synth --out {data}`)")
+    return frames

@@ -647,6 +647,22 @@ def _render_video(rng, num_frames: int, size_hw: tuple[int, int]):
     return condition, objects, frames, visible
 
 
+def render_frames(num_videos: int, frames_per_video: int, size_hw: tuple[int, int], seed: int = 0,
+                  span: int = 40) -> list[np.ndarray]:
+    """Frames of ``num_videos`` Echo-Synth scenes drawn as :func:`generate` draws them (no speech, nothing
+    written): from each scene of ``span`` frames, ``frames_per_video`` evenly spaced ones, as RGB uint8
+    ``[H, W, 3]``. The calibration frames of a static int8 backbone (``export.quantize.calibration_feeds``)."""
+    if num_videos < 1 or not 1 <= frames_per_video <= span:
+        raise ValueError(f"need num_videos >= 1 and 1 <= frames_per_video <= span, got {num_videos}, "
+                         f"{frames_per_video}, {span}")
+    keep = np.linspace(0, span - 1, frames_per_video).round().astype(int)
+    out = []
+    for child in np.random.SeedSequence(seed).spawn(num_videos):
+        _, _, frames, _ = _render_video(np.random.default_rng(child), span, size_hw)
+        out.extend(np.ascontiguousarray(frames[t][..., ::-1]) for t in keep)  # BGR -> RGB
+    return out
+
+
 def _write_attributes(out: Path, video: str, objects: list[_Object], num_frames: int) -> None:
     """The colour and per-frame motion and position of every object of ``video`` (module docstring)."""
     record = {

@@ -300,8 +300,9 @@ def test_int8_export_quantizes_matmuls_and_loads_in_the_engine(exported, tmp_pat
     fp32 = exported.manifest["graphs"]
     # the tiny model's frozen BatchNorm folds into its convolutions: its backbone is int8 too, statically
     assert exported.cfg.backbone.norm == "frozen_bn"
-    assert manifest["int8_backbone"] == {"static": True, "calibration_frames": 40,
-                                         "calibration_clip": "bundled demo clip"}
+    assert manifest["int8_backbone"] == {"static": True, "calibration_frames": 64,
+                                         "calibration": "16 Echo-Synth scenes rendered (seed 3000)",
+                                         "calibration_method": "percentile"}
     backbone_ops = {n.op_type for n in onnx.load(str(tmp_path / "backbone.onnx")).graph.node}
     assert {"QuantizeLinear", "DequantizeLinear", "Conv"} <= backbone_ops
     assert "DynamicQuantizeLinear" not in backbone_ops
