@@ -39,6 +39,8 @@ The accuracy cost (HOTA) is measured by ``echotrack eval --backend onnx`` on the
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 from pathlib import Path
 
@@ -227,9 +229,11 @@ def quantize_backbone(fp32_path: str | Path, int8_path: str | Path, calibration:
     with tempfile.TemporaryDirectory(prefix="echotrack-quantize-") as tmp:
         prepared = Path(tmp) / "backbone-prepared.onnx"
         quant_pre_process(str(fp32_path), str(prepared), skip_symbolic_shape=True)
-        quantize_static(str(prepared), str(int8_path), Feeds(), quant_format=QuantFormat.QDQ,
-                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
-                        calibrate_method=methods[method],
-                        op_types_to_quantize=["Conv", "Relu", "Add", "MaxPool"])
+        # the histogram calibrators print their progress to stdout: keep it off the callers' own output
+        with contextlib.redirect_stdout(io.StringIO()):
+            quantize_static(str(prepared), str(int8_path), Feeds(), quant_format=QuantFormat.QDQ,
+                            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
+                            calibrate_method=methods[method],
+                            op_types_to_quantize=["Conv", "Relu", "Add", "MaxPool"])
     onnx.checker.check_model(str(int8_path), full_check=True)
     return int8_path

@@ -19,8 +19,9 @@ Findings (DEVELOPERS.md, "Performance notes"): the integer kernel is about 2x fp
 3.6-4.2x on session 29's (AVX-512 VNNI); the per-call quantization keeps 1.4-1.7x (1.8-2.7x) of fp32 on the
 decoder's shapes, but the products are only about 30 % of the decoder graph's time. The ``edge`` backbone's
 GroupNorm after every convolution stays fp32 between the integer convolutions, which holds its static int8
-version to about 1.2x, with a 10-15 % feature error that costs 9 HOTA on the test set
-(``--write-static-backbone``). ``--backbone-norm frozen_bn`` times a backbone of the same shape whose
+version to about 1.2x; calibrated on the demo clip its features moved by half and it cost 9 HOTA on the
+test set (``--write-static-backbone --calibration demo``), and even ranges from training frames leave a
+10-12 % feature error (DEVELOPERS.md, "Sessions 30-31"). ``--backbone-norm frozen_bn`` times a backbone of the same shape whose
 BatchNorm folds into the convolutions (random weights): 1.37x (session 28) to 2.09x (session 29) over its own
 fp32, which is itself 1.4-1.5x faster than the GroupNorm one.
 """
@@ -153,10 +154,13 @@ def backbone_comparison(model_dir: Path, threads: int, frames: int, rounds: int,
             "calibration_frames": len(calibration), "measured_frames": len(measured)}
 
 
-def write_static_backbone(model_dir: Path, out_dir: Path, threads: int, frames: int) -> Path:
+def write_static_backbone(model_dir: Path, out_dir: Path, threads: int, frames: int,
+                          calibration: str | None = None) -> Path:
     """A copy of the export ``model_dir`` (its graphs and manifest) whose backbone alone is statically int8
-    (:func:`static_backbone`, ranges from ``frames`` demo frames), the manifest's hash updated: what the
-    backbone's int8 costs in accuracy, by ``echotrack eval --backend onnx --model out_dir``."""
+    (:func:`static_backbone`), the manifest's hash updated: what the backbone's int8 costs in accuracy, by
+    ``echotrack eval --backend onnx --model out_dir``. Its ranges come from ``frames`` frames of
+    ``calibration``: ``"demo"`` (the demo clip's, as streamed by the engine: session 29's figures) or what
+    ``export.quantize.calibration_images`` reads (``None``: rendered Echo-Synth scenes, as ``export --int8``)."""
     import json
     import shutil
 
@@ -168,11 +172,20 @@ def write_static_backbone(model_dir: Path, out_dir: Path, threads: int, frames: 
     for graph in manifest["graphs"].values():
         if graph["file"] != "backbone.onnx":
             shutil.copyfile(model_dir / graph["file"], out_dir / graph["file"])
-    calibration = record_feeds(model_dir, "backbone", threads, frames)
+    if calibration == "demo":
+        feeds, source = record_feeds(model_dir, "backbone", threads, frames), "the first demo frames"
+    else:
+        from echotrack.preprocess import preprocess_rgb
+        from export.quantize import calibration_images
+
+        pre = manifest["preprocessing"]
+        images, source = calibration_images(calibration, frames)
+        feeds = [{"image": preprocess_rgb(image, tuple(pre["image_hw"]), pre["pixel_mean"], pre["pixel_std"])[None]}
+                 for image in images]
     target = out_dir / manifest["graphs"]["backbone"]["file"]
-    static_backbone(model_dir / manifest["graphs"]["backbone"]["file"], target, calibration)
+    static_backbone(model_dir / manifest["graphs"]["backbone"]["file"], target, feeds)
     manifest["graphs"]["backbone"]["sha256"] = file_sha256(target)
-    manifest["backbone_static_int8"] = {"calibration": f"the first {len(calibration)} demo frames",
+    manifest["backbone_static_int8"] = {"calibration": source, "calibration_frames": len(feeds),
                                         "from": str(model_dir)}
     (out_dir / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
     return out_dir
@@ -199,10 +212,14 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--write-static-backbone", type=Path, metavar="DIR",
                    help="write a copy of --model with only its backbone statically int8 (calibrated on --frames "
-                        "demo frames) for `echotrack eval --backend onnx --model DIR`, and exit")
+                        "frames of --calibration) for `echotrack eval --backend onnx --model DIR`, and exit")
+    p.add_argument("--calibration", default=None, metavar="DATA|CLIP|demo",
+                   help="with --write-static-backbone: a dataset root, a clip, or 'demo' (the demo clip as streamed); "
+                        "default: rendered Echo-Synth scenes, as `echotrack export --int8`")
     args = p.parse_args(argv)
     if args.write_static_backbone is not None:
-        out = write_static_backbone(args.model, args.write_static_backbone, max(args.threads), args.frames)
+        out = write_static_backbone(args.model, args.write_static_backbone, max(args.threads), args.frames,
+                                    args.calibration)
         print(f"{out}: {args.model}'s graphs, the backbone statically int8; measure it with "
               f"`echotrack eval --backend onnx --model {out}`")
         return

@@ -45,6 +45,8 @@ def test_the_static_backbone_export_loads_and_differs_only_in_its_backbone(tmp_p
     int8_ceiling.main(["--threads", "1", "--frames", "2", "--write-static-backbone", str(out)])
     original = json.loads((DEFAULT_DIR / "manifest.json").read_text())
     written = json.loads((out / "manifest.json").read_text())
+    assert written["backbone_static_int8"]["calibration_frames"] == 2
+    assert "Echo-Synth scenes rendered" in written["backbone_static_int8"]["calibration"]
     for name, graph in written["graphs"].items():
         same = graph["sha256"] == original["graphs"][name]["sha256"]
         assert same == (name != "backbone"), name
