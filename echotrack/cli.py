@@ -190,10 +190,10 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
                      help="export an untrained model of this preset or config JSON (for latency benchmarks)")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--int8", action="store_true",
-                   help="dynamic int8 quantization of MatMul/Gemm in the audio encoder, fusion and decoder; a "
-                        "backbone with frozen or affine BatchNorm is also quantized, statically")
+                   help="dynamic int8 quantization of MatMul/Gemm in the audio encoder, fusion and decoder; the "
+                        "backbone is quantized statically")
     p.add_argument("--calibration", default=None, metavar="DATA|CLIP",
-                   help="with --int8: where the 64 frames that calibrate a static int8 backbone come from: a "
+                   help="with --int8: where the 64 frames that calibrate the static int8 backbone come from: a "
                         "dataset root (frames spread over its training sequences) or a clip (its first frames; "
                         "one scene calibrates poorly). Default: 16 rendered Echo-Synth scenes")
     p.add_argument("--hota-cost", default=None, metavar="DATA",

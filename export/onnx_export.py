@@ -46,12 +46,11 @@ from echotrack import text
 from echotrack.config import EchoTrackConfig
 from echotrack.model_format import backbone_output_names, decoder_input_names, query_entry
 from export.manifest import build_manifest, file_sha256, write_manifest
-from export.quantize import FOLDABLE_NORMS
 from model.echotrack import EchoTrack, TrackQueries
 from model.query_encoder import ByteTokenizer
 
 OPSET = 18
-# MatMul/Gemm-heavy graphs, quantized by --int8; the Conv backbone stays fp32
+# MatMul/Gemm-heavy graphs, quantized dynamically by --int8; the Conv backbone is quantized statically
 INT8_GRAPHS = ("audio_encoder", "text_encoder", "fusion", "decoder")
 # of those, the graphs that run on every frame: only their products over the visual tokens are quantized
 # (export/quantize.py, few_row_products); the query encoders run once per query
@@ -292,10 +291,8 @@ def export_model(model: EchoTrack, cfg: EchoTrackConfig, out_dir: str | Path,
     ``source_checkpoint``: the ``model.pt`` the weights came from (its sha256 goes into the manifest).
     ``int8``: dynamic int8 quantization (MatMul / Gemm weights) of the audio (or text) encoder, fusion and
     decoder graphs (``export.quantize``; in fusion and decoder only the products over the visual tokens);
-    the backbone is quantized statically when its normalisation folds into its convolutions
-    (``export.quantize.FOLDABLE_NORMS``), its ranges calibrated on ``calibration`` (a dataset root or a clip;
-    default: rendered Echo-Synth scenes; ``export.quantize.calibration_images``), and stays fp32 otherwise
-    (GroupNorm).
+    the backbone is quantized statically, its ranges calibrated on ``calibration`` (a dataset root or a clip;
+    default: rendered Echo-Synth scenes; ``export.quantize.calibration_images``).
     """
     query = query_spec(model, cfg)  # refuses an unexportable tokenizer before any graph is written
     out_dir = Path(out_dir)
@@ -310,7 +307,7 @@ def export_model(model: EchoTrack, cfg: EchoTrackConfig, out_dir: str | Path,
 
                 fp32 = export_graph(spec, Path(tmp) / spec.file)
                 quantize_graph(fp32, target, few_rows=spec.name in PER_FRAME_INT8_GRAPHS)
-            elif int8 and spec.name == "backbone" and cfg.backbone.norm in FOLDABLE_NORMS:
+            elif int8 and spec.name == "backbone":
                 from export.quantize import calibration_feeds, quantize_backbone
 
                 feeds, source = calibration_feeds(cfg, calibration)

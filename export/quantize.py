@@ -22,14 +22,14 @@ Which products stay fp32 (:func:`fp32_products`):
   in the boxes, with the decoder graph as fast; the test-set HOTA cost went from 1.15 to none
   (DEVELOPERS.md, "Session 27").
 
-*The backbone* is quantized only when its normalisation folds into its convolutions (``backbone.norm`` in
-``FOLDABLE_NORMS``: frozen or affine BatchNorm): then statically (:func:`quantize_backbone`: QDQ, int8 weights
-per channel, uint8 activations whose percentile ranges are calibrated on ``CALIBRATION_FRAMES`` frames: by
-default rendered Echo-Synth scenes, or a dataset's training frames, or a clip; :func:`calibration_images`).
-Dynamic ``ConvInteger`` is not known to beat ORT's fp32 convolutions on CPU,
-and a GroupNorm backbone (the ``edge`` preset's) keeps a fp32 normalisation between every two integer
-convolutions: statically quantized it ran only 1.2x faster, and its 10 % feature error cost the bundle 9 HOTA
-on the test set (``scripts/int8_ceiling.py --write-static-backbone``; DEVELOPERS.md, "Session 29").
+*The backbone* is quantized statically (:func:`quantize_backbone`: QDQ, int8 weights per channel, uint8
+activations whose percentile ranges are calibrated on ``CALIBRATION_FRAMES`` frames: by default rendered
+Echo-Synth scenes, or a dataset's training frames, or a clip; :func:`calibration_images`). Dynamic
+``ConvInteger`` is not known to beat ORT's fp32 convolutions on CPU. A backbone whose normalisation folds into
+its convolutions (``FOLDABLE_NORMS``: frozen or affine BatchNorm) gains most: about 1.6x at 2 threads. A
+GroupNorm one (the ``edge`` preset's, the bundle's) keeps a fp32 normalisation between every two integer
+convolutions and gains about 1.2x. Ranges from the demo clip alone had cost the bundle 9 HOTA (session 29);
+from rendered scenes its static backbone costs 0.12 (DEVELOPERS.md, "Sessions 30-31").
 
 ``onnxruntime.quantization`` rewrites every ``Gemm`` into ``<name>_MatMul`` + ``Add`` before it reads
 ``nodes_to_exclude``, so a ``Gemm`` excluded by its own name was quantized anyway (session 25's per-product
@@ -46,8 +46,7 @@ from pathlib import Path
 
 MIN_INNER_DIM = 16
 MIN_ROWS = 256
-# Backbone normalisations that fold into the convolution before them; only such a backbone is quantized
-# (statically): a GroupNorm one stays fp32 (its static int8 cost the bundle 9 HOTA; module docstring).
+# Backbone normalisations that fold into the convolution before them: their static int8 gains most
 FOLDABLE_NORMS = ("frozen_bn", "affine_bn")
 CALIBRATION_FRAMES = 64
 CALIBRATION_FRAMES_PER_SCENE = 4

@@ -65,8 +65,8 @@ class AffineBatchNorm2d(FrozenBatchNorm2d):
     """:class:`FrozenBatchNorm2d` whose ``weight`` and ``bias`` train (parameters); the statistics stay fixed.
 
     The same function and state-dict keys as ``frozen_bn``, so it exports the same way and folds into the
-    convolution before it, which GroupNorm cannot (a GroupNorm model's int8 backbone stays fp32 between its
-    integer convolutions; DEVELOPERS.md, "Performance notes"). ``backbone.norm = "affine_bn"`` is what
+    convolution before it, which GroupNorm cannot (a GroupNorm model's int8 backbone keeps fp32 normalisations
+    between its integer convolutions; DEVELOPERS.md, "Performance notes"). ``backbone.norm = "affine_bn"`` is what
     ``scripts/swap_norm.py`` turns a GroupNorm model into: statistics calibrated on training frames, the
     scale and shift free to adapt while the model is fine-tuned.
     """

@@ -23,6 +23,7 @@ import export.quantize
 from echotrack.audio import load_audio
 from echotrack.cli import build_parser
 from echotrack.config import EchoTrackConfig, load_config
+from echotrack.models import DEFAULT_DIR
 from echotrack.preprocess import preprocess_rgb, read_image
 from export import onnx_export
 from export.manifest import file_sha256
@@ -328,16 +329,18 @@ def test_int8_export_quantizes_matmuls_and_loads_in_the_engine(exported, tmp_pat
     assert set(result.results) == {"q"}
 
 
-def test_int8_export_keeps_a_group_norm_backbone_fp32(exported, tmp_path, monkeypatch):
+def test_int8_export_quantizes_a_group_norm_backbone_statically_too(exported, tmp_path, monkeypatch):
     def reuse_fp32(spec, path):
         shutil.copy(exported.dir / spec.file, path)
         return path
 
     monkeypatch.setattr(onnx_export, "export_graph", reuse_fp32)
-    cfg = exported.cfg.replace(**{"backbone.norm": "group_norm"})  # what decides; the graphs are reused anyway
-    manifest = json.loads(export_model(exported.model, cfg, tmp_path, int8=True).read_text())
-    assert manifest["graphs"]["backbone"]["sha256"] == exported.manifest["graphs"]["backbone"]["sha256"]
-    assert "int8_backbone" not in manifest
+    cfg = exported.cfg.replace(**{"backbone.norm": "group_norm"})  # the graphs are reused; the config must not matter
+    manifest = json.loads(export_model(exported.model, cfg, tmp_path, int8=True,
+                                       calibration=DEFAULT_DIR / "demo").read_text())
+    assert manifest["graphs"]["backbone"]["sha256"] != exported.manifest["graphs"]["backbone"]["sha256"]
+    assert manifest["int8_backbone"]["calibration"] == f"clip {DEFAULT_DIR / 'demo'}"
+    assert manifest["int8_backbone"]["calibration_frames"] == 60  # the demo clip has fewer than 64 frames
 
 
 def test_export_cli_loads_the_weights_and_names_the_checkpoint(exported, tmp_path, monkeypatch, capsys):
