@@ -19,11 +19,11 @@ Findings (DEVELOPERS.md, "Performance notes"): the integer kernel is about 2x fp
 3.6-4.2x on session 29's (AVX-512 VNNI); the per-call quantization keeps 1.4-1.7x (1.8-2.7x) of fp32 on the
 decoder's shapes, but the products are only about 30 % of the decoder graph's time. The ``edge`` backbone's
 GroupNorm after every convolution stays fp32 between the integer convolutions, which holds its static int8
-version to about 1.2x; calibrated on the demo clip its features moved by half and it cost 9 HOTA on the
-test set (``--write-static-backbone --calibration demo``), and even ranges from training frames leave a
-10-12 % feature error (DEVELOPERS.md, "Sessions 30-31"). ``--backbone-norm frozen_bn`` times a backbone of the same shape whose
-BatchNorm folds into the convolutions (random weights): 1.37x (session 28) to 2.09x (session 29) over its own
-fp32, which is itself 1.4-1.5x faster than the GroupNorm one.
+version to about 1.2x. Calibrated on the demo clip alone its features moved by half and it cost 9 HOTA on
+the test set (``--write-static-backbone --calibration demo``); from rendered scenes (the default) they move by
+10 % and it costs 0.12 (DEVELOPERS.md, "Sessions 30-31"). ``--backbone-norm frozen_bn`` times a backbone of
+the same shape whose BatchNorm folds into the convolutions (random weights): 1.37x (session 28) to 2.09x
+(session 29) over its own fp32, which is itself 1.4-1.5x faster than the GroupNorm one.
 """
 
 from __future__ import annotations
