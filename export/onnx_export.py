@@ -310,7 +310,8 @@ def export_model(model: EchoTrack, cfg: EchoTrackConfig, out_dir: str | Path,
             elif int8 and spec.name == "backbone":
                 from export.quantize import calibration_feeds, quantize_backbone
 
-                feeds, source = calibration_feeds(cfg, calibration)
+                feeds, source = calibration_feeds((cfg.input.image_height, cfg.input.image_width),
+                                                  cfg.input.pixel_mean, cfg.input.pixel_std, calibration)
                 quantize_backbone(export_graph(spec, Path(tmp) / spec.file), target, feeds)
                 int8_backbone = {"static": True, "calibration_frames": len(feeds), "calibration": source,
                                  "calibration_method": "percentile"}

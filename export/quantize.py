@@ -179,17 +179,17 @@ def calibration_images(source: str | Path | None = None, frames: int = CALIBRATI
     return [read_image(path) for path in find_clip(source).frame_paths[:frames]], f"clip {source}"
 
 
-def calibration_feeds(cfg, source: str | Path | None = None,
+def calibration_feeds(image_hw: tuple[int, int], pixel_mean, pixel_std, source: str | Path | None = None,
                       frames: int = CALIBRATION_FRAMES) -> tuple[list[dict], str]:
     """The backbone graph's inputs (``{"image": [1, 3, H, W]}``) for :func:`calibration_images` of ``source``,
-    preprocessed as the engine does for ``cfg``, and what they are."""
+    preprocessed as the engine does (``image_hw``, ``pixel_mean``, ``pixel_std``: a config's ``input`` or a
+    manifest's ``preprocessing``), and what they are."""
     import numpy as np
 
     from echotrack.preprocess import preprocess_rgb
 
     images, what = calibration_images(source, frames)
-    hw = (cfg.input.image_height, cfg.input.image_width)
-    return [{"image": preprocess_rgb(image, hw, cfg.input.pixel_mean, cfg.input.pixel_std)[None].astype(np.float32)}
+    return [{"image": preprocess_rgb(image, tuple(image_hw), pixel_mean, pixel_std)[None].astype(np.float32)}
             for image in images], what
 
 

@@ -175,13 +175,10 @@ def write_static_backbone(model_dir: Path, out_dir: Path, threads: int, frames: 
     if calibration == "demo":
         feeds, source = record_feeds(model_dir, "backbone", threads, frames), "the first demo frames"
     else:
-        from echotrack.preprocess import preprocess_rgb
-        from export.quantize import calibration_images
+        from export.quantize import calibration_feeds
 
         pre = manifest["preprocessing"]
-        images, source = calibration_images(calibration, frames)
-        feeds = [{"image": preprocess_rgb(image, tuple(pre["image_hw"]), pre["pixel_mean"], pre["pixel_std"])[None]}
-                 for image in images]
+        feeds, source = calibration_feeds(pre["image_hw"], pre["pixel_mean"], pre["pixel_std"], calibration, frames)
     target = out_dir / manifest["graphs"]["backbone"]["file"]
     static_backbone(model_dir / manifest["graphs"]["backbone"]["file"], target, feeds)
     manifest["graphs"]["backbone"]["sha256"] = file_sha256(target)
