@@ -26,7 +26,7 @@ Which products stay fp32 (:func:`fp32_products`):
 activations whose percentile ranges are calibrated on ``CALIBRATION_FRAMES`` frames: by default rendered
 Echo-Synth scenes, or a dataset's training frames, or a clip; :func:`calibration_images`). Dynamic
 ``ConvInteger`` is not known to beat ORT's fp32 convolutions on CPU. A backbone whose normalisation folds into
-its convolutions (``FOLDABLE_NORMS``: frozen or affine BatchNorm) gains most: about 1.6x at 2 threads. A
+its convolutions (``backbone.norm``: ``frozen_bn`` or ``affine_bn``) gains most: about 1.6x at 2 threads. A
 GroupNorm one (the ``edge`` preset's, the bundle's) keeps a fp32 normalisation between every two integer
 convolutions and gains about 1.2x. Ranges from the demo clip alone had cost the bundle 9 HOTA (session 29);
 from rendered scenes its static backbone costs 0.12 (DEVELOPERS.md, "Sessions 30-31").
@@ -46,8 +46,6 @@ from pathlib import Path
 
 MIN_INNER_DIM = 16
 MIN_ROWS = 256
-# Backbone normalisations that fold into the convolution before them: their static int8 gains most
-FOLDABLE_NORMS = ("frozen_bn", "affine_bn")
 CALIBRATION_FRAMES = 64
 CALIBRATION_FRAMES_PER_SCENE = 4
 CALIBRATION_SEED = 3000  # the test set is seed 1000, validation 2000
@@ -157,7 +155,7 @@ def calibration_images(source: str | Path | None = None, frames: int = CALIBRATI
     spaced over its training sequences (``model.data.datasets.training_frames``); any other directory is a
     clip (the layout ``echotrack demo --clip`` reads) whose first ``frames`` frames are taken. A single clip
     is one scene: on the bundle's affine-BatchNorm derivative, the demo clip's ranges gave the test set's
-    features a 52 % error, against 6 % from training frames (DEVELOPERS.md, "Sessions 29-31").
+    features a 52 % error, against 6 % from training frames (DEVELOPERS.md, "Sessions 30-31").
     """
     from echotrack.preprocess import read_image
 

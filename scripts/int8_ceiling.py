@@ -40,6 +40,7 @@ import onnxruntime as ort
 from onnx import TensorProto, helper, numpy_helper
 
 from echotrack.models import DEFAULT_DIR
+from export.quantize import quantize_backbone
 from profile_graph import graph_session, record_feeds
 from service.engine import session_options
 
@@ -94,14 +95,6 @@ def product_rates(m: int, k: int, n: int, threads: int, reps: int = 20) -> dict[
     return {name: ops / (1e6 * _best_ms(s, feed, reps)) for name, (s, feed) in sessions.items()}
 
 
-def static_backbone(fp32_path: Path, out_path: Path, calibration: list[dict[str, np.ndarray]]) -> Path:
-    """The backbone graph ``fp32_path``, quantized statically (QDQ) with ranges from ``calibration``: what
-    ``echotrack export --int8`` does to a foldable backbone (``export.quantize.quantize_backbone``)."""
-    from export.quantize import quantize_backbone
-
-    return quantize_backbone(fp32_path, out_path, calibration)
-
-
 def frozen_bn_backbone(model_dir: Path, out_path: Path, seed: int = 0) -> Path:
     """The backbone graph of ``model_dir``'s config with ``backbone.norm = frozen_bn``: random weights and
     BatchNorm statistics (variances 0.5-2, means +-0.1), for timing only. Its per-channel affine norm can
@@ -135,7 +128,7 @@ def backbone_comparison(model_dir: Path, threads: int, frames: int, rounds: int,
     with tempfile.TemporaryDirectory(prefix="echotrack-int8-") as tmp:
         fp32_path = (frozen_bn_backbone(model_dir, Path(tmp) / "fp32-backbone.onnx") if norm == "frozen_bn"
                      else model_dir / "backbone.onnx")
-        int8_path = static_backbone(fp32_path, Path(tmp) / "backbone.onnx", calibration)
+        int8_path = quantize_backbone(fp32_path, Path(tmp) / "backbone.onnx", calibration)
         norms = sum(n.op_type in ("InstanceNormalization", "GroupNormalization")
                     for n in onnx.load(str(int8_path)).graph.node)
         sessions = {"fp32": graph_session(fp32_path, threads), "int8": graph_session(int8_path, threads)}
@@ -157,10 +150,11 @@ def backbone_comparison(model_dir: Path, threads: int, frames: int, rounds: int,
 def write_static_backbone(model_dir: Path, out_dir: Path, threads: int, frames: int,
                           calibration: str | None = None) -> Path:
     """A copy of the export ``model_dir`` (its graphs and manifest) whose backbone alone is statically int8
-    (:func:`static_backbone`), the manifest's hash updated: what the backbone's int8 costs in accuracy, by
-    ``echotrack eval --backend onnx --model out_dir``. Its ranges come from ``frames`` frames of
-    ``calibration``: ``"demo"`` (the demo clip's, as streamed by the engine: session 29's figures) or what
-    ``export.quantize.calibration_images`` reads (``None``: rendered Echo-Synth scenes, as ``export --int8``)."""
+    (``export.quantize.quantize_backbone``, as ``echotrack export --int8``), the manifest's hash updated: what
+    the backbone's int8 costs in accuracy, by ``echotrack eval --backend onnx --model out_dir``. Its ranges
+    come from ``frames`` frames of ``calibration``: ``"demo"`` (the demo clip's, as streamed by the engine:
+    session 29's figures) or what ``export.quantize.calibration_images`` reads (``None``: rendered Echo-Synth
+    scenes, as ``export --int8``)."""
     import json
     import shutil
 
@@ -180,7 +174,7 @@ def write_static_backbone(model_dir: Path, out_dir: Path, threads: int, frames: 
         pre = manifest["preprocessing"]
         feeds, source = calibration_feeds(pre["image_hw"], pre["pixel_mean"], pre["pixel_std"], calibration, frames)
     target = out_dir / manifest["graphs"]["backbone"]["file"]
-    static_backbone(model_dir / manifest["graphs"]["backbone"]["file"], target, feeds)
+    quantize_backbone(model_dir / manifest["graphs"]["backbone"]["file"], target, feeds)
     manifest["graphs"]["backbone"]["sha256"] = file_sha256(target)
     manifest["backbone_static_int8"] = {"calibration": source, "calibration_frames": len(feeds),
                                         "from": str(model_dir)}

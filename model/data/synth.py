@@ -651,7 +651,7 @@ def render_frames(num_videos: int, frames_per_video: int, size_hw: tuple[int, in
                   span: int = 40) -> list[np.ndarray]:
     """Frames of ``num_videos`` Echo-Synth scenes drawn as :func:`generate` draws them (no speech, nothing
     written): from each scene of ``span`` frames, ``frames_per_video`` evenly spaced ones, as RGB uint8
-    ``[H, W, 3]``. The calibration frames of a static int8 backbone (``export.quantize.calibration_feeds``)."""
+    ``[H, W, 3]``. The calibration frames of a static int8 backbone (``export.quantize.calibration_images``)."""
     if num_videos < 1 or not 1 <= frames_per_video <= span:
         raise ValueError(f"need num_videos >= 1 and 1 <= frames_per_video <= span, got {num_videos}, "
                          f"{frames_per_video}, {span}")
