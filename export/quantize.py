@@ -31,6 +31,13 @@ GroupNorm one (the ``edge`` preset's, the bundle's) keeps a fp32 normalisation b
 convolutions and gains about 1.2x. Ranges from the demo clip alone had cost the bundle 9 HOTA (session 29);
 from rendered scenes its static backbone costs 0.12 (DEVELOPERS.md, "Sessions 30-31").
 
+*Weights computed in the graph.* ``nn.MultiheadAttention`` keeps its query, key and value projections in one
+packed weight, so the exported graph slices (``Split``) and transposes it before each ``MatMul``: ONNX Runtime
+folds that at session start, but the quantizer sees no constant weight and left those products fp32 -- in
+Bi-FCFM three of the four over the frame's visual tokens. :func:`fold_constants` evaluates such constant
+subgraphs into initializers first (every other node keeps its name, so ``keep_fp32`` lists still match); the
+int8 fusion graph then runs about 1.3x faster than with them fp32 (DEVELOPERS.md, "Session 32").
+
 ``onnxruntime.quantization`` rewrites every ``Gemm`` into ``<name>_MatMul`` + ``Add`` before it reads
 ``nodes_to_exclude``, so a ``Gemm`` excluded by its own name was quantized anyway (session 25's per-product
 search kept Gemms "fp32" that were not). :func:`quantize_graph` passes both names and checks the result.
@@ -42,10 +49,12 @@ from __future__ import annotations
 import contextlib
 import io
 import math
+import tempfile
 from pathlib import Path
 
 MIN_INNER_DIM = 16
 MIN_ROWS = 256
+FOLD_MAX_ELEMENTS = 1 << 22
 CALIBRATION_FRAMES = 64
 CALIBRATION_FRAMES_PER_SCENE = 4
 CALIBRATION_SEED = 3000  # the test set is seed 1000, validation 2000
@@ -99,21 +108,69 @@ def fp32_products(model, few_rows: bool = False) -> list[str]:
     return [node.name for node, _ in _products(model) if node.name in keep]
 
 
+def fold_constants(model, max_elements: int = FOLD_MAX_ELEMENTS) -> int:
+    """Replace, in place, every node of ``model`` (an ``onnx.ModelProto``) whose inputs are all constants by
+    initializers holding its outputs, evaluated with ``onnx.reference``; returns how many nodes were folded.
+
+    Nodes with an output of more than ``max_elements`` elements, outside the default domain, or producing a
+    graph output are kept. Every node that remains keeps its name, and initializers no node reads any more
+    are dropped."""
+    import numpy as np
+    from onnx import helper, numpy_helper
+    from onnx.reference import ReferenceEvaluator
+
+    graph = model.graph
+    constants = {init.name: numpy_helper.to_array(init) for init in graph.initializer}
+    graph_outputs = {out.name for out in graph.output}
+    opsets = [o for o in model.opset_import if o.domain in ("", "ai.onnx")]
+    kept, new_inits = [], []
+    for node in graph.node:
+        inputs = [name for name in node.input if name]
+        foldable = (node.domain in ("", "ai.onnx") and (inputs or node.op_type == "Constant")
+                    and all(name in constants for name in inputs) and not graph_outputs & set(node.output)
+                    and not any(attr.type == attr.GRAPH for attr in node.attribute))
+        if foldable:
+            single = helper.make_model(helper.make_graph(
+                [node], "fold", [helper.make_tensor_value_info(n, helper.np_dtype_to_tensor_dtype(constants[n].dtype),
+                                                              constants[n].shape) for n in dict.fromkeys(inputs)],
+                [helper.make_empty_tensor_value_info(out) for out in node.output]), opset_imports=opsets)
+            values = ReferenceEvaluator(single).run(None, {n: constants[n] for n in inputs})
+            if all(np.asarray(v).size <= max_elements for v in values):
+                for name, value in zip(node.output, values):
+                    constants[name] = np.asarray(value)
+                    new_inits.append(numpy_helper.from_array(constants[name], name))
+                continue
+        kept.append(node)
+    folded = len(graph.node) - len(kept)
+    if folded:
+        read = {name for node in kept for name in node.input} | graph_outputs
+        inits = [init for init in list(graph.initializer) + new_inits if init.name in read]
+        del graph.node[:], graph.initializer[:]
+        graph.node.extend(kept)
+        graph.initializer.extend(inits)
+    return folded
+
+
 def quantize_graph(fp32_path: str | Path, int8_path: str | Path, keep_fp32: list[str] | None = None,
                    few_rows: bool = False) -> Path:
-    """Write the int8 version of the ONNX file ``fp32_path`` to ``int8_path``; the nodes named in ``keep_fp32``
-    stay fp32 (default: :func:`fp32_products` with ``few_rows``). Raises ``RuntimeError`` if one of them
-    was quantized all the same."""
+    """Write the int8 version of the ONNX file ``fp32_path`` to ``int8_path``, its constant subgraphs folded
+    first (:func:`fold_constants`); the nodes named in ``keep_fp32`` stay fp32 (default: :func:`fp32_products`
+    with ``few_rows``). Raises ``RuntimeError`` if one of them was quantized all the same."""
     import onnx
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     int8_path = Path(int8_path)
+    model = onnx.load(str(fp32_path))
+    fold_constants(model)
     if keep_fp32 is None:
-        keep_fp32 = fp32_products(onnx.load(str(fp32_path)), few_rows=few_rows)
+        keep_fp32 = fp32_products(model, few_rows=few_rows)
     # quantize_dynamic renames each Gemm to "<name>_MatMul" before it matches nodes_to_exclude
     exclude = sorted({name for kept in keep_fp32 for name in (kept, f"{kept}_MatMul")})
-    quantize_dynamic(str(fp32_path), str(int8_path), op_types_to_quantize=["MatMul", "Gemm"],
-                     weight_type=QuantType.QInt8, per_channel=True, nodes_to_exclude=exclude)
+    with tempfile.TemporaryDirectory(prefix="echotrack-quantize-") as tmp:
+        folded = Path(tmp) / Path(fp32_path).name
+        onnx.save(model, str(folded))
+        quantize_dynamic(str(folded), str(int8_path), op_types_to_quantize=["MatMul", "Gemm"],
+                         weight_type=QuantType.QInt8, per_channel=True, nodes_to_exclude=exclude)
     onnx.checker.check_model(str(int8_path), full_check=True)
     float_products = {node.name for node in onnx.load(str(int8_path)).graph.node if node.op_type in ("MatMul", "Gemm")}
     quantized = [kept for kept in keep_fp32 if kept not in float_products and f"{kept}_MatMul" not in float_products]
@@ -198,8 +255,6 @@ def quantize_backbone(fp32_path: str | Path, int8_path: str | Path, calibration:
     each range the 0.001 to 99.999 percentile, or ``"minmax"``); its convolutions, ReLUs, residual additions
     and max-pooling. On the test set's frames the affine-BatchNorm model's features moved 5.8 % with
     percentile ranges and 6.9 % with min-max ones, both from 64 training frames."""
-    import tempfile
-
     import onnx
     from onnxruntime.quantization import (
         CalibrationDataReader,

@@ -32,7 +32,7 @@ import onnx
 
 from echotrack.models import DEFAULT_DIR
 from export.onnx_export import PER_FRAME_INT8_GRAPHS
-from export.quantize import fp32_products, narrow_products, quantize_graph
+from export.quantize import fold_constants, fp32_products, narrow_products, quantize_graph
 from profile_graph import graph_session, record_calls, record_feeds
 
 
@@ -117,6 +117,7 @@ def main(argv: list[str] | None = None) -> None:
     names = [o.name for o in graph_session(source, threads=1).get_outputs()]
     ref = run(source)
     proto = onnx.load(str(source))
+    fold_constants(proto)  # as quantize_graph does: products' names and weights as they are quantized
     products = [n.name for n in proto.graph.node if n.op_type in ("MatMul", "Gemm")]
     with tempfile.TemporaryDirectory() as tmp:
         def errors(keep_fp32: list[str]) -> dict[str, float]:

@@ -8,7 +8,14 @@ from onnx import TensorProto, helper, numpy_helper
 
 import export.quantize
 import int8_sensitivity
-from export.quantize import MIN_INNER_DIM, few_row_products, fp32_products, narrow_products, quantize_graph
+from export.quantize import (
+    MIN_INNER_DIM,
+    few_row_products,
+    fold_constants,
+    fp32_products,
+    narrow_products,
+    quantize_graph,
+)
 from int8_sensitivity import output_errors
 
 
@@ -48,6 +55,57 @@ def test_quantize_graph_keeps_the_narrow_product_fp32_and_quantizes_the_rest(tmp
     assert not np.array_equal(fp32, int8) and np.abs(fp32 - int8).max() < 0.05 * np.abs(fp32).max()
 
 
+def _packed_weight_model(path, rows: int = 300, width: int = 32):
+    """``y = x @ split(w_packed)[0].T + x @ split(w_packed)[1].T``, as ``nn.MultiheadAttention`` exports its
+    projections: the products' weights are computed in the graph from one packed initializer."""
+    rng = np.random.default_rng(0)
+    packed = numpy_helper.from_array(rng.normal(size=(2 * width, width)).astype(np.float32) / 8, "w_packed")
+    sizes = numpy_helper.from_array(np.array([width, width], dtype=np.int64), "sizes")
+    nodes = [helper.make_node("Split", ["w_packed", "sizes"], ["w_q", "w_k"], name="split", axis=0),
+             helper.make_node("Transpose", ["w_q"], ["w_q_t"], name="transpose_q", perm=[1, 0]),
+             helper.make_node("Transpose", ["w_k"], ["w_k_t"], name="transpose_k", perm=[1, 0]),
+             helper.make_node("MatMul", ["x", "w_q_t"], ["q"], name="project_q"),
+             helper.make_node("MatMul", ["x", "w_k_t"], ["k"], name="project_k"),
+             helper.make_node("Add", ["q", "k"], ["y"], name="add")]
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [rows, width])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [rows, width])], [packed, sizes])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    model.ir_version = 8
+    onnx.save(model, str(path))
+    return model
+
+
+def test_fold_constants_evaluates_weights_computed_from_initializers_and_keeps_the_other_nodes(tmp_path):
+    model = _packed_weight_model(tmp_path / "packed.onnx")
+    assert few_row_products(model) == [] and fp32_products(model) == []
+    assert [n.name for n, _ in export.quantize._products(model)] == []  # the quantizer sees no constant weight
+    assert fold_constants(model) == 3  # the Split and both Transposes
+    assert [n.name for n in model.graph.node] == ["project_q", "project_k", "add"]
+    assert {i.name for i in model.graph.initializer} == {"w_q_t", "w_k_t"}  # the packed weight is read no more
+    assert [n.name for n, _ in export.quantize._products(model)] == ["project_q", "project_k"]
+    onnx.checker.check_model(model, full_check=True)
+    onnx.save(model, str(tmp_path / "folded.onnx"))
+    x = np.random.default_rng(1).normal(size=(300, 32)).astype(np.float32)
+    before, after = (ort.InferenceSession(str(tmp_path / f), providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
+                     for f in ("packed.onnx", "folded.onnx"))
+    np.testing.assert_array_equal(before, after)
+
+
+def test_fold_constants_keeps_nodes_whose_outputs_are_too_large(tmp_path):
+    model = _packed_weight_model(tmp_path / "packed.onnx")
+    assert fold_constants(model, max_elements=32 * 32 - 1) == 0
+    assert len(model.graph.node) == 6
+
+
+def test_quantize_graph_quantizes_products_whose_weights_the_graph_computes(tmp_path):
+    _packed_weight_model(tmp_path / "fp32.onnx")
+    quantize_graph(tmp_path / "fp32.onnx", tmp_path / "int8.onnx", few_rows=True)  # 300 rows: enough
+    ops = list(_int8_ops(tmp_path / "int8.onnx").values())
+    assert "MatMul" not in ops and ops.count("MatMulInteger") == 2
+    quantize_graph(tmp_path / "fp32.onnx", tmp_path / "kept.onnx", keep_fp32=["project_k"])  # names still match
+    assert list(_int8_ops(tmp_path / "kept.onnx").values()).count("MatMulInteger") == 1
+
+
 def test_sensitivity_errors_compare_logits_as_probabilities():
     ref = [[np.zeros(3), np.zeros(3)]]
     got = [[np.full(3, 100.0), np.full(3, 2.0)]]
@@ -61,7 +119,8 @@ def test_sensitivity_script_prints_the_errors_of_each_int8_version_on_recorded_i
     assert "2 recorded inputs" in lines[0] and "MatMul/Gemm" in lines[0]
     assert lines[1].lstrip().startswith("all quantized") and "fused_visual" in lines[1]
     assert lines[2].lstrip().startswith("narrow products fp32 (0)")  # the fusion graph has none
-    assert lines[3].lstrip().startswith("export's rule, fp32 (6)")  # all but its two products over the frame
+    # all but its four products over the frame's tokens (three of them read the attention's packed weights)
+    assert lines[3].lstrip().startswith("export's rule, fp32 (10)")
     errors = [float(line.split("fused_visual ")[1].split()[0]) for line in lines[1:4]]
     assert errors[0] > 0 and errors[0] == errors[1]  # no product kept fp32 either way: the same int8 graph
     assert errors[2] != errors[0]
