@@ -55,6 +55,9 @@ from pathlib import Path
 MIN_INNER_DIM = 16
 MIN_ROWS = 256
 FOLD_MAX_ELEMENTS = 1 << 22
+# The stem's max-pooling stays fp32 between a DequantizeLinear and a QuantizeLinear: ONNX Runtime's uint8
+# MaxPool took 2 ms of the bundle's 8.8 ms int8 backbone at 1 thread (DEVELOPERS.md, "Session 32").
+BACKBONE_INT8_OPS = ("Conv", "Relu", "Add")
 CALIBRATION_FRAMES = 64
 CALIBRATION_FRAMES_PER_SCENE = 4
 CALIBRATION_SEED = 3000  # the test set is seed 1000, validation 2000
@@ -252,9 +255,9 @@ def quantize_backbone(fp32_path: str | Path, int8_path: str | Path, calibration:
                       method: str = "percentile") -> Path:
     """The backbone graph ``fp32_path`` quantized statically into ``int8_path``: QDQ, int8 weights per channel,
     uint8 activations whose ranges are measured on the ``calibration`` feeds (``method``: ``"percentile"``,
-    each range the 0.001 to 99.999 percentile, or ``"minmax"``); its convolutions, ReLUs, residual additions
-    and max-pooling. On the test set's frames the affine-BatchNorm model's features moved 5.8 % with
-    percentile ranges and 6.9 % with min-max ones, both from 64 training frames."""
+    each range the 0.001 to 99.999 percentile, or ``"minmax"``); its convolutions, ReLUs and residual
+    additions (``BACKBONE_INT8_OPS``). On the test set's frames the affine-BatchNorm model's features moved
+    5.8 % with percentile ranges and 6.9 % with min-max ones, both from 64 training frames."""
     import onnx
     from onnxruntime.quantization import (
         CalibrationDataReader,
@@ -286,6 +289,6 @@ def quantize_backbone(fp32_path: str | Path, int8_path: str | Path, calibration:
             quantize_static(str(prepared), str(int8_path), Feeds(), quant_format=QuantFormat.QDQ,
                             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
                             calibrate_method=methods[method],
-                            op_types_to_quantize=["Conv", "Relu", "Add", "MaxPool"])
+                            op_types_to_quantize=list(BACKBONE_INT8_OPS))
     onnx.checker.check_model(str(int8_path), full_check=True)
     return int8_path

@@ -9,7 +9,7 @@ Issue 4 asks for int8 >= 1.3x fp32 end to end. This prints what bounds it:
    (GOP/s for the integer kernel) and the ratio to fp32, best of ``--reps`` runs.
 2. *Backbone* (``--backbone``): the export's backbone graph quantized statically (``quantize_static``, QDQ,
    per-channel int8 weights, uint8 activations with MinMax ranges from the first half of the demo clip's
-   frames; convolutions, ReLUs, residual additions and max-pooling), timed against fp32 on the other half
+   frames; convolutions, ReLUs and residual additions), timed against fp32 on the other half
    in interleaved rounds, with the features' mean error relative to their mean magnitude.
 
     python scripts/int8_ceiling.py --backbone

@@ -318,6 +318,7 @@ def test_int8_export_quantizes_matmuls_and_loads_in_the_engine(exported, tmp_pat
         assert manifest["graphs"][name]["sha256"] != fp32[name]["sha256"]
         if name != "audio_encoder":  # per-frame graphs: only the products over the visual tokens are int8
             source = onnx.load(str(exported.dir / f"{name}.onnx"))
+            export.quantize.fold_constants(source)  # as quantize_graph does: the attention's packed weights too
             few = set(few_row_products(source))
             over_tokens = {node.name for node, _ in export.quantize._products(source)} - few
             still_fp32 = {n.name.removesuffix("_MatMul") for n in graph.node if n.op_type in ("MatMul", "Gemm")}
