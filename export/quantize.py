@@ -33,10 +33,12 @@ from rendered scenes its static backbone costs 0.12 (DEVELOPERS.md, "Sessions 30
 
 *Weights computed in the graph.* ``nn.MultiheadAttention`` keeps its query, key and value projections in one
 packed weight, so the exported graph slices (``Split``) and transposes it before each ``MatMul``: ONNX Runtime
-folds that at session start, but the quantizer sees no constant weight and left those products fp32 -- in
-Bi-FCFM three of the four over the frame's visual tokens. :func:`fold_constants` evaluates such constant
-subgraphs into initializers first (every other node keeps its name, so ``keep_fp32`` lists still match); the
-int8 fusion graph then runs about 1.3x faster than with them fp32 (DEVELOPERS.md, "Session 32").
+folds that at session start, but the quantizer saw no constant weight and left those products fp32: in
+Bi-FCFM two of its four products over the frame's visual tokens (``a2v_attention``'s query projection and
+``v2a_attention``'s key and value projection, three fifths of their multiply-adds).
+:func:`fold_constants` evaluates such constant subgraphs into initializers first (every other node keeps its
+name, so ``keep_fp32`` lists still match); the int8 fusion graph then ran 1.3x faster than with them fp32
+(DEVELOPERS.md, "Session 32").
 
 ``onnxruntime.quantization`` rewrites every ``Gemm`` into ``<name>_MatMul`` + ``Add`` before it reads
 ``nodes_to_exclude``, so a ``Gemm`` excluded by its own name was quantized anyway (session 25's per-product
