@@ -57,8 +57,8 @@ from pathlib import Path
 MIN_INNER_DIM = 16
 MIN_ROWS = 256
 FOLD_MAX_ELEMENTS = 1 << 22
-# The stem's max-pooling stays fp32 between a DequantizeLinear and a QuantizeLinear: ONNX Runtime's uint8
-# MaxPool took 2 ms of the bundle's 8.8 ms int8 backbone at 1 thread (DEVELOPERS.md, "Session 32").
+# The stem's max-pooling stays fp32 between a DequantizeLinear and a QuantizeLinear: with ONNX Runtime's uint8
+# MaxPool the bundle's int8 backbone took 11.0 ms at 1 thread, without it 8.7 (DEVELOPERS.md, "Session 32").
 BACKBONE_INT8_OPS = ("Conv", "Relu", "Add")
 CALIBRATION_FRAMES = 64
 CALIBRATION_FRAMES_PER_SCENE = 4
