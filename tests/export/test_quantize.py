@@ -19,6 +19,16 @@ from export.quantize import (
 from int8_sensitivity import output_errors
 
 
+def _save_model(path, nodes, x_shape, y_shape, initializers, opset: int):
+    """Save and return the one-input (``x``), one-output (``y``) float model of ``nodes``."""
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, x_shape)],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, y_shape)], initializers)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)])
+    model.ir_version = 8
+    onnx.save(model, str(path))
+    return model
+
+
 def _two_layer_model(path, narrow_in: int = 5, wide: int = 64, rows=None):
     """``x [rows, narrow_in] -> MatMul(narrow_in x wide) -> Relu -> Gemm(transB, wide x wide) -> y``."""
     rng = np.random.default_rng(0)
@@ -27,12 +37,7 @@ def _two_layer_model(path, narrow_in: int = 5, wide: int = 64, rows=None):
     nodes = [helper.make_node("MatMul", ["x", "w_narrow"], ["h"], name="narrow"),
              helper.make_node("Relu", ["h"], ["r"], name="relu"),
              helper.make_node("Gemm", ["r", "w_wide"], ["y"], name="wide", transB=1)]
-    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [rows, narrow_in])],
-                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [rows, wide])], [w1, w2])
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
-    onnx.save(model, str(path))
-    return model
+    return _save_model(path, nodes, [rows, narrow_in], [rows, wide], [w1, w2], opset=17)
 
 
 def test_narrow_products_are_the_matmuls_and_gemms_with_few_input_features(tmp_path):
@@ -67,12 +72,7 @@ def _packed_weight_model(path, rows: int = 300, width: int = 32):
              helper.make_node("MatMul", ["x", "w_q_t"], ["q"], name="project_q"),
              helper.make_node("MatMul", ["x", "w_k_t"], ["k"], name="project_k"),
              helper.make_node("Add", ["q", "k"], ["y"], name="add")]
-    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [rows, width])],
-                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [rows, width])], [packed, sizes])
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
-    model.ir_version = 8
-    onnx.save(model, str(path))
-    return model
+    return _save_model(path, nodes, [rows, width], [rows, width], [packed, sizes], opset=18)
 
 
 def test_fold_constants_evaluates_weights_computed_from_initializers_and_keeps_the_other_nodes(tmp_path):
