@@ -117,9 +117,9 @@ def fold_constants(model, max_elements: int = FOLD_MAX_ELEMENTS) -> int:
     """Replace, in place, every node of ``model`` (an ``onnx.ModelProto``) whose inputs are all constants by
     initializers holding its outputs, evaluated with ``onnx.reference``; returns how many nodes were folded.
 
-    Nodes with an output of more than ``max_elements`` elements, outside the default domain, or producing a
-    graph output are kept. Every node that remains keeps its name, and initializers no node reads any more
-    are dropped."""
+    Nodes with an output of more than ``max_elements`` elements, outside the default domain, producing a graph
+    output or that ``onnx.reference`` cannot evaluate are kept. Every node that remains keeps its name, and
+    initializers no node reads any more are dropped."""
     import numpy as np
     from onnx import helper, numpy_helper
     from onnx.reference import ReferenceEvaluator
@@ -139,8 +139,11 @@ def fold_constants(model, max_elements: int = FOLD_MAX_ELEMENTS) -> int:
                 [node], "fold", [helper.make_tensor_value_info(n, helper.np_dtype_to_tensor_dtype(constants[n].dtype),
                                                               constants[n].shape) for n in dict.fromkeys(inputs)],
                 [helper.make_empty_tensor_value_info(out) for out in node.output]), opset_imports=opsets)
-            values = ReferenceEvaluator(single).run(None, {n: constants[n] for n in inputs})
-            if all(np.asarray(v).size <= max_elements for v in values):
+            try:
+                values = ReferenceEvaluator(single).run(None, {n: constants[n] for n in inputs})
+            except Exception:  # an operator onnx.reference cannot evaluate: ONNX Runtime still folds it itself
+                values = None
+            if values is not None and all(np.asarray(v).size <= max_elements for v in values):
                 for name, value in zip(node.output, values):
                     constants[name] = np.asarray(value)
                     new_inits.append(numpy_helper.from_array(constants[name], name))

@@ -97,6 +97,18 @@ def test_fold_constants_keeps_nodes_whose_outputs_are_too_large(tmp_path):
     assert len(model.graph.node) == 6
 
 
+def test_fold_constants_keeps_a_node_that_onnx_reference_cannot_evaluate(tmp_path, monkeypatch):
+    import onnx.reference
+
+    class Failing:
+        def __init__(self, model):
+            raise NotImplementedError("no kernel")
+
+    monkeypatch.setattr(onnx.reference, "ReferenceEvaluator", Failing)
+    model = _packed_weight_model(tmp_path / "packed.onnx")
+    assert fold_constants(model) == 0 and len(model.graph.node) == 6
+
+
 def test_quantize_graph_quantizes_products_whose_weights_the_graph_computes(tmp_path):
     _packed_weight_model(tmp_path / "fp32.onnx")
     quantize_graph(tmp_path / "fp32.onnx", tmp_path / "int8.onnx", few_rows=True)  # 300 rows: enough
