@@ -46,6 +46,7 @@ from echotrack import text
 from echotrack.config import EchoTrackConfig
 from echotrack.model_format import backbone_output_names, decoder_input_names, query_entry
 from export.manifest import build_manifest, file_sha256, write_manifest
+from export.quiet import quiet
 from model.echotrack import EchoTrack, TrackQueries
 from model.query_encoder import ByteTokenizer
 
@@ -223,13 +224,21 @@ def graph_specs(model: EchoTrack, cfg: EchoTrackConfig, example_tracks: int = 3)
     ]
 
 
+# What the dynamo exporter prints on every export of these graphs, all of it harmless: onnxscript's optimizer
+# skipping a multi-output Split, onnx_ir defaulting an empty attribute to INTS, torch's registry missing
+# torchvision's ops, and torch's own deprecation of LeafSpec inside torch.export.
+EXPORTER_LOGGERS = ("onnxscript.optimizer._constant_folding", "onnx_ir._convenience",
+                    "torch.onnx._internal.exporter._registration")
+EXPORTER_WARNINGS = (r"`isinstance\(treespec, LeafSpec\)` is deprecated",)
+
+
 def export_graph(spec: GraphSpec, path: str | Path) -> Path:
     """Export one graph to ``path`` (weights inside the file), fix ``Reshape`` for empty dimensions and
     check it with ``onnx.checker.check_model(full_check=True)``."""
     path = Path(path)
     dynamic_shapes = tuple({axis: torch.export.Dim.DYNAMIC for axis in axes} or None
                            for axes in spec.dynamic_axes)
-    with torch.no_grad():
+    with torch.no_grad(), quiet(EXPORTER_LOGGERS, EXPORTER_WARNINGS):
         program = torch.onnx.export(
             spec.module.eval(), spec.example_inputs, dynamo=True, opset_version=OPSET,
             input_names=spec.input_names, output_names=spec.output_names,

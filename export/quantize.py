@@ -54,9 +54,13 @@ import math
 import tempfile
 from pathlib import Path
 
+from export.quiet import quiet
+
 MIN_INNER_DIM = 16
 MIN_ROWS = 256
 FOLD_MAX_ELEMENTS = 1 << 22
+# quantize_dynamic logs this on every graph; the products it would affect are found on the folded graph here
+PRE_PROCESS_ADVICE = "Please consider to run pre-processing before quantization"
 # The stem's max-pooling stays fp32 between a DequantizeLinear and a QuantizeLinear: with ONNX Runtime's uint8
 # MaxPool the bundle's int8 backbone took 11.0 ms at 1 thread, without it 8.7 (DEVELOPERS.md, "Session 32").
 BACKBONE_INT8_OPS = ("Conv", "Relu", "Add")
@@ -174,7 +178,7 @@ def quantize_graph(fp32_path: str | Path, int8_path: str | Path, keep_fp32: list
         keep_fp32 = fp32_products(model, few_rows=few_rows)
     # quantize_dynamic renames each Gemm to "<name>_MatMul" before it matches nodes_to_exclude
     exclude = sorted({name for kept in keep_fp32 for name in (kept, f"{kept}_MatMul")})
-    with tempfile.TemporaryDirectory(prefix="echotrack-quantize-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="echotrack-quantize-") as tmp, quiet(root_messages=[PRE_PROCESS_ADVICE]):
         folded = Path(tmp) / Path(fp32_path).name
         onnx.save(model, str(folded))
         quantize_dynamic(str(folded), str(int8_path), op_types_to_quantize=["MatMul", "Gemm"],
