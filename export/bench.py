@@ -60,6 +60,9 @@ FRAME_STAGES = STAGES[1:]
 DEMO_DIR = DEFAULT_DIR / "demo"
 QUERY_SECONDS = 3.0  # the audio-encode stage is timed on this much speech
 GEMM_SIZE = 1024
+# The instruction sets the kernels choose between: int8 products gain most with a dot-product (VNNI) unit, so
+# int8 / fp32 differs between machines that read alike in fp32.
+KERNEL_ISA = ("avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_int8", "asimddp", "i8mm")
 
 
 @dataclass
@@ -109,6 +112,29 @@ class BenchModel:
 
 
 # ---- statistics ----------------------------------------------------------------------------------
+def cpu_description(cpuinfo: str | Path = "/proc/cpuinfo") -> dict[str, Any]:
+    """``{"model": ..., "isa": [...]}``: the CPU's model name (with x86's family and model numbers, which tell
+    generations apart where a virtual machine names only "AMD EPYC": 25/17 is Zen 4, 26 Zen 5) and which of
+    ``KERNEL_ISA`` it has, from Linux's ``/proc/cpuinfo``; elsewhere ``platform.processor()`` and no list."""
+    fields: dict[str, str] = {}
+    flags: set[str] = set()
+    try:
+        for line in Path(cpuinfo).read_text(errors="replace").splitlines():
+            key, _, value = line.partition(":")
+            key = key.strip().lower()
+            if key in ("flags", "features"):
+                flags = flags or set(value.split())
+            elif key in ("model name", "cpu model", "hardware", "cpu family", "model"):
+                fields.setdefault(key, value.strip())
+    except OSError:
+        pass
+    name = fields.get("model name") or fields.get("cpu model") or fields.get("hardware")
+    name = name or platform.processor() or platform.machine()
+    if "cpu family" in fields and "model" in fields:
+        name += f" (family {fields['cpu family']}, model {fields['model']})"
+    return {"model": name, "isa": [isa for isa in KERNEL_ISA if isa in flags]}
+
+
 def latency_stats(values_ms: Sequence[float]) -> dict[str, float]:
     """p50 / p90 / p99 / mean of latencies in ms (numpy's linear-interpolation percentiles)."""
     values = np.asarray(values_ms, dtype=np.float64)
@@ -498,6 +524,7 @@ def run_bench(bm: BenchModel, out_dir: str | Path, options: BenchOptions | None 
         "clip": str(clip_dir), "frames": options.frames, "warmup": options.warmup,
         "query_s": len(query) / i.sample_rate_hz,
         "machine": {"cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine(),
+                    **{f"cpu_{key}": value for key, value in cpu_description().items()},
                     "torch": torch.__version__, "onnxruntime": ort.__version__},
         "ort_spin": options.spin, "block": options.block, "gemm_peak": {}, "runs": [], "export_s": {},
     }
@@ -615,7 +642,7 @@ def format_markdown(report: dict[str, Any]) -> str:
     h, w = report["image_hw"]
     lines = [f"## echotrack bench: `{report['config']}` ({h}x{w}), {report['weights']}", "",
              f"{report['frames']} measured frames (+{report['warmup']} warm-up) of {_clip_name(report)}; audio encode "
-             f"on {QUERY_SECONDS:g} s of speech; {report['machine']['cpu_count']} CPUs, torch "
+             f"on {QUERY_SECONDS:g} s of speech; {_machine_name(report['machine'])}, torch "
              f"{report['machine']['torch']}, onnxruntime {report['machine']['onnxruntime']} (threads "
              f"{'spinning within runs' if report.get('ort_spin', True) else 'not spinning'}).", "",
              f"The backends took turns in rounds of {report.get('block', '?')} frames each, the order rotating "
@@ -664,6 +691,13 @@ def format_markdown(report: dict[str, Any]) -> str:
     if "scaling" in report:
         lines += _scaling_markdown(report["scaling"])
     return "\n".join(lines) + "\n"
+
+
+def _machine_name(machine: dict[str, Any]) -> str:
+    """``2 CPUs: AMD EPYC (family 25, model 17); avx2, avx512f, avx512_vnni``; reports from before session 33
+    recorded no CPU model."""
+    details = "; ".join(filter(None, [machine.get("cpu_model", ""), ", ".join(machine.get("cpu_isa", []))]))
+    return f"{machine['cpu_count']} CPUs" + (f": {details}" if details else "")
 
 
 def _clip_name(report: dict[str, Any]) -> str:

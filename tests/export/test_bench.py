@@ -18,7 +18,9 @@ from export.bench import (
     BenchOptions,
     FrameRunner,
     _count_flops,
+    _machine_name,
     _ort_matmul,
+    cpu_description,
     gemm_peak,
     latency_stats,
     load_demo,
@@ -36,6 +38,22 @@ def test_latency_stats_closed_form():
     assert stats["p99"] == pytest.approx(100.0)
     assert stats["mean"] == pytest.approx(51.0)
     assert stats["n"] == 101
+
+
+def test_cpu_description_reads_model_and_kernel_isa(tmp_path):
+    cpuinfo = tmp_path / "cpuinfo"
+    cpu0 = "processor\t: 0\ncpu family\t: 25\nmodel\t\t: 17\nmodel name\t: AMD EPYC\nflags\t\t: fpu avx2 fma avx512f"
+    cpu1 = "processor\t: 1\ncpu family\t: 26\nmodel\t\t: 2\nmodel name\t: AMD EPYC\nflags\t\t: fpu"
+    cpuinfo.write_text(f"{cpu0} avx512vl avx512_vnni\n\n{cpu1}\n")
+    cpu = cpu_description(cpuinfo)  # the first processor's; the flags in KERNEL_ISA's order
+    assert cpu == {"model": "AMD EPYC (family 25, model 17)", "isa": ["avx2", "fma", "avx512f", "avx512_vnni"]}
+    arm = tmp_path / "arm"
+    arm.write_text("processor\t: 0\nFeatures\t: fp asimd asimddp i8mm\n")
+    assert cpu_description(arm)["isa"] == ["asimddp", "i8mm"] and cpu_description(arm)["model"]  # platform's name
+    assert cpu_description(tmp_path / "missing")["isa"] == []
+    machine = {"cpu_count": 2, "cpu_model": cpu["model"], "cpu_isa": cpu["isa"]}
+    assert _machine_name(machine) == "2 CPUs: AMD EPYC (family 25, model 17); avx2, fma, avx512f, avx512_vnni"
+    assert _machine_name({"cpu_count": 2}) == "2 CPUs"  # a report from before the CPU was recorded
 
 
 def test_flop_count_of_a_linear_layer():
@@ -182,6 +200,8 @@ def test_run_bench_tiny(tmp_path, tiny_audio_export, monkeypatch):
 
     markdown = (tmp_path / "bench.md").read_text()
     assert saved["ort_spin"] is False and "not spinning" in markdown
+    assert saved["machine"]["cpu_model"] and isinstance(saved["machine"]["cpu_isa"], list)
+    assert _machine_name(saved["machine"]) in markdown
     assert saved["clip"] == str(DEMO_DIR) and "of the demo clip" in markdown
     assert "| torch | 1 |" in markdown and "| onnx | 1 |" in markdown
     assert (tmp_path / "bench.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
