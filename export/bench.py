@@ -694,10 +694,14 @@ def format_markdown(report: dict[str, Any]) -> str:
 
 
 def _machine_name(machine: dict[str, Any]) -> str:
-    """``2 CPUs: AMD EPYC (family 25, model 17); avx2, avx512f, avx512_vnni``; reports from before session 33
+    """``2 CPUs, AMD EPYC (family 25, model 17) with avx2, avx512f, avx512_vnni``; reports from before session 33
     recorded no CPU model."""
-    details = "; ".join(filter(None, [machine.get("cpu_model", ""), ", ".join(machine.get("cpu_isa", []))]))
-    return f"{machine['cpu_count']} CPUs" + (f": {details}" if details else "")
+    name = f"{machine['cpu_count']} CPUs"
+    if machine.get("cpu_model"):
+        name += f", {machine['cpu_model']}"
+    if machine.get("cpu_isa"):
+        name += " with " + ", ".join(machine["cpu_isa"])
+    return name
 
 
 def _clip_name(report: dict[str, Any]) -> str:

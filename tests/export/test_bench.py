@@ -52,7 +52,7 @@ def test_cpu_description_reads_model_and_kernel_isa(tmp_path):
     assert cpu_description(arm)["isa"] == ["asimddp", "i8mm"] and cpu_description(arm)["model"]  # platform's name
     assert cpu_description(tmp_path / "missing")["isa"] == []
     machine = {"cpu_count": 2, "cpu_model": cpu["model"], "cpu_isa": cpu["isa"]}
-    assert _machine_name(machine) == "2 CPUs: AMD EPYC (family 25, model 17); avx2, fma, avx512f, avx512_vnni"
+    assert _machine_name(machine) == "2 CPUs, AMD EPYC (family 25, model 17) with avx2, fma, avx512f, avx512_vnni"
     assert _machine_name({"cpu_count": 2}) == "2 CPUs"  # a report from before the CPU was recorded
 
 
