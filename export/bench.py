@@ -60,6 +60,12 @@ FRAME_STAGES = STAGES[1:]
 DEMO_DIR = DEFAULT_DIR / "demo"
 QUERY_SECONDS = 3.0  # the audio-encode stage is timed on this much speech
 GEMM_SIZE = 1024
+# Idle time before each timed call or block that follows another library's: torch's OpenMP workers spin-wait
+# for some milliseconds after each parallel region, and ONNX Runtime's threads, run then, share the cores with
+# them: on session 33's machine its 1024^3 GEMM at 2 threads took 24.5 ms right after a torch call, 19.4 ms
+# 3 ms later and 15.6 ms from 10 ms on (so the GEMM peak read ONNX Runtime at 90 GFLOP/s instead of ~130, and
+# the first frame of each block after torch's was slowed). Not timed; the same for every backend.
+SETTLE_S = 0.03
 # The instruction sets the kernels choose between: int8 products gain most with a dot-product (VNNI) unit, so
 # int8 / fp32 differs between machines that read alike in fp32.
 KERNEL_ISA = ("avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_int8", "asimddp", "i8mm")
@@ -147,14 +153,18 @@ def _timed(fn: Callable[[], Any], reps: int, warmup: int = 1) -> list[float]:
     return timed_interleaved({"fn": fn}, reps, warmup)["fn"]
 
 
-def timed_interleaved(calls: dict[str, Callable[[], Any]], reps: int, warmup: int = 1) -> dict[str, list[float]]:
-    """ms per call of each of ``calls``, taking turns (``warmup`` untimed calls each first), ``reps`` each."""
+def timed_interleaved(calls: dict[str, Callable[[], Any]], reps: int, warmup: int = 1,
+                      settle_s: float = SETTLE_S) -> dict[str, list[float]]:
+    """ms per call of each of ``calls``, taking turns (``warmup`` untimed calls each first), ``reps`` each;
+    with several calls, ``settle_s`` of idle time before each timed one (``SETTLE_S``)."""
     for _ in range(warmup):
         for call in calls.values():
             call()
     times: dict[str, list[float]] = {name: [] for name in calls}
     for _ in range(reps):
         for name, call in calls.items():
+            if len(calls) > 1 and settle_s > 0:
+                time.sleep(settle_s)
             t0 = time.perf_counter()
             call()
             times[name].append(1e3 * (time.perf_counter() - t0))
@@ -336,9 +346,11 @@ class FrameRunner:
                 "blocks_ms": self.blocks}
 
 
-def run_interleaved(runners: dict[str, FrameRunner], measured: int, warmup: int, block: int) -> None:
+def run_interleaved(runners: dict[str, FrameRunner], measured: int, warmup: int, block: int,
+                    settle_s: float = SETTLE_S) -> None:
     """Warm each runner up, then ``measured`` frames each in rounds of ``block`` frames per runner; the
-    order rotates every round (round r starts with runner r mod n), so no runner always follows another."""
+    order rotates every round (round r starts with runner r mod n), so no runner always follows another.
+    With several runners each block starts after ``settle_s`` of idle time (``SETTLE_S``)."""
     for runner in runners.values():
         runner.run(warmup, record=False)
     names = list(runners)
@@ -346,6 +358,8 @@ def run_interleaved(runners: dict[str, FrameRunner], measured: int, warmup: int,
     for r in range(-(-measured // block)):
         count = min(block, measured - done)
         for name in names[r % len(names):] + names[: r % len(names)]:
+            if len(runners) > 1 and settle_s > 0:
+                time.sleep(settle_s)
             runners[name].run(count)
         done += count
 
