@@ -4,7 +4,8 @@ Every backend runs the same frames (the bundled demo clip or ``--clip``, cycled)
 process. At each thread count the backends take turns in rounds of ``block`` frames (``--block``, default
 5; the order rotates each round), so a drift of the machine's speed, common on a shared CPU, hits them
 alike and the ratios between them are paired. Each ratio comes with a 95 % bootstrap interval over the
-rounds. The audio encode's repetitions take turns the same way. The backends:
+rounds. The audio encode's repetitions take turns the same way. Every block and turn starts after ``SETTLE_S``
+of untimed idle time, so that torch's spin-waiting threads do not slow the ONNX Runtime run after them. The backends:
 
 - ``torch``: PyTorch eager under ``inference_mode``, ``torch.set_num_threads(threads)``, the stages of
   ``model.inference.TorchTracker.step`` timed one by one (:class:`TorchStream`);
@@ -63,8 +64,8 @@ GEMM_SIZE = 1024
 # Idle time before each timed call or block that follows another library's: torch's OpenMP workers spin-wait
 # for some milliseconds after each parallel region, and ONNX Runtime's threads, run then, share the cores with
 # them: on session 33's machine its 1024^3 GEMM at 2 threads took 24.5 ms right after a torch call, 19.4 ms
-# 3 ms later and 15.6 ms from 10 ms on (so the GEMM peak read ONNX Runtime at 90 GFLOP/s instead of ~130, and
-# the first frame of each block after torch's was slowed). Not timed; the same for every backend.
+# 3 ms later and 15.6 ms from 10 ms on (so the GEMM peak read ONNX Runtime at about 90 GFLOP/s instead of 142,
+# and the first frame of each block after torch's was slowed). Not timed; the same for every backend.
 SETTLE_S = 0.03
 # The instruction sets the kernels choose between: int8 products gain most with a dot-product (VNNI) unit, so
 # int8 / fp32 differs between machines that read alike in fp32.
