@@ -5,6 +5,7 @@ One function, so every backend feeds the network the same numbers (ARCHITECTURE.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -16,16 +17,32 @@ class ImageError(ValueError):
     """A frame that cannot be used: undecodable, empty, wrong shape or too large."""
 
 
+@functools.lru_cache(maxsize=16)
+def _normalisation_table(mean: tuple[float, ...], std: tuple[float, ...]) -> np.ndarray:
+    """``[1, 256, 3]`` float32: ``(v / 255 - mean_c) / std_c`` for every uint8 value ``v`` and channel ``c``,
+    by the same float32 operations as the per-pixel formula, so that looking it up gives the same bits."""
+    values = np.arange(256, dtype=np.float32)[:, None]
+    return np.ascontiguousarray(((values / 255.0 - np.asarray(mean, np.float32)) / np.asarray(std, np.float32))[None])
+
+
 def preprocess_rgb(
     rgb: np.ndarray, image_hw: tuple[int, int], mean: Sequence[float], std: Sequence[float]
 ) -> np.ndarray:
     """An RGB uint8 frame ``[h, w, 3]`` -> float32 ``[3, H, W]``: resized to ``image_hw`` (bilinear),
-    scaled to [0, 1], normalised with ``mean`` / ``std`` (torchvision's ImageNet constants by default)."""
+    scaled to [0, 1], normalised with ``mean`` / ``std`` (torchvision's ImageNet constants by default).
+
+    A uint8 frame is normalised by a 256-entry table per channel (``cv2.LUT``): one pass instead of four
+    array operations, bit-identical to them, 0.96 -> 0.25 ms for the ``edge`` input on one core (with the
+    resize from 720p, 1.35 -> 0.63 ms; DEVELOPERS.md, "Session 34"). Any other dtype takes the formula.
+    """
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[0] == 0 or rgb.shape[1] == 0:
         raise ImageError(f"expected an RGB image of shape [h, w, 3], got {rgb.shape}")
     height, width = image_hw
-    resized = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_LINEAR)  # [H, W, 3] uint8
-    image = (resized.astype(np.float32) / 255.0 - np.asarray(mean, np.float32)) / np.asarray(std, np.float32)
+    resized = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_LINEAR)  # [H, W, 3]
+    if resized.dtype == np.uint8:
+        image = cv2.LUT(resized, _normalisation_table(tuple(map(float, mean)), tuple(map(float, std))))
+    else:
+        image = (resized.astype(np.float32) / 255.0 - np.asarray(mean, np.float32)) / np.asarray(std, np.float32)
     return np.ascontiguousarray(image.transpose(2, 0, 1))  # [3, H, W]
 
 
