@@ -22,7 +22,10 @@ time (and ``1000 / mean``).
 Achieved GFLOP/s: the FLOPs of each stage are counted once on the eager modules with
 ``torch.utils.flop_counter.FlopCounterMode`` (matmuls, convolutions, attention; the bilinear sampling of
 deformable attention and element-wise ops are not counted, so these are lower bounds) and divided by the
-stage's p50. The reference is a 1024 x 1024 fp32 GEMM timed in the same run with the same thread count.
+stage's p50. The reference is a 1024 x 1024 fp32 GEMM timed in the same run with the same thread count,
+before and after each thread count's runs. Those peaks also check the machine (:func:`machine_warnings`: the
+report's ``warnings`` and the markdown's "Machine check" lines): whether other work shared the cores, and
+whether the machine's speed changed while the runs went on.
 
 Scaling curves (``onnx``, the largest thread count, a few frames per point): input resolution (the same
 weights exported at several sizes), live tracks ``T`` (the decoder graph fed directly), audio length,
@@ -70,6 +73,13 @@ SETTLE_S = 0.03
 # The instruction sets the kernels choose between: int8 products gain most with a dot-product (VNNI) unit, so
 # int8 / fp32 differs between machines that read alike in fp32.
 KERNEL_ISA = ("avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_int8", "asimddp", "i8mm")
+# Machine checks on the GEMM peaks (``machine_warnings``). Quiet 2-core runs of sessions 28-34 read the 2-thread
+# peak at 0.74-1.02 of twice the 1-thread one (0.74: session 29's Zen 5); runs on a shared machine (another
+# job on the other core: PyTorch at 2 threads slower than at 1) at 0.47-0.69. The peak is timed before and
+# after each thread count's runs: quiet runs kept the two within 0.78-1.0 of each other, runs whose machine
+# slowed down or sped up meanwhile read 0.61-0.71.
+MIN_THREAD_EFFICIENCY = 0.7
+MIN_PEAK_STABILITY = 0.75
 
 
 @dataclass
@@ -598,6 +608,9 @@ def run_bench(bm: BenchModel, out_dir: str | Path, options: BenchOptions | None 
                             for name, by_threads in report["ratios_paired"].items()}
         if bm.cfg.name == "edge":
             report["targets"] = _edge_targets(report)
+        report["warnings"] = machine_warnings(report["gemm_peak"])
+        for warning in report["warnings"]:
+            log(f"warning: {warning}")
         if options.scaling:
             scaling_backend = "onnx" if "onnx" in exports else next(iter(exports), None)
             if scaling_backend is None:
@@ -618,6 +631,27 @@ def run_bench(bm: BenchModel, out_dir: str | Path, options: BenchOptions | None 
     if "scaling" in report:
         plot_scaling(report, out_dir / "bench.png")
     return report
+
+
+def machine_warnings(gemm_peak: dict[str, dict[str, Any]]) -> list[str]:
+    """What the run's GEMM peaks say about the machine while it ran: the cores were not all ours (the peak at
+    ``t`` threads under ``MIN_THREAD_EFFICIENCY`` of ``t`` times the 1-thread one), or its speed changed during
+    a thread count's runs (the peaks before and after them further apart than ``MIN_PEAK_STABILITY``). Both make
+    that thread count's latencies slower and its ratios less certain than their intervals say."""
+    warnings = []
+    one = gemm_peak.get("1", {}).get("gflops")
+    for threads, peak in sorted(gemm_peak.items(), key=lambda kv: int(kv[0])):
+        t = int(threads)
+        if one and t > 1 and peak["gflops"] < MIN_THREAD_EFFICIENCY * t * one:
+            warnings.append(f"the {t}-thread GEMM peak ({peak['gflops']:.1f} GFLOP/s) is only "
+                            f"{peak['gflops'] / one:.2f}x the 1-thread one ({one:.1f}; a quiet machine gives close "
+                            f"to {t}x): other work shared the cores, so the {t}-thread figures are slowed and "
+                            "their ratios less certain")
+        before, after = peak.get("gflops_before"), peak.get("gflops_after")
+        if before and after and min(before, after) < MIN_PEAK_STABILITY * max(before, after):
+            warnings.append(f"at {t} thread(s) the GEMM peak moved from {before:.1f} GFLOP/s before the runs to "
+                            f"{after:.1f} after them: the machine's speed changed while they ran")
+    return warnings
 
 
 def _paired(runs: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, float]]]:
@@ -678,8 +712,10 @@ def format_markdown(report: dict[str, Any]) -> str:
               f"{GEMM_SIZE}x{GEMM_SIZE} fp32 GEMM peak, the better of torch's and ONNX Runtime's: "
               + ", ".join(f"{v['gflops']:.1f} GFLOP/s at {t} thread(s) ({_peak_libraries(v)})"
                           for t, v in report["gemm_peak"].items())
-              + ".", "",
-              "| backend | threads | audio_encode | backbone | fusion | decoder | frame |",
+              + ".", ""]
+    for warning in report.get("warnings", []):
+        lines += [f"**Machine check:** {warning}.", ""]
+    lines += ["| backend | threads | audio_encode | backbone | fusion | decoder | frame |",
               "|---|---:|---:|---:|---:|---:|---:|"]
     for r in report["runs"]:
         cells = [f"{r['gflops'][s]['achieved']:.1f} ({100 * r['gflops'][s]['share_of_peak']:.0f}%)"

@@ -22,9 +22,11 @@ from export.bench import (
     _machine_name,
     _ort_matmul,
     cpu_description,
+    format_markdown,
     gemm_peak,
     latency_stats,
     load_demo,
+    machine_warnings,
     paired_ratio,
     run_bench,
     run_interleaved,
@@ -55,6 +57,29 @@ def test_cpu_description_reads_model_and_kernel_isa(tmp_path):
     machine = {"cpu_count": 2, "cpu_model": cpu["model"], "cpu_isa": cpu["isa"]}
     assert _machine_name(machine) == "2 CPUs, AMD EPYC (family 25, model 17) with avx2, fma, avx512f, avx512_vnni"
     assert _machine_name({"cpu_count": 2}) == "2 CPUs"  # a report from before the CPU was recorded
+
+
+def _peak(gflops, before=None, after=None):
+    before = gflops if before is None else before
+    after = gflops if after is None else after
+    return {"gflops": gflops, "gflops_before": before, "gflops_after": after}
+
+
+def test_machine_warnings_flag_shared_cores_and_a_changing_speed():
+    """Peaks as this project's runs read them: quiet (session 34's first run), the other core busy (its last),
+    the speed changing during a thread count's runs (session 32's second)."""
+    assert machine_warnings({"1": _peak(93.8, 86.0), "2": _peak(171.8, 171.8, 155.9)}) == []
+    busy = machine_warnings({"1": _peak(61.9), "2": _peak(64.3)})
+    assert len(busy) == 1 and "2-thread GEMM peak (64.3 GFLOP/s) is only 1.04x the 1-thread one" in busy[0]
+    drift = machine_warnings({"2": _peak(167.0, 158.0, 167.0), "1": _peak(85.8, 85.8, 56.1)})
+    assert drift == ["at 1 thread(s) the GEMM peak moved from 85.8 GFLOP/s before the runs to 56.1 after them: "
+                     "the machine's speed changed while they ran"]
+    # one thread count alone: only its own stability can be checked
+    assert machine_warnings({"2": _peak(64.3)}) == []
+    assert len(machine_warnings({"2": _peak(64.3, 39.2, 64.3)})) == 1
+    # four threads are held to four times the 1-thread peak
+    assert len(machine_warnings({"1": _peak(90.0), "4": _peak(200.0)})) == 1
+    assert machine_warnings({"1": _peak(90.0), "4": _peak(300.0)}) == []
 
 
 def test_flop_count_of_a_linear_layer():
@@ -221,4 +246,7 @@ def test_run_bench_tiny(tmp_path, tiny_audio_export, monkeypatch):
     assert "| torch | 1 |" in markdown and "| onnx | 1 |" in markdown
     assert (tmp_path / "bench.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert report["fps"] == saved["fps"]
+    assert saved["warnings"] == machine_warnings(saved["gemm_peak"])
+    assert all(f"**Machine check:** {w}." in markdown for w in saved["warnings"])
+    assert "**Machine check:** made up." in format_markdown({**saved, "warnings": ["made up"]})
     assert len(exports) == 1 and set(saved["export_s"]) == {"onnx"}  # the 64x96 scaling point reuses it
