@@ -22,7 +22,9 @@ def _normalisation_table(mean: tuple[float, ...], std: tuple[float, ...]) -> np.
     """``[1, 256, 3]`` float32: ``(v / 255 - mean_c) / std_c`` for every uint8 value ``v`` and channel ``c``,
     by the same float32 operations as the per-pixel formula, so that looking it up gives the same bits."""
     values = np.arange(256, dtype=np.float32)[:, None]
-    return np.ascontiguousarray(((values / 255.0 - np.asarray(mean, np.float32)) / np.asarray(std, np.float32))[None])
+    table = np.ascontiguousarray(((values / 255.0 - np.asarray(mean, np.float32)) / np.asarray(std, np.float32))[None])
+    table.flags.writeable = False  # shared by every call (cached)
+    return table
 
 
 def preprocess_rgb(
