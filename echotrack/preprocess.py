@@ -17,12 +17,16 @@ class ImageError(ValueError):
     """A frame that cannot be used: undecodable, empty, wrong shape or too large."""
 
 
+def _normalise(values: np.ndarray, mean: Sequence[float], std: Sequence[float]) -> np.ndarray:
+    """``(values / 255 - mean) / std`` in float32, the channels last."""
+    return (values / 255.0 - np.asarray(mean, np.float32)) / np.asarray(std, np.float32)
+
+
 @functools.lru_cache(maxsize=16)
 def _normalisation_table(mean: tuple[float, ...], std: tuple[float, ...]) -> np.ndarray:
     """``[1, 256, 3]`` float32: ``(v / 255 - mean_c) / std_c`` for every uint8 value ``v`` and channel ``c``,
     by the same float32 operations as the per-pixel formula, so that looking it up gives the same bits."""
-    values = np.arange(256, dtype=np.float32)[:, None]
-    table = np.ascontiguousarray(((values / 255.0 - np.asarray(mean, np.float32)) / np.asarray(std, np.float32))[None])
+    table = np.ascontiguousarray(_normalise(np.arange(256, dtype=np.float32)[:, None], mean, std)[None])
     table.flags.writeable = False  # shared by every call (cached)
     return table
 
@@ -45,7 +49,7 @@ def preprocess_rgb(
     if resized.dtype == np.uint8:
         image = cv2.LUT(resized, _normalisation_table(tuple(map(float, mean)), tuple(map(float, std))))
     else:
-        image = (resized.astype(np.float32) / 255.0 - np.asarray(mean, np.float32)) / np.asarray(std, np.float32)
+        image = _normalise(resized.astype(np.float32), mean, std)
     return np.ascontiguousarray(image.transpose(2, 0, 1))  # [3, H, W]
 
 
