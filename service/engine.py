@@ -34,6 +34,8 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -304,6 +306,16 @@ class _QueryState:
     tracks: dict[str, np.ndarray] = field(default_factory=dict)  # decoder track inputs, [1, T, d|4]
 
 
+@dataclass
+class _EncodedFrame:
+    """A frame after the stages that need no track state (``StreamSession._encode_frame``)."""
+
+    visual_tokens: np.ndarray  # [1, N, d]
+    frame_feeds: dict[str, np.ndarray]  # the decoder's other per-frame inputs (Engine.run_backbone)
+    fused: dict[str, tuple[EncodedQuery, np.ndarray, np.ndarray]]  # key -> (query, fused_visual, fused_audio)
+    timings: dict[str, float]
+
+
 class StreamSession:
     """One video stream: per query its lifecycle (own ID counter, from 1) and carried track queries.
 
@@ -346,40 +358,85 @@ class StreamSession:
     def step(self, rgb: np.ndarray) -> FrameResult:
         """One RGB uint8 frame ``[h, w, 3]`` -> the referred tracks of every query (boxes normalised
         ``cxcywh``). The backbone runs once; fusion and decoder once per query."""
+        return self._track(self._encode_frame(rgb, self._current_queries()))
+
+    def run(self, frames: Iterable[np.ndarray], pipelined: bool = True) -> Iterator[FrameResult]:
+        """RGB uint8 frames, in order -> their :class:`FrameResult`, in order: :meth:`step` on each.
+
+        ``pipelined`` overlaps two frames: while frame ``t`` is tracked on the calling thread (``decoder`` and
+        lifecycle, which need frame ``t - 1``'s tracks), frame ``t + 1`` is encoded on a worker thread
+        (``preprocess``, ``backbone``, ``fusion`` of each query, which need only the frame and the query). The
+        results are the same as :meth:`step`'s, frame for frame; a frame's latency grows (it waits for both
+        stages one after the other) while the frames per second rise. The two stages run at once, each with the
+        engine's ``threads``: for two cores use ``Engine(threads=1)``.
+
+        Queries may be added or removed between frames as with :meth:`step`: a query added after the next frame
+        was encoded gets its fusion computed when that frame is tracked; a removed one is dropped. Frames are
+        read from ``frames`` one ahead of the results. Closing the iterator early waits for the frame being
+        encoded; an error in either stage is raised here.
+        """
+        if not pipelined:
+            for rgb in frames:
+                yield self.step(rgb)
+            return
+        source = iter(frames)
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="echotrack-encode") as pool:
+            rgb = next(source, None)
+            pending = None if rgb is None else pool.submit(self._encode_frame, rgb, self._current_queries())
+            while pending is not None:
+                encoded = pending.result()
+                rgb = next(source, None)
+                pending = None if rgb is None else pool.submit(self._encode_frame, rgb, self._current_queries())
+                yield self._track(encoded)
+
+    def _current_queries(self) -> dict[str, EncodedQuery]:
+        return {key: state.query for key, state in self._queries.items()}
+
+    def _encode_frame(self, rgb: np.ndarray, queries: dict[str, EncodedQuery]) -> _EncodedFrame:
+        """The stages that need only the frame and the queries: preprocess, backbone (once), fusion per query."""
         timings = dict.fromkeys(STAGES, 0.0)
         t0 = time.perf_counter()
         image = self.engine.preprocess(rgb)
         t1 = time.perf_counter()
         visual_tokens, frame_feeds = self.engine.run_backbone(image)
         self.backbone_runs += 1
-        t2 = time.perf_counter()
-        timings["preprocess"], timings["backbone"] = 1e3 * (t1 - t0), 1e3 * (t2 - t1)
+        timings["preprocess"], timings["backbone"] = 1e3 * (t1 - t0), 1e3 * (time.perf_counter() - t1)
+        encoded = _EncodedFrame(visual_tokens, frame_feeds, {}, timings)
+        for key, query in queries.items():
+            encoded.fused[key] = (query, *self._fuse(encoded, query))
+        return encoded
+
+    def _fuse(self, encoded: _EncodedFrame, query: EncodedQuery) -> list[np.ndarray]:
+        """Bi-FCFM of one query on an encoded frame: ``[fused_visual, fused_audio]``."""
+        t0 = time.perf_counter()
+        fused = self.engine.run("fusion", {"visual_tokens": encoded.visual_tokens, "audio_features": query.features,
+                                           "audio_padding_mask": query.padding_mask})
+        encoded.timings["fusion"] += 1e3 * (time.perf_counter() - t0)
+        return fused
+
+    def _track(self, encoded: _EncodedFrame) -> FrameResult:
+        """The stages that need the previous frame's tracks: decoder and lifecycle, per current query."""
+        timings = encoded.timings
         results = {}
         for key, state in self._queries.items():
-            results[key] = self._step_query(state, visual_tokens, timings, frame_feeds)
+            query, fused_visual, fused_audio = encoded.fused.get(key, (None, None, None))
+            if query is not state.query:  # added (or replaced) after this frame was encoded
+                fused_visual, fused_audio = self._fuse(encoded, state.query)
+            t0 = time.perf_counter()
+            logits, boxes, refer, hs, query_pos, tgt = self.engine.run("decoder", {
+                "fused_visual": fused_visual, "fused_audio": fused_audio,
+                "audio_padding_mask": state.query.padding_mask, **state.tracks, **encoded.frame_feeds})
+            t1 = time.perf_counter()
+            decision = state.lifecycle.step_logits(logits[0], refer[0], boxes[0])  # [Q, C], [Q], [Q, 4]
+            keep = decision.keep_query_idx  # [T_next]
+            state.tracks = {"track_hs": hs[:, keep], "track_query_pos": query_pos[:, keep],
+                            "track_tgt": tgt[:, keep], "track_boxes_cxcywh": boxes[:, keep]}
+            timings["decoder"] += 1e3 * (t1 - t0)
+            timings["lifecycle"] += 1e3 * (time.perf_counter() - t1)
+            results[key] = decision.referred
         result = FrameResult(self.frame_index, results, timings)
         self.frame_index += 1
         return result
-
-    def _step_query(self, state: _QueryState, visual_tokens: np.ndarray, timings: dict[str, float],
-                    frame_feeds: dict[str, np.ndarray]) -> list[ReferredTrack]:
-        audio = {"audio_features": state.query.features, "audio_padding_mask": state.query.padding_mask}
-        t0 = time.perf_counter()
-        fused_visual, fused_audio = self.engine.run("fusion", {"visual_tokens": visual_tokens, **audio})
-        t1 = time.perf_counter()
-        logits, boxes, refer, hs, query_pos, tgt = self.engine.run("decoder", {
-            "fused_visual": fused_visual, "fused_audio": fused_audio,
-            "audio_padding_mask": state.query.padding_mask, **state.tracks, **frame_feeds})
-        t2 = time.perf_counter()
-        decision = state.lifecycle.step_logits(logits[0], refer[0], boxes[0])  # [Q, C], [Q], [Q, 4]
-        keep = decision.keep_query_idx  # [T_next]
-        state.tracks = {"track_hs": hs[:, keep], "track_query_pos": query_pos[:, keep],
-                        "track_tgt": tgt[:, keep], "track_boxes_cxcywh": boxes[:, keep]}
-        t3 = time.perf_counter()
-        timings["fusion"] += 1e3 * (t1 - t0)
-        timings["decoder"] += 1e3 * (t2 - t1)
-        timings["lifecycle"] += 1e3 * (t3 - t2)
-        return decision.referred
 
 
 class EngineTracker:

@@ -253,6 +253,72 @@ def test_queries_share_the_backbone_and_change_between_frames(setup):
         del engine.run
 
 
+def _changing_queries(stream, queries, frames, pipelined):
+    """Run ``frames`` through ``stream`` (``step``, or ``run`` pipelined), adding query "b" after frame 1,
+    removing "a" after frame 3 and replacing "b" after frame 5; each frame's tracks."""
+    stream.add_query("a", queries[0])
+    out = []
+    results = stream.run(frames, pipelined=True) if pipelined else (stream.step(rgb) for rgb in frames)
+    for result in results:
+        assert set(result.timings_ms) == {"preprocess", "backbone", "fusion", "decoder", "lifecycle"}
+        out.append((result.frame_index, _track_ids(result)))
+        if result.frame_index == 1:
+            stream.add_query("b", queries[1])
+        elif result.frame_index == 3:
+            stream.remove_query("a")
+        elif result.frame_index == 5:
+            stream.add_query("b", queries[2])
+    return out
+
+
+def test_a_pipelined_stream_tracks_as_step_does_while_queries_change(setup):
+    engine = Engine(setup.dir, threads=1)
+    queries = [engine.encode_query(w) for w in setup.waves]
+    frames = setup.frames * 2  # 8 frames
+    stepped = _changing_queries(engine.new_stream(), queries, frames, pipelined=False)
+    stream = engine.new_stream()
+    pipelined = _changing_queries(stream, queries, frames, pipelined=True)
+    assert pipelined == stepped
+    assert [index for index, _ in pipelined] == list(range(len(frames)))
+    assert [set(tracks) for _, tracks in pipelined] == [{"a"}] * 2 + [{"a", "b"}] * 2 + [{"b"}] * 4
+    assert stream.backbone_runs == len(frames)
+    assert any(tracks.get("b") for _, tracks in pipelined)  # the query added mid-stream tracks something
+    assert list(stream.run([], pipelined=True)) == []
+
+
+def test_a_pipelined_stream_overlaps_the_next_frame_and_raises_a_stage_error(setup):
+    engine = Engine(setup.dir, threads=1)
+    query = engine.encode_query(setup.waves[0])
+    original = engine.run
+    events: list[tuple[str, str]] = []
+
+    def logged(name, feeds):
+        events.append((threading.current_thread().name, name))
+        if name == "backbone" and sum(n == "backbone" for _, n in events) == 3:
+            raise EngineError("backbone failed on the third frame")
+        return original(name, feeds)
+
+    engine.run = logged
+    stream = engine.new_stream()
+    stream.add_query("q", query)
+    got = []
+    with pytest.raises(EngineError, match="third frame"):
+        for result in stream.run(setup.frames, pipelined=True):
+            got.append(result.frame_index)
+    assert got == [0, 1]  # the frames encoded before the failure were tracked and returned
+    encode_threads = {thread for thread, name in events if name in ("backbone", "fusion")}
+    track_threads = {thread for thread, name in events if name == "decoder"}
+    assert encode_threads and track_threads == {threading.current_thread().name}
+    assert not encode_threads & track_threads
+    del engine.run
+    # closing the iterator early leaves no worker behind
+    before = threading.active_count()
+    results = stream.run(setup.frames, pipelined=True)
+    next(results)
+    results.close()
+    assert threading.active_count() == before
+
+
 def _track_ids(result):
     return {key: [(r.track_id, r.box_cxcywh.round(5).tolist()) for r in tracks]
             for key, tracks in result.results.items()}
