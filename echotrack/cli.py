@@ -114,7 +114,9 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--backend", choices=("torch", "onnx"), default="torch",
                    help="torch: the PyTorch model (--weights); onnx: the exported graphs (--model)")
     p.add_argument("--out", default=None, help="directory for predictions and metrics.json")
-    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (onnx: ORT threads)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch intra-op threads; onnx: the cores to use (default 2: frames pipelined, two stages "
+                        "at once on threads // 2 each; 1: one frame at a time)")
     p.add_argument("--no-progress", action="store_true")
 
     def run(args: argparse.Namespace) -> int:
@@ -213,13 +215,18 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+# export.bench.BACKENDS, written out so that building the parser imports no torch (a test keeps the two equal)
+BENCH_BACKENDS = ("torch", "onnx", "onnx-int8", "onnx-pipelined", "onnx-int8-pipelined")
+
+
 def _add_bench(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="CPU latency per stage, FPS and scaling curves of torch / ONNX Runtime backends")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--model", default=None, help="exported model directory (for the onnx backend)")
     src.add_argument("--weights", default=None, help="run directory, model.pt, or 'default' (the bundled model)")
     src.add_argument("--config", default=None, help="an untrained model of this preset or config JSON")
-    p.add_argument("--backends", default="torch,onnx,onnx-int8", help="comma-separated: torch, onnx, onnx-int8")
+    p.add_argument("--backends", default=",".join(BENCH_BACKENDS),
+                   help="comma-separated: " + ", ".join(BENCH_BACKENDS) + " (the pipelined ones run at 2+ threads)")
     p.add_argument("--threads", default="1,2", help="comma-separated thread counts, each backend at each")
     p.add_argument("--frames", type=int, default=60, help="measured frames per run (the clip, cycled)")
     p.add_argument("--clip", default=None,

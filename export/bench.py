@@ -10,7 +10,13 @@ of untimed idle time, so that torch's spin-waiting threads do not slow the ONNX 
 - ``torch``: PyTorch eager under ``inference_mode``, ``torch.set_num_threads(threads)``, the stages of
   ``model.inference.TorchTracker.step`` timed one by one (:class:`TorchStream`);
 - ``onnx`` / ``onnx-int8``: ``service.engine.Engine`` on an fp32 / int8 export (``StreamSession.step``
-  reports the time per stage itself).
+  reports the time per stage itself);
+- ``onnx-pipelined`` / ``onnx-int8-pipelined``: the same exports streamed with ``StreamSession.run``: frame
+  ``t + 1``'s preprocess, backbone and fusion on a worker thread while frame ``t``'s decoder and lifecycle run,
+  each stage with ``threads // 2`` intra-op threads, so that the two stages together use ``threads`` cores (not
+  run at 1 thread). Their whole-frame time is the interval between consecutive results (what bounds the frames
+  per second); a frame's latency, from the frame's submission to its result, is reported beside it
+  (``latency``), since every frame now passes through both stages one after the other.
 
 The stages follow the model's split (paper Sec. 3, Fig. 2): ``audio_encode`` (HuBERT + projection,
 Sec. 3.1; once per query, timed on 3 s of speech), ``preprocess``, ``backbone`` (ResNet, input projection,
@@ -58,7 +64,8 @@ from echotrack.preprocess import preprocess_rgb, read_image
 from echotrack.tracking import TrackLifecycle
 from model.echotrack import EchoTrack, TrackQueries
 
-BACKENDS = ("torch", "onnx", "onnx-int8")
+BACKENDS = ("torch", "onnx", "onnx-int8", "onnx-pipelined", "onnx-int8-pipelined")
+PIPELINED = "-pipelined"  # suffix of a backend streamed with StreamSession.run (two stages at once)
 STAGES = ("audio_encode", "preprocess", "backbone", "fusion", "decoder", "lifecycle")
 FRAME_STAGES = STAGES[1:]
 DEMO_DIR = DEFAULT_DIR / "demo"
@@ -357,6 +364,46 @@ class FrameRunner:
                 "blocks_ms": self.blocks}
 
 
+class PipelinedRunner(FrameRunner):
+    """A pipelined engine stream's frames in blocks (``StreamSession.run``): each block is one pipelined run over
+    its frames, so the worker fills and drains once per block. A frame's recorded whole-frame time is the
+    interval since the previous result (the first of a block: since the block started, which includes filling
+    the pipeline); its latency, from being handed to the stream to its result, is kept apart."""
+
+    def __init__(self, stream, frames: list[np.ndarray]) -> None:
+        super().__init__(stream.step, lambda: _stream_tracks(stream), frames)
+        self.stream = stream
+        self.latency: list[float] = []
+
+    def run(self, count: int, record: bool = True) -> None:
+        handed: list[float] = []
+
+        def source():
+            for _ in range(count):
+                handed.append(time.perf_counter())
+                yield self.frames[self.next_frame % len(self.frames)]
+                self.next_frame += 1
+
+        block, latency = [], []
+        last = time.perf_counter()
+        for index, result in enumerate(self.stream.run(source(), pipelined=True)):
+            now = time.perf_counter()
+            block.append(1e3 * (now - last))
+            latency.append(1e3 * (now - handed[index]))
+            last = now
+            if record:
+                for stage in FRAME_STAGES:
+                    self.per_stage[stage].append(result.timings_ms[stage])
+                self.tracks.append(self.num_tracks())
+        if record and block:
+            self.whole.extend(block)
+            self.blocks.append(block)
+            self.latency.extend(latency)
+
+    def result(self) -> dict[str, Any]:
+        return {**super().result(), "latency": latency_stats(self.latency)}
+
+
 def run_interleaved(runners: dict[str, FrameRunner], measured: int, warmup: int, block: int,
                     settle_s: float = SETTLE_S) -> None:
     """Warm each runner up, then ``measured`` frames each in rounds of ``block`` frames per runner; the
@@ -419,12 +466,16 @@ def _stream_tracks(stream) -> int:
     return max((q.tracks["track_hs"].shape[1] for q in stream._queries.values()), default=0)
 
 
-def engine_runner(engine, frames: list[np.ndarray], query_16k: np.ndarray, num_queries: int = 1):
-    """A stream of ``engine`` with ``num_queries`` copies of the query, and its :class:`FrameRunner`."""
+def engine_runner(engine, frames: list[np.ndarray], query_16k: np.ndarray, num_queries: int = 1,
+                  pipelined: bool = False):
+    """A stream of ``engine`` with ``num_queries`` copies of the query, and its :class:`FrameRunner` (a
+    :class:`PipelinedRunner` for ``pipelined``)."""
     stream = engine.new_stream()
     encoded = engine.encode_query(query_16k)
     for q in range(num_queries):
         stream.add_query(f"q{q}", encoded)
+    if pipelined:
+        return PipelinedRunner(stream, frames), stream
     return FrameRunner(lambda rgb: stream.step(rgb).timings_ms, lambda: _stream_tracks(stream), frames), stream
 
 
@@ -555,7 +606,7 @@ def run_bench(bm: BenchModel, out_dir: str | Path, options: BenchOptions | None 
     }
     with tempfile.TemporaryDirectory(prefix="echotrack-bench-") as tmp:
         exports: dict[str, Path] = {}
-        for backend in options.backends:
+        for backend in dict.fromkeys(b.removesuffix(PIPELINED) for b in options.backends):
             if backend == "torch":
                 continue
             int8 = backend == "onnx-int8"
@@ -568,19 +619,25 @@ def run_bench(bm: BenchModel, out_dir: str | Path, options: BenchOptions | None 
             report["export_s"][backend] = time.perf_counter() - t0
             exports[backend] = Path(tmp) / backend
         for threads in options.threads:
+            backends = [b for b in options.backends if threads >= 2 or not b.endswith(PIPELINED)]
+            if len(backends) < len(options.backends):
+                log(f"pipelined backends skipped at {threads} thread: their two stages run at once, on "
+                    f"threads // 2 intra-op threads each")
             before = gemm_peak(threads)
-            log(f"{', '.join(options.backends)}, {threads} thread(s), taking turns in blocks of "
+            log(f"{', '.join(backends)}, {threads} thread(s), taking turns in blocks of "
                 f"{options.block}: {options.warmup} + {options.frames} frames each ...")
             runners, engines = {}, {}
-            for backend in options.backends:
+            for backend in backends:
                 if backend == "torch":
                     runners[backend] = torch_runner(bm.model, bm.cfg, frames, query, threads)
                 else:
-                    engines[backend] = Engine(exports[backend], threads=threads, spin=options.spin)
-                    runners[backend], _ = engine_runner(engines[backend], frames, query)
+                    pipelined = backend.endswith(PIPELINED)
+                    engines[backend] = Engine(exports[backend.removesuffix(PIPELINED)],
+                                              threads=threads // 2 if pipelined else threads, spin=options.spin)
+                    runners[backend], _ = engine_runner(engines[backend], frames, query, pipelined=pipelined)
             run_interleaved(runners, options.frames, options.warmup, options.block)
             encoders = {backend: torch_audio_encoder(bm.model, query_3s, threads) if backend == "torch"
-                        else partial(engines[backend].encode_query, query_3s) for backend in options.backends}
+                        else partial(engines[backend].encode_query, query_3s) for backend in backends}
             audio = timed_interleaved(encoders, options.audio_reps)
             for backend, runner in runners.items():
                 r = runner.result()
@@ -612,7 +669,7 @@ def run_bench(bm: BenchModel, out_dir: str | Path, options: BenchOptions | None 
         for warning in report["warnings"]:
             log(f"warning: {warning}")
         if options.scaling:
-            scaling_backend = "onnx" if "onnx" in exports else next(iter(exports), None)
+            scaling_backend = "onnx" if "onnx" in exports else next(iter(exports), None)  # sequential
             if scaling_backend is None:
                 log("scaling curves skipped: they run on ONNX Runtime (add the onnx backend)")
             else:
@@ -655,10 +712,13 @@ def machine_warnings(gemm_peak: dict[str, dict[str, Any]]) -> list[str]:
 
 
 def _paired(runs: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, float]]]:
-    """:func:`paired_ratio` of onnx/torch, onnx-int8/onnx and onnx-int8/torch at each thread count."""
+    """:func:`paired_ratio` of onnx/torch, onnx-int8/onnx, onnx-int8/torch and the pipelined ones (int8 over
+    fp32, each over its sequential run) at each thread count."""
     by_key = {(r["backend"], r["threads"]): r for r in runs}
     out: dict[str, dict[str, dict[str, float]]] = {}
-    for num, den in (("onnx", "torch"), ("onnx-int8", "onnx"), ("onnx-int8", "torch")):
+    for num, den in (("onnx", "torch"), ("onnx-int8", "onnx"), ("onnx-int8", "torch"),
+                     ("onnx-int8-pipelined", "onnx-pipelined"), ("onnx-pipelined", "onnx"),
+                     ("onnx-int8-pipelined", "onnx-int8")):
         for (backend, threads), run in by_key.items():
             if backend == num and (den, threads) in by_key:
                 out.setdefault(f"{num}/{den}", {})[str(threads)] = paired_ratio(
@@ -675,7 +735,11 @@ def _edge_targets(report: dict[str, Any]) -> dict[str, dict[str, Any]]:
         targets["onnx_fp32_fps_2_threads"] = {"target": ">= 20", "value": fps, "met": fps >= 20}
         audio = runs[("onnx", 2)]["stages"]["audio_encode"]["p50"]
         targets["audio_encode_3s_ms"] = {"target": "<= 30", "value": audio, "met": audio <= 30}
-    for key, name, bound in (("onnx/torch", "onnx_over_torch", 1.5), ("onnx-int8/onnx", "int8_over_fp32", 1.3)):
+    if ("onnx-pipelined", 2) in runs:
+        fps = runs[("onnx-pipelined", 2)]["fps"]
+        targets["onnx_fp32_fps_2_threads_pipelined"] = {"target": ">= 20", "value": fps, "met": fps >= 20}
+    for key, name, bound in (("onnx/torch", "onnx_over_torch", 1.5), ("onnx-int8/onnx", "int8_over_fp32", 1.3),
+                             ("onnx-int8-pipelined/onnx-pipelined", "int8_over_fp32_pipelined", 1.3)):
         value = report["ratios"].get(key, {}).get("2")
         if value is not None:
             targets[name] = {"target": f">= {bound}", "value": value, "met": value >= bound}
@@ -705,6 +769,20 @@ def format_markdown(report: dict[str, Any]) -> str:
         frame = " / ".join(f"{r['frame'][p]:.1f}" for p in ("p50", "p90", "p99"))
         lines.append(f"| {r['backend']} | {r['threads']} | " + " | ".join(cells)
                      + f" | {frame} | **{_fps(r['fps'])}** ({_fps(r['fps_mean'])}) |")
+    pipelined = [r for r in report["runs"] if r["backend"].endswith(PIPELINED)]
+    if pipelined:
+        sequential = {(r["backend"], r["threads"]): r for r in report["runs"]}
+        lines += ["", "Pipelined (`StreamSession.run`): frame t + 1's preprocess, backbone and fusion on one worker "
+                  "while frame t's decoder and lifecycle run, each stage with threads / 2 intra-op threads; the "
+                  "frame column above is the interval between results, and a frame's latency (handed to the "
+                  "stream -> its result) is:", "",
+                  "| backend | threads | FPS | latency p50 / p90 / p99 | sequential frame p50 | FPS / sequential |",
+                  "|---|---:|---:|---:|---:|---:|"]
+        for r in pipelined:
+            base = sequential.get((r["backend"].removesuffix(PIPELINED), r["threads"]))
+            latency = " / ".join(f"{r['latency'][p]:.1f}" for p in ("p50", "p90", "p99"))
+            lines.append(f"| {r['backend']} | {r['threads']} | {_fps(r['fps'])} | {latency} | "
+                         + (f"{base['frame']['p50']:.1f} | {r['fps'] / base['fps']:.2f}x |" if base else "- | - |"))
     flops = report["flops"]["per_stage"]
     lines += ["", "Achieved GFLOP/s per stage (FLOPs counted on the eager model: "
               + ", ".join(f"{s} {flops[s] / 1e9:.2f}" for s in ("audio_encode", "backbone", "fusion", "decoder"))

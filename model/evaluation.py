@@ -399,7 +399,9 @@ def run_eval(
     and write ``<out>/metrics.json`` (headline ``HOTA`` on a 0-100 scale) and the predictions.
 
     ``backend="onnx"`` tracks with the exported graphs of ``model_dir`` (an ``echotrack export`` directory;
-    ``None``: the bundled model's) through ``service.engine``, with the same lifecycle and metrics."""
+    ``None``: the bundled model's) through ``service.engine``, with the same lifecycle and metrics; its
+    ``threads`` are the cores it uses: from 2 on the frames are pipelined (``StreamSession.run``, the two stages
+    at once on ``threads // 2`` ONNX Runtime threads each), at 1 they run one at a time."""
     import json
     import tempfile
 
@@ -413,7 +415,8 @@ def run_eval(
 
         model_dir = Path(model_dir) if model_dir is not None else DEFAULT_DIR
         pred_dir = out_dir / "predictions" if out_dir is not None else Path(tempfile.mkdtemp(prefix="echotrack-"))
-        tracker = EngineTracker(Engine(model_dir, threads=threads or 2))
+        cores = threads or 2  # two or more: pipelined, two stages at once on half the cores each
+        tracker = EngineTracker(Engine(model_dir, threads=max(1, cores // 2)), pipelined=cores >= 2)
         predict_split(tracker, data, split, pred_dir, progress=progress)
     elif predictions is None:
         import torch

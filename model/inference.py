@@ -7,6 +7,7 @@ the ONNX engine also runs) decides which queries become the next frame's track q
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -71,6 +72,11 @@ class TorchTracker:
             state.tracks = out.carry(torch.from_numpy(decision.keep_query_idx))
             results[key] = decision.referred
         return results
+
+    def run(self, frames: Iterable[np.ndarray]) -> Iterator[dict[str, list[ReferredTrack]]]:
+        """:meth:`step` on each of ``frames`` in turn (``service.engine.EngineTracker.run`` may overlap them)."""
+        for rgb in frames:
+            yield self.step(rgb)
 
 
 
@@ -139,10 +145,17 @@ def predict_split(tracker: TorchTracker, root, split: str, pred_dir, progress: b
                     raise FileNotFoundError(f"no audio file for expression {seq.seq_name} in {root}")
                 tracker.add_query(seq.seq_name, load_audio(seq.audio_path))
         rows: dict[str, list] = {seq.seq_name: [] for seq in sequences}
-        for frame in range(sequences[0].num_frames):
-            rgb = read_image(layout.image_path(video, frame))
-            height, width = rgb.shape[:2]
-            for key, referred in tracker.step(rgb).items():
+        sizes: list[tuple[int, int]] = []  # (width, height) of each frame read
+
+        def read_frames(video=video, count=sequences[0].num_frames, sizes=sizes):
+            for frame in range(count):
+                rgb = read_image(layout.image_path(video, frame))
+                sizes.append((rgb.shape[1], rgb.shape[0]))
+                yield rgb
+
+        for frame, results in enumerate(tracker.run(read_frames())):
+            width, height = sizes[frame]
+            for key, referred in results.items():
                 rows[key] += mot_rows(frame + 1, referred, (width, height))
                 if record is not None:
                     rec = record.setdefault(key, {"image_wh": (width, height), "frames": []})

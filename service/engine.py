@@ -441,12 +441,14 @@ class StreamSession:
 
 class EngineTracker:
     """``model.inference.TorchTracker``'s interface on an :class:`Engine`, so that
-    ``model.inference.predict_split`` (``echotrack eval --backend onnx``) runs the exported model."""
+    ``model.inference.predict_split`` (``echotrack eval --backend onnx``) runs the exported model.
+    ``pipelined``: :meth:`run` overlaps consecutive frames (``StreamSession.run``); the tracks are the same."""
 
-    def __init__(self, engine: Engine) -> None:
+    def __init__(self, engine: Engine, pipelined: bool = False) -> None:
         self.engine = engine
         self.cfg = engine.config
         self.stream = engine.new_stream()
+        self.pipelined = pipelined
 
     @property
     def queries(self) -> dict[str, _QueryState]:
@@ -463,3 +465,8 @@ class EngineTracker:
 
     def step(self, rgb: np.ndarray) -> dict[str, list[ReferredTrack]]:
         return self.stream.step(rgb).results
+
+    def run(self, frames: Iterable[np.ndarray]) -> Iterator[dict[str, list[ReferredTrack]]]:
+        """:meth:`step` on each of ``frames``, pipelined if the tracker is."""
+        for result in self.stream.run(frames, pipelined=self.pipelined):
+            yield result.results

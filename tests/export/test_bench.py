@@ -250,3 +250,43 @@ def test_run_bench_tiny(tmp_path, tiny_audio_export, monkeypatch):
     assert all(f"**Machine check:** {w}." in markdown for w in saved["warnings"])
     assert "**Machine check:** made up." in format_markdown({**saved, "warnings": ["made up"]})
     assert len(exports) == 1 and set(saved["export_s"]) == {"onnx"}  # the 64x96 scaling point reuses it
+
+
+def test_run_bench_pipelined_tiny(tmp_path, tiny_audio_export, monkeypatch):
+    """The pipelined backend streams the same export with ``StreamSession.run`` at threads >= 2 only (its two
+    stages run at once on threads // 2 each), reports each frame's latency beside the interval between results,
+    and is paired with the sequential run of the same export."""
+    exports = []
+
+    def export_copy(model, cfg, out_dir, int8=False, source_checkpoint=None):
+        exports.append(shutil.copytree(tiny_audio_export.dir, out_dir))
+        return out_dir / "manifest.json"
+
+    monkeypatch.setattr(onnx_export, "export_model", export_copy)
+    logged = []
+    bm = BenchModel(tiny_audio_export.model, tiny_audio_export.cfg, "random init (tiny)")
+    options = BenchOptions(backends=("onnx", "onnx-pipelined"), threads=(1, 2), frames=4, warmup=1, block=4,
+                           audio_reps=1, scaling=False)
+    saved = run_bench(bm, tmp_path, options, log=logged.append)
+    assert len(exports) == 1  # one export serves both
+    assert [(r["backend"], r["threads"]) for r in saved["runs"]] == [("onnx", 1), ("onnx", 2), ("onnx-pipelined", 2)]
+    assert any("pipelined backends skipped at 1 thread" in line for line in logged)
+    run = saved["runs"][-1]
+    assert run["frame"]["n"] == 4 and run["latency"]["n"] == 4 and [len(b) for b in run["blocks_ms"]] == [4]
+    # a frame passes through both stages, so its latency is at least its decoder's time and at least the
+    # interval at which results come
+    assert run["latency"]["p50"] >= run["stages"]["decoder"]["p50"]
+    assert run["latency"]["p99"] >= run["frame"]["p50"] * 0.99
+    assert saved["fps"].keys() == {"onnx", "onnx-pipelined"}
+    paired = saved["ratios_paired"]["onnx-pipelined/onnx"]["2"]
+    assert paired["rounds"] == 1 and paired["ratio"] == pytest.approx(saved["ratios"]["onnx-pipelined/onnx"]["2"])
+    markdown = (tmp_path / "bench.md").read_text()
+    assert "| onnx-pipelined | 2 |" in markdown and "latency p50 / p90 / p99" in markdown
+
+
+def test_the_cli_offers_the_bench_backends():
+    from echotrack.cli import BENCH_BACKENDS
+    from export.bench import BACKENDS
+
+    assert BENCH_BACKENDS == BACKENDS
+    assert build_parser().parse_args(["bench", "--config", "tiny"]).backends == ",".join(BACKENDS)

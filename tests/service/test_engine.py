@@ -240,7 +240,7 @@ def test_queries_share_the_backbone_and_change_between_frames(setup):
         stream.add_query("a", queries[0])
         stream.add_query("b", queries[1])
         assert set(stream.step(setup.frames[0]).results) == {"a", "b"}
-        assert calls == ["backbone", "fusion", "decoder", "fusion", "decoder"]
+        assert calls == ["backbone", "fusion", "fusion", "decoder", "decoder"]  # encode the frame, then track
         stream.add_query("c", queries[2])
         stream.remove_query("a")
         stream.remove_query("never-added")  # ignored
@@ -402,6 +402,13 @@ def test_eval_with_the_onnx_backend_scores_like_the_torch_backend(setup, tmp_pat
         assert onnx_report["combined"][metric] == pytest.approx(torch_report["combined"][metric], abs=1e-6)
     args = build_parser().parse_args(["eval", "--data", "d", "--backend", "onnx", "--model", "m"])
     assert (args.backend, args.model) == ("onnx", "m")
+    # by default (2 cores) the frames are pipelined; on 1 they run one at a time: the same predictions
+    run_eval(setup.data, "test", backend="onnx", model_dir=setup.dir, out=tmp_path / "onnx-1", threads=1,
+             progress=False)
+    pipelined = sorted((tmp_path / "onnx" / "predictions").glob("*.txt"))
+    assert pipelined and [f.read_text() for f in pipelined] == [
+        (tmp_path / "onnx-1" / "predictions" / f.name).read_text() for f in pipelined]
+    assert any(f.read_text() for f in pipelined)
 
 
 def test_eval_with_the_onnx_backend_on_a_text_model_scores_like_the_torch_backend(tiny_text_export, tmp_path):
