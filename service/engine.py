@@ -11,6 +11,13 @@ class the PyTorch evaluation runs -- decides the tracks. The state between frame
 per query (``hs``, ``query_pos``, ``tgt`` ``[1, T, d]`` and ``boxes_cxcywh [1, T, 4]``), the rows
 ``keep_query_idx`` of the last outputs.
 
+Pipelined streams. Only ``decoder`` and the lifecycle need the previous frame's tracks; ``preprocess``,
+``backbone`` and ``fusion`` need only the frame and the queries. :meth:`StreamSession.run` therefore encodes
+frame ``t + 1`` on a worker thread while frame ``t`` is tracked on the caller's, with the same results as
+:meth:`StreamSession.step` frame for frame: more frames per second on two cores (each stage with its own
+``threads``), a longer latency per frame (``echotrack bench``'s ``-pipelined`` backends measure both).
+``echotrack eval --backend onnx`` runs this way from two cores on.
+
 Threads and memory. Each ONNX Runtime session gets ``intra_op_num_threads=threads``, one inter-op
 thread and sequential execution, so a stream never uses more than ``threads`` cores. ``Engine`` is
 shared by streams on several threads (``InferenceSession.run`` is thread-safe; all per-stream state is
