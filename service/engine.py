@@ -378,9 +378,11 @@ class StreamSession:
         engine's ``threads``: for two cores use ``Engine(threads=1)``.
 
         Queries may be added or removed between frames as with :meth:`step`: a query added after the next frame
-        was encoded gets its fusion computed when that frame is tracked; a removed one is dropped. Frames are
-        read from ``frames`` one ahead of the results. Closing the iterator early waits for the frame being
-        encoded; an error in either stage is raised here.
+        was handed to the worker gets its fusion computed when that frame is tracked; a removed one is dropped.
+        The worker reads the next frame from ``frames`` once the current one is encoded and taken, so a live
+        source that has no next frame yet delays nothing: frame ``t`` is tracked meanwhile. An error in either
+        stage, or in ``frames``, is raised here; closing the iterator early waits for the frame being read and
+        encoded.
         """
         if not pipelined:
             for rgb in frames:
@@ -388,13 +390,15 @@ class StreamSession:
             return
         source = iter(frames)
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="echotrack-encode") as pool:
-            rgb = next(source, None)
-            pending = None if rgb is None else pool.submit(self._encode_frame, rgb, self._current_queries())
-            while pending is not None:
-                encoded = pending.result()
-                rgb = next(source, None)
-                pending = None if rgb is None else pool.submit(self._encode_frame, rgb, self._current_queries())
+            pending = pool.submit(self._read_and_encode, source, self._current_queries())
+            while (encoded := pending.result()) is not None:
+                pending = pool.submit(self._read_and_encode, source, self._current_queries())
                 yield self._track(encoded)
+
+    def _read_and_encode(self, source: Iterator[np.ndarray], queries: dict[str, EncodedQuery]) -> _EncodedFrame | None:
+        """The worker's task in :meth:`run`: the next frame of ``source``, encoded; None at its end."""
+        rgb = next(source, None)
+        return None if rgb is None else self._encode_frame(rgb, queries)
 
     def _current_queries(self) -> dict[str, EncodedQuery]:
         return {key: state.query for key, state in self._queries.items()}

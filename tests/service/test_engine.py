@@ -311,6 +311,22 @@ def test_a_pipelined_stream_overlaps_the_next_frame_and_raises_a_stage_error(set
     assert encode_threads and track_threads == {threading.current_thread().name}
     assert not encode_threads & track_threads
     del engine.run
+    # a live source: frame 1 comes only once frame 0's tracks are out, and nothing waits for it meanwhile
+    delivered = threading.Event()
+    waits: list[bool] = []
+
+    def camera():
+        yield setup.frames[0]
+        waits.append(delivered.wait(timeout=30))
+        yield setup.frames[1]
+        raise OSError("camera unplugged")
+
+    got = []
+    with pytest.raises(OSError, match="unplugged"):
+        for result in stream.run(camera(), pipelined=True):
+            got.append(result.frame_index)
+            delivered.set()
+    assert waits == [True] and len(got) == 2
     # closing the iterator early leaves no worker behind
     before = threading.active_count()
     results = stream.run(setup.frames, pipelined=True)
