@@ -115,8 +115,11 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
                    help="torch: the PyTorch model (--weights); onnx: the exported graphs (--model)")
     p.add_argument("--out", default=None, help="directory for predictions and metrics.json")
     p.add_argument("--threads", type=int, default=None,
-                   help="torch intra-op threads; onnx: the cores to use (default 2: frames pipelined, two stages "
-                        "at once on threads // 2 each; 1: one frame at a time)")
+                   help="torch intra-op threads; onnx: the cores to use (default 2)")
+    p.add_argument("--pipelined", action=argparse.BooleanOptionalAction, default=True,
+                   help="onnx, 2+ threads: two frames at once, encoding the next on threads // 2 while tracking "
+                        "this one on the rest (faster for the edge model; --no-pipelined for a model whose "
+                        "decoder dominates, e.g. the paper preset)")
     p.add_argument("--no-progress", action="store_true")
 
     def run(args: argparse.Namespace) -> int:
@@ -125,7 +128,8 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
         from model.evaluation import run_eval
 
         run_eval(args.data, args.split, weights=args.weights, predictions=args.predictions, out=args.out,
-                 threads=args.threads, progress=not args.no_progress, backend=args.backend, model_dir=args.model)
+                 threads=args.threads, progress=not args.no_progress, backend=args.backend, model_dir=args.model,
+                 pipelined=args.pipelined)
         return 0
 
     p.set_defaults(func=run)

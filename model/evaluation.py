@@ -393,6 +393,7 @@ def run_eval(
     progress: bool = True,
     backend: str = "torch",
     model_dir: str | Path | None = None,
+    pipelined: bool = True,
 ) -> dict[str, Any]:
     """``echotrack eval``: track the split with a model (``weights``: a run directory, a ``model.pt``, or
     ``None`` / ``"default"`` for the bundled model) or score existing ``predictions``; print the table
@@ -400,8 +401,10 @@ def run_eval(
 
     ``backend="onnx"`` tracks with the exported graphs of ``model_dir`` (an ``echotrack export`` directory;
     ``None``: the bundled model's) through ``service.engine``, with the same lifecycle and metrics; its
-    ``threads`` are the cores it uses: from 2 on the frames are pipelined (``StreamSession.run``, the two stages
-    at once on ``threads // 2`` ONNX Runtime threads each), at 1 they run one at a time."""
+    ``threads`` are the cores it uses (default 2). With ``pipelined`` and 2 cores or more the frames overlap
+    (``StreamSession.run``: the two stages at once on ``threads // 2`` ONNX Runtime threads each; the edge model
+    1.2x faster, the paper preset's decoder-bound frame 0.75x); otherwise they run one at a time on ``threads``.
+    The predictions are the same either way."""
     import json
     import tempfile
 
@@ -415,8 +418,9 @@ def run_eval(
 
         model_dir = Path(model_dir) if model_dir is not None else DEFAULT_DIR
         pred_dir = out_dir / "predictions" if out_dir is not None else Path(tempfile.mkdtemp(prefix="echotrack-"))
-        cores = threads or 2  # two or more: pipelined, two stages at once on half the cores each
-        tracker = EngineTracker(Engine(model_dir, threads=max(1, cores // 2)), pipelined=cores >= 2)
+        cores = threads or 2
+        overlap = pipelined and cores >= 2  # two stages at once, on half the cores each
+        tracker = EngineTracker(Engine(model_dir, threads=cores // 2 if overlap else cores), pipelined=overlap)
         predict_split(tracker, data, split, pred_dir, progress=progress)
     elif predictions is None:
         import torch

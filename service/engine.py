@@ -374,8 +374,9 @@ class StreamSession:
         lifecycle, which need frame ``t - 1``'s tracks), frame ``t + 1`` is encoded on a worker thread
         (``preprocess``, ``backbone``, ``fusion`` of each query, which need only the frame and the query). The
         results are the same as :meth:`step`'s, frame for frame; a frame's latency grows (it waits for both
-        stages one after the other) while the frames per second rise. The two stages run at once, each with the
-        engine's ``threads``: for two cores use ``Engine(threads=1)``.
+        stages one after the other) while the frames per second rise, as far as the two stages are balanced (edge
+        model, two cores: 1.2x; the paper preset, whose decoder is two thirds of the frame: 0.75x). The two stages
+        run at once, each with the engine's ``threads``: for two cores use ``Engine(threads=1)``.
 
         Queries may be added or removed between frames as with :meth:`step`: a query added after the next frame
         was handed to the worker gets its fusion computed when that frame is tracked; a removed one is dropped.

@@ -425,6 +425,8 @@ def test_eval_with_the_onnx_backend_scores_like_the_torch_backend(setup, tmp_pat
     assert pipelined and [f.read_text() for f in pipelined] == [
         (tmp_path / "onnx-1" / "predictions" / f.name).read_text() for f in pipelined]
     assert any(f.read_text() for f in pipelined)
+    assert build_parser().parse_args(["eval", "--data", "d", "--backend", "onnx"]).pipelined is True
+    assert build_parser().parse_args(["eval", "--data", "d", "--backend", "onnx", "--no-pipelined"]).pipelined is False
 
 
 def test_eval_with_the_onnx_backend_on_a_text_model_scores_like_the_torch_backend(tiny_text_export, tmp_path):
