@@ -371,7 +371,7 @@ class PipelinedRunner(FrameRunner):
     the pipeline); its latency, from being handed to the stream to its result, is kept apart."""
 
     def __init__(self, stream, frames: list[np.ndarray]) -> None:
-        super().__init__(stream.step, lambda: _stream_tracks(stream), frames)
+        super().__init__(lambda rgb: stream.step(rgb).timings_ms, lambda: _stream_tracks(stream), frames)
         self.stream = stream
         self.latency: list[float] = []
 
