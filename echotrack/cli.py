@@ -21,7 +21,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
     except ImportError:
         print("echotrack info needs the training extra: pip install 'echotrack[train]'", file=sys.stderr)
         return 2
-    from model.echotrack import build_echotrack, parameter_counts
+    from model.network.echotrack import build_echotrack, parameter_counts
 
     model = build_echotrack(cfg)
     report = {"config": cfg.name, **parameter_counts(model)}
@@ -72,7 +72,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     def run(args: argparse.Namespace) -> int:
         if not _has_torch():
             return _missing_extra("train")
-        from model.train import main_from_args
+        from model.training.train import main_from_args
 
         return main_from_args(args)
 
@@ -125,7 +125,7 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
     def run(args: argparse.Namespace) -> int:
         if not _has_torch():
             return _missing_extra("eval")
-        from model.evaluation import run_eval
+        from model.evaluation.metrics import run_eval
 
         run_eval(args.data, args.split, weights=args.weights, predictions=args.predictions, out=args.out,
                  threads=args.threads, progress=not args.no_progress, backend=args.backend, model_dir=args.model,
@@ -176,7 +176,7 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="echotrack-demo", help="output directory")
 
     def run(args: argparse.Namespace) -> int:
-        from service.demo import run_demo
+        from echotrack.demo import run_demo
 
         result = run_demo(args.model, args.clip, args.out)
         if result.sentence:
@@ -247,7 +247,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     def run(args: argparse.Namespace) -> int:
         if not _has_torch():
             return _missing_extra("bench")
-        from export.bench import bench_from_args
+        from bench import bench_from_args
 
         bench_from_args(args)
         return 0

@@ -24,7 +24,7 @@ from typing import Any
 PRESETS = ("paper", "edge", "tiny")
 
 
-# Pooling of the speech word head over audio tokens (model/speech_warmup.py): "mean" (Avg, Eq. 12) or "max".
+# Pooling of the speech word head over audio tokens (model/training/speech_warmup.py): "mean" (Avg, Eq. 12) or "max".
 SPEECH_POOLS = ("mean", "max")
 
 
@@ -82,7 +82,7 @@ class BackboneConfig:
     depth: int = 50  # 18, 34 or 50
     base_width: int = 64  # channels of conv1/layer1; 64 is torchvision's, smaller widths are for `edge`
     # "frozen_bn" (DETR, for ImageNet weights), "group_norm" (trained from scratch) or "affine_bn" (fixed
-    # statistics, trainable scale and shift: a GroupNorm model converted by scripts/swap_norm.py)
+    # statistics, trainable scale and shift: a GroupNorm model converted by research/swap_norm.py)
     norm: str = "frozen_bn"
     weights_path: str | None = None  # torchvision-format state dict (.pth); None trains from scratch
     train_backbone: bool = True  # False freezes every backbone parameter
@@ -354,14 +354,14 @@ class TrainConfig:
     # MOTR-style noise on track queries during training: random drop and false positives.
     track_drop_prob: float = 0.1
     track_fp_prob: float = 0.1
-    # Bag-of-words warm-up of a from-scratch audio encoder before the first epoch (model/speech_warmup.py).
+    # Bag-of-words warm-up of a from-scratch audio encoder before the first epoch (model/training/speech_warmup.py).
     speech_warmup_steps: int = 0
     speech_warmup_lr: float = 1e-3
     speech_warmup_batch: int = 8
     speech_aux_weight: float = 0.0  # > 0 keeps the bag-of-words loss on every clip's query
     speech_pool: str = "mean"  # the word head's pooling over audio tokens, one of SPEECH_POOLS
     # True: the bag-of-words loss weighs each word's presence by its rarity in the training transcripts
-    # (model/speech_warmup.py, word_pos_weight), so a rare word (a colour) counts as much as a frequent one.
+    # (model/training/speech_warmup.py, word_pos_weight), so a rare word (a colour) counts as much as a frequent one.
     speech_word_balance: bool = False
     # > 0: linear heads read each matched query's colour and motion from its embedding, with this weight on
     # their cross-entropy (training only; needs the object attribute files that echotrack synth writes).

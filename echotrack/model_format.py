@@ -1,4 +1,4 @@
-"""The exported-model format shared by its writer (``export/``) and its reader (``service/engine.py``).
+"""The exported-model format shared by its writer (``export/``) and its reader (``echotrack/engine.py``).
 Torch-free: the service imports it.
 
 The manifest's ``"query"`` entry says how a referring query enters the model::

@@ -2,8 +2,8 @@
 
 A sentence becomes ``[CLS] bytes [SEP]``: its UTF-8 bytes shifted by 3, so that 0 = [PAD], 1 = [CLS] and
 2 = [SEP] (vocabulary 256 + 3), the bytes truncated so that the whole fits in ``max_tokens``. It needs no
-vocabulary file, so a from-scratch BERT (``model.query_encoder.build_text_encoder``) trains on it and the
-ONNX engine (``service/engine.py``) tokenizes exactly as PyTorch did; ``model.query_encoder.ByteTokenizer``
+vocabulary file, so a from-scratch BERT (``model.network.query_encoder.build_text_encoder``) trains on it and the
+ONNX engine (``echotrack/engine.py``) tokenizes exactly as PyTorch did; ``model.network.query_encoder.ByteTokenizer``
 wraps :func:`encode` for the PyTorch side.
 """
 

@@ -1,6 +1,6 @@
 """Track lifecycle at inference: which queries become, stay and stop being tracks. Torch-free.
 
-The PyTorch evaluation (``model/inference.py``) and the ONNX engine (``service/``) both run this one
+The PyTorch evaluation (``model/evaluation/inference.py``) and the ONNX engine (``service/``) both run this one
 class, so for the same decoder outputs they give the same tracks (ARCHITECTURE.md, invariant 2).
 
 Rules (paper Sec. 5.2; MOTR's runtime tracker, as in the reference code):

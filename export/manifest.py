@@ -1,6 +1,6 @@
 """``manifest.json``: what an exported model directory holds and how to run it (issue 4, "Export").
 
-Written by ``export.onnx_export.export_model``, read (and its hashes verified) by ``service.engine``::
+Written by ``export.onnx_export.export_model``, read (and its hashes verified) by ``echotrack.engine``::
 
     {"format_version": 1,
      "config": EchoTrackConfig.to_dict(),

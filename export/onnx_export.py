@@ -1,6 +1,6 @@
-"""PyTorch -> ONNX: the four graphs the torch-free engine runs (``service/engine.py``).
+"""PyTorch -> ONNX: the four graphs the torch-free engine runs (``echotrack/engine.py``).
 
-The split is the one of ``model.echotrack.EchoTrack`` (paper Sec. 3, Fig. 2); each graph has batch 1:
+The split is the one of ``model.network.echotrack.EchoTrack`` (paper Sec. 3, Fig. 2); each graph has batch 1:
 
 - ``audio_encoder`` (spoken queries, ``query_encoder.kind "hubert"``): HuBERT + projection (Sec. 3.1),
   ``waveform_16k [1, S]`` -> ``audio_features [1, M, d]``, ``audio_padding_mask [1, M]``; ``S`` dynamic.
@@ -47,8 +47,8 @@ from echotrack.config import EchoTrackConfig
 from echotrack.model_format import backbone_output_names, decoder_input_names, query_entry
 from export.manifest import build_manifest, file_sha256, write_manifest
 from export.quiet import quiet
-from model.echotrack import EchoTrack, TrackQueries
-from model.query_encoder import ByteTokenizer
+from model.network.echotrack import EchoTrack, TrackQueries
+from model.network.query_encoder import ByteTokenizer
 
 OPSET = 18
 # MatMul/Gemm-heavy graphs, quantized dynamically by --int8; the Conv backbone is quantized statically
@@ -353,14 +353,14 @@ def export_from_args(args: argparse.Namespace) -> dict[str, Any]:
 
     if args.config is not None:
         from echotrack.config import load_config
-        from model.echotrack import build_echotrack
+        from model.network.echotrack import build_echotrack
 
         cfg = load_config(args.config)
         torch.manual_seed(cfg.train.seed)
         model, checkpoint = build_echotrack(cfg).eval(), None
     else:
         from echotrack.models import resolve_weights
-        from model.train import load_trained, weights_file
+        from model.training.train import load_trained, weights_file
 
         weights = resolve_weights(args.weights)
         model, cfg = load_trained(weights)

@@ -10,14 +10,14 @@ Which products stay fp32 (:func:`fp32_products`):
 
 - *Narrow products*: a ``MatMul`` / ``Gemm`` whose weight has fewer than ``MIN_INNER_DIM`` input features
   costs nothing, and quantizing its few inputs with one per-run scale is where int8 hurts most. In the
-  bundled model these are the motion descriptor's first layer (``model/heads.py``, 5 inputs: a track's
+  bundled model these are the motion descriptor's first layer (``model/network/heads.py``, 5 inputs: a track's
   few-pixel shift next to the 1 that marks it).
 - *Few-row products of the per-frame graphs* (``few_rows=True``: fusion and decoder): int8 pays only on the
   products over the frame's visual tokens (a static ``1,275 x 128`` input at ``edge``). The others run on
   the queries (``T + 40`` rows), the audio tokens or a single row: they cost little, and one per-run scale
   over a handful of query rows is where the class and refer scores move. A product stays fp32 unless its
   input's row count is static and at least ``MIN_ROWS``. On the demo clip's recorded decoder inputs
-  (``scripts/int8_sensitivity.py --graph decoder``) this cut the int8 decoder's mean error against fp32 from
+  (``research/int8_sensitivity.py --graph decoder``) this cut the int8 decoder's mean error against fp32 from
   0.0056 to 0.0018 in the class probability, 0.0066 to 0.0040 in the refer probability and 0.0054 to 0.0025
   in the boxes, with the decoder graph as fast; the test-set HOTA cost went from 1.15 to none
   (DEVELOPERS.md, "Session 27").
@@ -198,10 +198,10 @@ def hota_cost(fp32_dir: str | Path, int8_dir: str | Path, data: str | Path, spli
 
     Both are tracked by the engine exactly as ``echotrack eval --backend onnx`` does, their metrics and
     predictions written to ``out_dir/fp32`` and ``out_dir/int8``; a paired bootstrap over the sequences
-    (``model.evaluation.paired_bootstrap``) gives the cost's 95 % interval. Returns ``{"data", "split",
+    (``model.evaluation.metrics.paired_bootstrap``) gives the cost's 95 % interval. Returns ``{"data", "split",
     "fp32", "int8", "cost" (fp32 - int8), "cost_ci95": [low, high], "num_sequences", "out"}``.
     """
-    from model.evaluation import evaluate_predictions_dir, paired_bootstrap, run_eval
+    from model.evaluation.metrics import evaluate_predictions_dir, paired_bootstrap, run_eval
 
     out_dir = Path(out_dir)
     raw = {}
@@ -241,7 +241,7 @@ def calibration_images(source: str | Path | None = None, frames: int = CALIBRATI
         paths = training_frames(source)
         picked = [paths[i * len(paths) // min(frames, len(paths))] for i in range(min(frames, len(paths)))]
         return [read_image(path) for path in picked], f"training frames of {source}"
-    from service.demo import find_clip
+    from echotrack.demo import find_clip
 
     return [read_image(path) for path in find_clip(source).frame_paths[:frames]], f"clip {source}"
 

@@ -98,7 +98,7 @@ def retune(args: argparse.Namespace) -> None:
     """New tracker settings for the bundle in ``args.out``; the card's status, reproduce block and test
     metrics follow ``args.eval``."""
     from echotrack.config import EchoTrackConfig
-    from model.train import _parse_override  # train --set's FIELD=VALUE (VALUE as JSON)
+    from model.training.train import _parse_override  # train --set's FIELD=VALUE (VALUE as JSON)
 
     if not args.set_tracker:
         raise SystemExit("--retune needs --set-tracker FIELD=VALUE ...")
@@ -133,7 +133,7 @@ def main() -> None:
                    help="with --retune: tracker fields to set (e.g. refer_momentum=0.7 report_threshold=0.65)")
     p.add_argument("--run", type=Path, help="training run directory")
     p.add_argument("--weights", type=Path, default=None, metavar="DIR",
-                   help="bundle these weights instead of --run's: a model soup (scripts/average_weights.py --out DIR) "
+                   help="bundle these weights instead of --run's: a model soup (research/average_weights.py --out DIR) "
                         "of --run and the bundle it continued; --run's history still goes into the card")
     p.add_argument("--eval", type=Path, required=True, help="metrics.json written by echotrack eval")
     p.add_argument("--data-command", help="the echotrack synth command of the training set")
@@ -151,7 +151,7 @@ def main() -> None:
     p.add_argument("--eval-note", default="", help="what the evaluated model was, if not the bundled export")
     p.add_argument("--speech-encoder", type=Path, default=None, metavar="FILE",
                    help="the audio encoder the run took with train --speech-init, trained alone "
-                        "(scripts/compare_speech_frontends.py --save): its steps, time and word AUCs go into the card")
+                        "(research/compare_speech_frontends.py --save): its steps, time and word AUCs go into the card")
     p.add_argument("--speech-encoder-command", default=None, help="the command that trained --speech-encoder")
     p.add_argument("--out", type=Path, default=DEFAULT_DIR)
     args = p.parse_args()
@@ -168,7 +168,7 @@ def main() -> None:
     if args.weights is not None:
         if not (args.weights / "soup.json").exists():
             raise SystemExit(f"--weights {args.weights}: no soup.json (write the weights with "
-                             "scripts/average_weights.py)")
+                             "research/average_weights.py)")
         soup = json.loads((args.weights / "soup.json").read_text())
     state = torch.load((args.weights or args.run) / "model.pt", map_location="cpu", weights_only=False)
     half = {k: (v.half() if v.is_floating_point() else v) for k, v in state["model"].items()}
@@ -190,10 +190,10 @@ def main() -> None:
         with (run / "metrics.csv").open() as f:
             rows_csv = list(csv.DictReader(f))
         epochs += [{**r, "run": number} for r in rows_csv if r["kind"] == "epoch"]
-        # train's own warm-up logs epoch 0; scripts/speech_stage.py also logs a row (epoch >= 1), but its
+        # train's own warm-up logs epoch 0; research/speech_stage.py also logs a row (epoch >= 1), but its
         # stages are counted from speech_stages.json, which has their word AUCs
         warmups += [r for r in rows_csv if r["kind"] == "speech_warmup_done" and int(float(r["epoch"])) == 0]
-        stages_path = run / "speech_stages.json"  # scripts/speech_stage.py, between epochs
+        stages_path = run / "speech_stages.json"  # research/speech_stage.py, between epochs
         stages += [{**st, "run": number} for st in json.loads(stages_path.read_text())] if stages_path.exists() else []
     hours = (sum(float(r["seconds"] or 0) for r in epochs + warmups) + sum(st["seconds"] for st in stages)) / 3600
     hours += previous["hours"]
@@ -203,21 +203,21 @@ def main() -> None:
         trained = encoder.get("speech_warmup")
         if not trained or "steps" not in trained:
             raise SystemExit(f"--speech-encoder {args.speech_encoder}: no 'speech_warmup' record with its steps "
-                             "(write it with scripts/compare_speech_frontends.py --save)")
+                             "(write it with research/compare_speech_frontends.py --save)")
         hours += trained["seconds"] / 3600
         frontend = encoder["config"]["query_encoder"].get("frontend", "conv")
         encoder_line = (f"\n- speech encoder trained alone before run {previous['runs'] + 1} "
-                        f"(`scripts/compare_speech_frontends.py`, {frontend} front end, then `train --speech-init`): "
+                        f"(`research/compare_speech_frontends.py`, {frontend} front end, then `train --speech-init`): "
                         f"{trained['steps']} steps from scratch, {trained['seconds'] / 60:.1f} min, final "
                         f"bag-of-words loss {trained['loss']:.3f}, content-word AUC on the test voices "
                         f"{trained['content_word_auc']:.3f} (colour words {trained['colour_word_auc']:.3f}); it "
                         "replaced the audio encoder and word head of the model it continued")
     soup_line = "" if soup is None else (
         f"\n- weights of run {previous['runs'] + len(args.history) + 1}'s bundle: the element-wise mean of "
-        f"{' and '.join(f'`{r}`' for r in soup['runs'])} (`scripts/average_weights.py`; a model soup, Wortsman et "
+        f"{' and '.join(f'`{r}`' for r in soup['runs'])} (`research/average_weights.py`; a model soup, Wortsman et "
         "al. 2022), thresholds tuned on it; the speech word head is the run's")
     stage_line = "".join(f"\n{line}" for line in previous["lines"]) + encoder_line + "".join(
-        f"\n- speech stage {_stage_position(st)} of run {st['run']} (`scripts/speech_stage.py`"
+        f"\n- speech stage {_stage_position(st)} of run {st['run']} (`research/speech_stage.py`"
         f"{', max-pooled word head' if st.get('pool') == 'max' else ''}"
         f"{', words weighed by rarity' if st.get('balance_words') else ''}): "
         f"{st['steps']} steps, {st['seconds'] / 60:.1f} min, content-word AUC on the test voices "
@@ -227,7 +227,7 @@ def main() -> None:
         summaries = [r / "speech_warmup.json" for r in [*args.history, args.run] if (r / "speech_warmup.json").exists()]
         vocab = (f" over {int(json.loads(summaries[0].read_text())['vocabulary'])} words"
                  if summaries else "")  # speech_warmup.json: newer runs; else only the csv row
-        warmup_line = (f"\n- speech warm-up (`model/speech_warmup.py`): {int(float(warmups[0]['step']))} steps, "
+        warmup_line = (f"\n- speech warm-up (`model/training/speech_warmup.py`): {int(float(warmups[0]['step']))} steps, "
                        f"{float(warmups[0]['seconds']) / 60:.1f} min, final bag-of-words loss "
                        f"{float(warmups[0]['loss']):.3f}{vocab}, then kept as an auxiliary loss")
     report = json.loads(args.eval.read_text())

@@ -155,8 +155,8 @@ def bare_engine_ms(model_dir: str, size_hw: tuple[int, int], audio: bytes, frame
     """Median per-frame time of ``Engine.step`` (decode included) on the load test's frame, with the
     server's spinning setting (``ECHOTRACK_SPIN``, off by default)."""
     from echotrack.audio import load_audio
+    from echotrack.engine import Engine
     from echotrack.preprocess import decode_image
-    from service.engine import Engine
 
     engine = Engine(model_dir, threads=threads, spin=spin)
     session = engine.new_stream()

@@ -25,7 +25,7 @@ grid and the choice are written to ``RUN/thresholds.json``.
 
 The first five decide which tracks live, so the model runs once per combination of them. The other four
 decide only which live tracks are reported (``echotrack.tracking.ReferFilter``), so each of their
-combinations replays the recorded tracks (``model.inference.write_replayed``) instead of tracking again.
+combinations replays the recorded tracks (``model.evaluation.inference.write_replayed``) instead of tracking again.
 
     python scripts/tune_thresholds.py --run runs/edge --data data/echosynth-val --write
 """
@@ -41,9 +41,9 @@ from pathlib import Path
 
 import torch
 
-from model.evaluation import evaluate_predictions_dir
-from model.inference import TorchTracker, predict_split, write_replayed
-from model.train import CONFIG, WEIGHTS, load_trained
+from model.evaluation.inference import TorchTracker, predict_split, write_replayed
+from model.evaluation.metrics import evaluate_predictions_dir
+from model.training.train import CONFIG, WEIGHTS, load_trained
 
 
 def _keep(det: float, gap: float = 0.1) -> float:

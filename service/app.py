@@ -49,7 +49,7 @@ def resolve_model_dir(model_dir: str | Path | None) -> Path:
 
 
 def load_engine(settings: Settings) -> Any:
-    from service.engine import Engine  # onnxruntime; imported only when a real model is served
+    from echotrack.engine import Engine  # onnxruntime; imported only when a real model is served
 
     return Engine(resolve_model_dir(settings.model_dir), threads=settings.threads, spin=settings.spin)
 

@@ -1,4 +1,4 @@
-"""Test helpers of the service: a deterministic stand-in for :class:`service.engine.Engine` (same
+"""Test helpers of the service: a deterministic stand-in for :class:`echotrack.engine.Engine` (same
 contract; for tests and for measuring the service's own overhead with ``scripts/load_test.py --fake``;
 not a model), and :func:`serve_in_thread`, a real uvicorn server on loopback in a background thread.
 
@@ -120,7 +120,7 @@ class FakeStreamSession:
 
 
 class FakeEngine:
-    """Same interface as ``service.engine.Engine``; ``query_kind="text"`` makes a text-mode model."""
+    """Same interface as ``echotrack.engine.Engine``; ``query_kind="text"`` makes a text-mode model."""
 
     def __init__(self, config: EchoTrackConfig | None = None, delay_s: float = 0.0,
                  query_kind: str | None = None) -> None:

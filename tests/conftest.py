@@ -98,8 +98,8 @@ def own_score_thresholds():
     import torch
 
     from echotrack.tracking import sigmoid
-    from model.echotrack import TrackQueries
-    from model.inference import TorchTracker
+    from model.evaluation.inference import TorchTracker
+    from model.network.echotrack import TrackQueries
 
     def thresholds(model, cfg, rgb: np.ndarray, query_inputs: tuple) -> dict[str, float]:
         with torch.inference_mode():
@@ -126,7 +126,7 @@ def tiny_text_export(tmp_path_factory, own_score_thresholds):
     from echotrack.preprocess import read_image
     from model.data.datasets import detect_layout, list_sequences
     from model.data.synth import generate
-    from model.echotrack import build_echotrack
+    from model.network.echotrack import build_echotrack
 
     with _shared_root(tmp_path_factory, "text-model") as (root, built):
         data = root / "synth"
@@ -153,7 +153,7 @@ def tiny_audio_export(tmp_path_factory):
     ``model.pt`` and exported to ONNX. Shared by the session: a test must not change its model or files."""
     torch = pytest.importorskip("torch")
     from echotrack.config import load_config
-    from model.echotrack import build_echotrack
+    from model.network.echotrack import build_echotrack
 
     torch.manual_seed(0)
     cfg = load_config("tiny")
@@ -215,7 +215,7 @@ def tiny_pixel_export(tmp_path_factory, tiny_audio_export):
     ``refer_box_source = "image"``): its weights, and a box descriptor that has learned something (its last
     layer starts at zero); the decoder graph is exported, the other three are ``tiny_audio_export``'s."""
     torch = pytest.importorskip("torch")
-    from model.echotrack import build_echotrack
+    from model.network.echotrack import build_echotrack
 
     cfg = tiny_audio_export.cfg.replace(**{"heads.refer_box_grid": 3, "heads.refer_box_source": "image"})
     torch.manual_seed(2)

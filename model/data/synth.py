@@ -465,7 +465,7 @@ def sentence_attributes(sentence: str) -> frozenset[str]:
     """Which attributes besides the class an Echo-Synth sentence names: ``colour``, ``position``, ``motion``.
 
     Read from the same phrase tables that build the sentences, so that diagnostics can break results down
-    by what a sentence asks for (``scripts/diagnose.py``).
+    by what a sentence asks for (``research/diagnose.py``).
     """
     text = " " + " ".join(re.findall(r"[a-z]+", sentence.lower())) + " "
     phrases = {

@@ -194,7 +194,7 @@ def test_referred_birth_threshold():
     step = lc.step(np.array([0.9, 0.7, 0.55, 0.0]), np.array([0.1, 0.6, 0.9, 0.0]), _boxes(4))
     assert [t.track_id for t in lc.tracks] == [1, 2, 3] and lc.tracks[2].misses == 1
     assert [r.track_id for r in step.referred] == [2]
-    # the rule on its own (what scripts/int8_sensitivity.py counts): before the max_tracks cap
+    # the rule on its own (what research/int8_sensitivity.py counts): before the max_tracks cap
     assert lc.births(scores, refer).tolist() == [True, True, False, True, False]
     assert TrackLifecycle(det_threshold=0.75).births(scores, refer).tolist() == [True, False, False, False, False]
     cfg = TrackerConfig(det_threshold=0.75, keep_threshold=0.65, referred_det_threshold=0.5, referred_det_refer=0.45)

@@ -31,7 +31,7 @@ from export.onnx_export import OPSET, export_model
 from export.quantize import few_row_products
 from model.data.datasets import detect_layout, list_sequences
 from model.data.synth import generate
-from model.echotrack import TrackQueries, build_echotrack
+from model.network.echotrack import TrackQueries, build_echotrack
 
 TOL = 1e-4
 
@@ -287,7 +287,7 @@ def test_graphs_pass_the_full_checker_and_the_manifest_describes_them(exported):
 
 
 def test_int8_export_quantizes_matmuls_and_loads_in_the_engine(exported, tmp_path, monkeypatch):
-    from service.engine import Engine
+    from echotrack.engine import Engine
 
     def reuse_fp32(spec, path):  # the fp32 export itself is tested above; reuse its files
         shutil.copy(exported.dir / spec.file, path)
@@ -434,7 +434,7 @@ def test_a_pretrained_hf_tokenizer_is_refused_naming_the_path(tmp_path):
 def test_hota_cost_tracks_a_split_with_both_exports_and_bootstraps_the_difference(tiny_text_export, tmp_path,
                                                                                    monkeypatch):
     from export.quantize import hota_cost
-    from model.evaluation import evaluate_predictions_dir
+    from model.evaluation.metrics import evaluate_predictions_dir
 
     def reuse_fp32(spec, path):
         shutil.copy(tiny_text_export.dir / spec.file, path)

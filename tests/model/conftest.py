@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from echotrack.config import load_config
-from model.losses import FrameTargets
+from model.training.losses import FrameTargets
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""Tests of model/backbone.py: ResNet shapes, torchvision key compatibility, freezing, input projection."""
+"""Tests of model/network/backbone.py: ResNet shapes, torchvision key compatibility, freezing, input projection."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import torch
 from torch import nn
 
 from echotrack.config import load_config
-from model.backbone import (
+from model.network.backbone import (
     Backbone,
     FrozenBatchNorm2d,
     MultiScaleProjection,

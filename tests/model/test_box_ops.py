@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from model.box_ops import (
+from model.network.box_ops import (
     box_area,
     box_cxcywh_to_xyxy,
     box_iou,

@@ -10,8 +10,8 @@ from pathlib import Path
 import torch
 
 from echotrack.config import load_config
-from model.echotrack import build_echotrack
-from model.train import load_trained
+from model.network.echotrack import build_echotrack
+from model.training.train import load_trained
 
 SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "bundle_default_model.py"
 METRICS = ("HOTA", "DetA", "AssA", "MOTA", "IDF1", "DetRe", "DetPr", "AssRe", "AssPr", "LocA")
@@ -98,8 +98,8 @@ def test_a_run_bundled_on_a_card_whose_runs_are_gone_keeps_its_history(tmp_path)
     assert "trained for 2 epochs in 2 run(s), 1.87 h of wall time" in card  # 1 h + 10 min stage, 12 min, 0.5 h
     assert "| 1 | 1 | 3.500 |" in card and "| 2 | 1 | 2.500 |" in card
     assert "speech stage after epoch 1 of run 1" in card and card.count("speech stage") == 1
-    assert "(`scripts/speech_stage.py`, words weighed by rarity): 100 steps" in card
-    line = ("- speech encoder trained alone before run 2 (`scripts/compare_speech_frontends.py`, logmel front end, "
+    assert "(`research/speech_stage.py`, words weighed by rarity): 100 steps" in card
+    line = ("- speech encoder trained alone before run 2 (`research/compare_speech_frontends.py`, logmel front end, "
             "then `train --speech-init`): 400 steps from scratch, 12.0 min, final bag-of-words loss 0.050, "
             "content-word AUC on the test voices 0.970 (colour words 0.870)")
     assert line in card
@@ -122,7 +122,7 @@ def test_a_run_bundled_on_a_card_whose_runs_are_gone_keeps_its_history(tmp_path)
 
 
 def test_a_soup_is_bundled_with_its_run_history(tmp_path):
-    """--weights: a model soup (scripts/average_weights.py) of the run and the bundle it continued is what
+    """--weights: a model soup (research/average_weights.py) of the run and the bundle it continued is what
     gets bundled, while the card keeps counting the run's epochs and names the soup's ingredients."""
     cfg = load_config("tiny")
     run, soup, out = tmp_path / "run", tmp_path / "soup", tmp_path / "bundle"

@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from echotrack.config import load_config
-from model.deformable_transformer import (
+from model.network.deformable_transformer import (
     MLP,
     DeformableDecoder,
     DeformableDecoderLayer,
@@ -21,7 +21,7 @@ from model.deformable_transformer import (
     inverse_sigmoid,
     ms_deform_attn_core,
 )
-from model.position_encoding import PositionEmbeddingSine, build_position_encoding
+from model.network.position_encoding import PositionEmbeddingSine, build_position_encoding
 
 D, HEADS, POINTS = 32, 2, 2
 SHAPES_2 = [(8, 12), (4, 6)]

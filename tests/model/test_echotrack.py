@@ -4,9 +4,9 @@ import pytest
 import torch
 
 from echotrack.cli import main
-from model.clip import clip_loss
-from model.echotrack import TrackQueries, build_echotrack, parameter_counts
-from model.losses import build_criterion
+from model.network.echotrack import TrackQueries, build_echotrack, parameter_counts
+from model.training.clip import clip_loss
+from model.training.losses import build_criterion
 
 
 def _query(seconds=0.5, batch=1):

@@ -1,4 +1,4 @@
-"""TrackEval-based evaluation (model/evaluation.py)."""
+"""TrackEval-based evaluation (model/evaluation/metrics.py)."""
 
 import json
 from pathlib import Path
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from model.data.datasets import list_sequences
-from model.evaluation import (
+from model.evaluation.metrics import (
     breakdown,
     evaluate,
     evaluate_predictions_dir,
@@ -282,7 +282,7 @@ def test_compare_evals_script_prints_the_interval(tmp_path):
     for seq in seqs:  # A: ground truth (HOTA 100); B: nothing
         write_mot(a / f"{seq.seq_name}.txt", ground_truth_rows(seq, root, (W, H)))
         write_mot(b / f"{seq.seq_name}.txt", [])
-    script = Path(__file__).resolve().parents[2] / "scripts" / "compare_evals.py"
+    script = Path(__file__).resolve().parents[2] / "research" / "compare_evals.py"
     out = subprocess.run([sys.executable, str(script), "--data", str(root), "--a", str(a), "--b", str(b),
                           "--resamples", "20", "--json", str(tmp_path / "r.json")],
                          capture_output=True, text=True, timeout=120, cwd=script.parents[1])

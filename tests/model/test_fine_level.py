@@ -1,5 +1,5 @@
-"""``transformer.fine_level``: the decoder's gated stride-4 level (model/deformable_transformer.py,
-``DeformableDecoderLayer``; model/echotrack.py, ``encode_frame`` / ``fine_map``).
+"""``transformer.fine_level``: the decoder's gated stride-4 level (model/network/deformable_transformer.py,
+``DeformableDecoderLayer``; model/network/echotrack.py, ``encode_frame`` / ``fine_map``).
 
 A model with the level, started from the weights of one without it (``echotrack train --init-from``),
 computes exactly that model's outputs (the gate starts at zero), while the gate itself gets a gradient,
@@ -11,8 +11,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from model.echotrack import TrackQueries, build_echotrack
-from model.train import _load_init, build_optimizer, is_fine_level_parameter
+from model.network.echotrack import TrackQueries, build_echotrack
+from model.training.train import _load_init, build_optimizer, is_fine_level_parameter
 
 
 @pytest.fixture

@@ -1,4 +1,4 @@
-"""Tests for model/fusion.py: Bi-FCFM (Eq. 1-10) against independent references, and the baselines."""
+"""Tests for model/network/fusion.py: Bi-FCFM (Eq. 1-10) against independent references, and the baselines."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from echotrack.config import load_config
-from model.fusion import (
+from model.network.fusion import (
     BiFCFM,
     BiXAttFusion,
     CrossAttentionFusion,

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from model.fusion import masked_mean
-from model.heads import ACTLReferHead, BoxDescriptor, LinearReferHead, build_heads
-from model.query_interaction import QueryInteraction
+from model.network.fusion import masked_mean
+from model.network.heads import ACTLReferHead, BoxDescriptor, LinearReferHead, build_heads
+from model.network.query_interaction import QueryInteraction
 
 
 def test_actl_logit_is_the_closed_form_of_eq_12_13():
@@ -88,7 +88,7 @@ def test_box_descriptor_averages_the_samples_inside_each_box():
 
 
 def test_pool_boxes_variance_is_the_variance_of_the_samples():
-    from model.heads import box_offsets, pool_boxes
+    from model.network.heads import box_offsets, pool_boxes
 
     generator = torch.Generator().manual_seed(0)
     fmap = torch.randn(2, 3, 16, 24, generator=generator)
@@ -111,7 +111,7 @@ def test_box_descriptor_starts_as_the_paper_refer_head_and_then_learns(tiny_cfg,
     """With ``heads.refer_box_grid`` (sampling the fused map or the frame's pixels) the model's outputs at
     initialisation are those of the same weights without it (the descriptor's last layer is zero), and the
     refer loss reaches the descriptor."""
-    from model.echotrack import TrackQueries, build_echotrack
+    from model.network.echotrack import TrackQueries, build_echotrack
 
     torch.manual_seed(0)
     paper = build_echotrack(tiny_cfg).eval()
@@ -142,8 +142,8 @@ def test_box_descriptor_starts_as_the_paper_refer_head_and_then_learns(tiny_cfg,
 def test_motion_descriptor_sees_how_track_boxes_moved(tiny_cfg):
     """``heads.refer_motion``: zero at initialisation (the paper's refer logits), each track's box shift and
     scale change since the last frame (zero for detect queries), and the refer loss reaches it."""
-    from model.echotrack import TrackQueries, build_echotrack
-    from model.heads import MotionDescriptor
+    from model.network.echotrack import TrackQueries, build_echotrack
+    from model.network.heads import MotionDescriptor
 
     descriptor = MotionDescriptor(8)
     torch.nn.init.normal_(descriptor.mlp.layers[-1].weight)
@@ -184,8 +184,8 @@ def test_lateral_motion_is_the_sideways_shift_that_perspective_does_not_explain(
     """``heads.refer_motion_lateral``: an object that keeps its road offset drifts from the image centre as it
     grows, and that drift gives no lateral signal; the same growth with a sideways move does. The lateral
     weights start at zero, so a descriptor trained without them loads and starts unchanged."""
-    from model.echotrack import build_echotrack
-    from model.heads import MotionDescriptor
+    from model.network.echotrack import build_echotrack
+    from model.network.heads import MotionDescriptor
 
     torch.manual_seed(0)
     plain, lateral = MotionDescriptor(8), MotionDescriptor(8, lateral=True)

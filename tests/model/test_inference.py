@@ -6,9 +6,9 @@ from echotrack.config import load_config
 from echotrack.preprocess import read_image
 from model.data.datasets import detect_layout, list_sequences
 from model.data.synth import generate
-from model.echotrack import build_echotrack
-from model.evaluation import read_mot, run_eval
-from model.inference import TorchTracker, predict_split, write_replayed
+from model.evaluation.inference import TorchTracker, predict_split, write_replayed
+from model.evaluation.metrics import read_mot, run_eval
+from model.network.echotrack import build_echotrack
 
 
 def _tracker(threshold=0.0):

@@ -6,14 +6,14 @@ import torch
 import torch.nn.functional as F
 
 from echotrack.config import load_config
-from model.losses import (
+from model.training.losses import (
     ClipCriterion,
     FrameTargets,
     actl_loss,
     build_criterion,
     sigmoid_focal_loss,
 )
-from model.matcher import HungarianMatcher
+from model.training.matcher import HungarianMatcher
 
 WEIGHTS = {"cls": 2.0, "l1": 5.0, "giou": 2.0, "refer": 2.0}
 

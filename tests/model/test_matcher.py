@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from echotrack.config import load_config
-from model.matcher import HungarianMatcher, build_matcher
+from model.training.matcher import HungarianMatcher, build_matcher
 
 
 def _giou_numpy(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Tests of model/query_encoder.py: HuBERT loading, padding masks, freezing, text mode."""
+"""Tests of model/network/query_encoder.py: HuBERT loading, padding masks, freezing, text mode."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import torch
 import transformers
 
 from echotrack.config import load_config
-from model.query_encoder import (
+from model.network.query_encoder import (
     AudioEncoder,
     ByteTokenizer,
     TextEncoder,
@@ -183,7 +183,7 @@ LOGMEL = {"query_encoder.frontend": "logmel", "query_encoder.conv_kernel": [64, 
 
 
 def test_mel_filterbank_triangles_rise_with_frequency():
-    from model.query_encoder import mel_filterbank
+    from model.network.query_encoder import mel_filterbank
 
     bank = mel_filterbank(16, 64, 16_000)  # [16, 33]
     assert bank.shape == (16, 33) and (bank >= 0).all() and (bank.max(1).values <= 1).all()
@@ -195,7 +195,7 @@ def test_mel_filterbank_triangles_rise_with_frequency():
 def test_log_mel_layer_is_a_windowed_power_spectrum_on_the_conv_frames():
     """The fixed conv basis equals ``torch.stft`` (Hann, no centring, hop = stride) and the frames are
     those of the conv it replaces, so HuBERT's frame lengths and padding masks stay right."""
-    from model.query_encoder import LogMelLayer, conv_output_lengths, mel_filterbank
+    from model.network.query_encoder import LogMelLayer, conv_output_lengths, mel_filterbank
 
     layer = LogMelLayer(window=64, hop=32, out_channels=16, n_mels=16)
     wave = torch.randn(2, 1000, generator=torch.Generator().manual_seed(0))

@@ -5,9 +5,9 @@ import pytest
 import torch
 
 from echotrack.config import load_config
-from model import train as train_mod
-from model.echotrack import build_echotrack
-from model.speech_warmup import (
+from model.network.echotrack import build_echotrack
+from model.training import train as train_mod
+from model.training.speech_warmup import (
     BagOfWordsHead,
     vocabulary,
     warmup_speech_encoder,
@@ -16,7 +16,7 @@ from model.speech_warmup import (
     words,
     words_loss,
 )
-from model.train import TrainOptions, train
+from model.training.train import TrainOptions, train
 
 
 def test_vocabulary_and_word_targets():
@@ -173,7 +173,7 @@ def test_parse_override():
 
 
 def test_speed_perturb_changes_length_and_keeps_the_signal():
-    from model.speech_warmup import speed_perturb
+    from model.training.speech_warmup import speed_perturb
 
     t = np.arange(16000) / 16000
     wave = np.sin(2 * np.pi * 200 * t).astype(np.float32)
@@ -185,7 +185,7 @@ def test_speed_perturb_changes_length_and_keeps_the_signal():
 
 
 def test_word_auc_is_one_for_a_perfect_listener_and_half_for_a_deaf_one():
-    from model.speech_warmup import BagOfWordsHead, word_auc
+    from model.training.speech_warmup import BagOfWordsHead, word_auc
 
     torch.manual_seed(0)
     encoder = build_echotrack(load_config("tiny")).query_encoder

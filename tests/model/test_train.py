@@ -12,8 +12,8 @@ import pytest
 import torch
 
 from echotrack.config import load_config
-from model import train as train_mod
-from model.train import TrainOptions, load_trained, train
+from model.training import train as train_mod
+from model.training.train import TrainOptions, load_trained, train
 
 
 def _cfg():
@@ -208,10 +208,10 @@ def test_attribute_aux_trains_its_heads_and_resumes(synth_data, tmp_path):
     after = torch.load(resumed / "checkpoint.pt", weights_only=False)
     assert not torch.equal(after["attributes"]["colour.weight"], state["attributes"]["colour.weight"])
 
-    from model.clip import clip_loss
     from model.data.datasets import build_clip_dataset
-    from model.echotrack import build_echotrack
-    from model.losses import build_criterion
+    from model.network.echotrack import build_echotrack
+    from model.training.clip import clip_loss
+    from model.training.losses import build_criterion
 
     model, criterion = build_echotrack(cfg), build_criterion(cfg)
     item = next(it for it in (build_clip_dataset(cfg, synth_data, "train")[i] for i in range(4))

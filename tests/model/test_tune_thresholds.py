@@ -8,8 +8,8 @@ from pathlib import Path
 import torch
 
 from echotrack.config import load_config
-from model.echotrack import build_echotrack
-from model.train import load_trained
+from model.network.echotrack import build_echotrack
+from model.training.train import load_trained
 
 SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "tune_thresholds.py"
 

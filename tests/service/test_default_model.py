@@ -81,8 +81,8 @@ def test_score_tracks_counts_hits_misses_and_false_tracks():
 def test_the_default_model_tracks_the_referred_objects_of_the_demo_clip():
     from fastapi.testclient import TestClient
 
+    from echotrack.demo import find_clip
     from service.app import create_app
-    from service.demo import find_clip
     from service.settings import Settings
 
     expression = json.loads((DEMO / "expression.json").read_text())

@@ -175,8 +175,8 @@ def tiny_export(tmp_path_factory, tiny_audio_export, export_under_config):
 def test_end_to_end_stream_of_an_echo_synth_clip(tiny_export):
     from fastapi.testclient import TestClient
 
+    from echotrack.demo import find_clip
     from service.app import create_app
-    from service.demo import find_clip
     from service.settings import Settings
 
     model_dir, synth = tiny_export
@@ -212,7 +212,7 @@ def test_end_to_end_stream_of_an_echo_synth_clip(tiny_export):
 def test_demo_writes_mp4_and_json(tiny_export, tmp_path):
     import cv2
 
-    from service.demo import run_demo
+    from echotrack.demo import run_demo
 
     model_dir, synth = tiny_export
     result = run_demo(model_dir, synth, tmp_path / "out", threads=1)
@@ -231,8 +231,8 @@ def test_end_to_end_text_query_on_an_exported_text_model(tiny_text_export):
     import cv2
     from fastapi.testclient import TestClient
 
+    from echotrack.engine import Engine
     from service.app import create_app
-    from service.engine import Engine
     from service.settings import Settings
 
     sentence = tiny_text_export.sentences[0]

@@ -1,0 +1,1 @@
+"""Evaluation: TrackEval metrics and the PyTorch tracker that feeds them."""

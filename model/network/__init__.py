@@ -1,0 +1,1 @@
+"""The network, one module per component of the paper (Sec. 3)."""
