@@ -38,9 +38,7 @@ def preprocess_rgb(
     scaled to [0, 1], normalised with ``mean`` / ``std`` (torchvision's ImageNet constants by default).
 
     A uint8 frame is normalised by a 256-entry table per channel (``cv2.LUT``): one pass instead of four
-    array operations, bit-identical to them. The bench's ``preprocess`` stage on the demo clip went from
-    0.9 to 0.4-0.5 ms (p50), a 720p frame's from 1.35 to 0.63 ms (DEVELOPERS.md, "Session 34"). Any other
-    dtype takes the formula.
+    array operations, bit-identical to them. Any other dtype takes the formula.
     """
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[0] == 0 or rgb.shape[1] == 0:
         raise ImageError(f"expected an RGB image of shape [h, w, 3], got {rgb.shape}")

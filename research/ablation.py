@@ -21,7 +21,7 @@ re-evaluated and one with ``diagnose.json`` is not re-diagnosed, so the script c
 interrupt. Writes ``ablation.json`` and ``ablation.md`` (the README table) into ``--out``.
 
     python research/ablation.py --data data/echosynth-train --test data/echosynth-test \
-        --init-from runs/edge-2 --clips 500 --out runs/ablation \
+        --init-from RUN --clips 500 --out OUT \
         --set tracker.det_threshold=0.4 --set tracker.refer_threshold=0.3
 """
 

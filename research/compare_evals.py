@@ -5,8 +5,8 @@ then the split's sequences are resampled with replacement (the same draw for bot
 COMBINED HOTA recomputed, ``--resamples`` times. Prints both HOTAs, the difference, its 95 % interval
 and the share of resamples in which B wins; ``--json`` writes them.
 
-    python research/compare_evals.py --data data/echosynth-test --a runs/edge-15/eval/predictions \\
-        --b runs/edge-20/eval/predictions
+    python research/compare_evals.py --data data/echosynth-test --a A/eval/predictions \\
+        --b B/eval/predictions
 
 Repeat ``--data``, ``--a`` and ``--b`` (in the same order) to pool the sequences of several sets into one
 comparison, e.g. the test set and the validation set (the interval narrows with the number of sequences;

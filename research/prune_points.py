@@ -9,7 +9,7 @@ and frames), slices their rows out of ``sampling_offsets`` and ``attention_weigh
 ``echotrack train --init-from OUT`` loads all of them; the attention over the kept points is renormalised
 by the softmax, which is what the fine-tuning then adapts to.
 
-    python research/prune_points.py --run runs/edge-3 --data data/echosynth-train --points 2 --out runs/edge-3-p2-init
+    python research/prune_points.py --run RUN --data data/echosynth-train --points 2 --out OUT
 """
 
 from __future__ import annotations
