@@ -2,9 +2,8 @@
 
 Only ``MatMul`` / ``Gemm`` weights are quantized dynamically (signed int8 with one scale per output channel;
 activations are quantized per run from their observed range), which is where the transformer-shaped
-graphs -- audio encoder, fusion, decoder -- spend their time. Per-channel scales cost nothing measurable
-against per-tensor ones and halve the error: on the demo clip's real decoder inputs, the class logits'
-max error relative to their range is 0.044 against 0.077 per tensor.
+graphs -- audio encoder, fusion, decoder -- spend their time. Per-channel scales cost no time against
+per-tensor ones and give a clearly smaller error on real decoder inputs.
 
 Which products stay fp32 (:func:`fp32_products`):
 
@@ -16,33 +15,30 @@ Which products stay fp32 (:func:`fp32_products`):
   products over the frame's visual tokens (a static ``1,275 x 128`` input at ``edge``). The others run on
   the queries (``T + 40`` rows), the audio tokens or a single row: they cost little, and one per-run scale
   over a handful of query rows is where the class and refer scores move. A product stays fp32 unless its
-  input's row count is static and at least ``MIN_ROWS``. On the demo clip's recorded decoder inputs
-  (``research/int8_sensitivity.py --graph decoder``) this cut the int8 decoder's mean error against fp32 from
-  0.0056 to 0.0018 in the class probability, 0.0066 to 0.0040 in the refer probability and 0.0054 to 0.0025
-  in the boxes, with the decoder graph as fast; the test-set HOTA cost went from 1.15 to none
-  (DEVELOPERS.md, "Session 27").
+  input's row count is static and at least ``MIN_ROWS``. Keeping them fp32 lowers the int8 decoder's error
+  against fp32 in the class and refer probabilities and the boxes (``research/int8_sensitivity.py --graph
+  decoder`` measures it on recorded decoder inputs) without slowing the decoder graph.
 
 *The backbone* is quantized statically (:func:`quantize_backbone`: QDQ, int8 weights per channel, uint8
 activations whose percentile ranges are calibrated on ``CALIBRATION_FRAMES`` frames: by default rendered
 Echo-Synth scenes, or a dataset's training frames, or a clip; :func:`calibration_images`). Dynamic
 ``ConvInteger`` is not known to beat ORT's fp32 convolutions on CPU. A backbone whose normalisation folds into
-its convolutions (``backbone.norm``: ``frozen_bn`` or ``affine_bn``) gains most: about 1.6x at 2 threads. A
-GroupNorm one (the ``edge`` preset's, the bundle's) keeps a fp32 normalisation between every two integer
-convolutions and gains about 1.2x. Ranges from the demo clip alone had cost the bundle 9 HOTA (session 29);
-from rendered scenes its static backbone costs 0.12 (DEVELOPERS.md, "Sessions 30-31").
+its convolutions (``backbone.norm``: ``frozen_bn`` or ``affine_bn``) gains most. A GroupNorm one (the ``edge``
+preset's, the bundle's) keeps a fp32 normalisation between every two integer convolutions and gains less.
+Ranges from a single clip cost far more accuracy than ranges from many scenes, hence rendered scenes by
+default.
 
 *Weights computed in the graph.* ``nn.MultiheadAttention`` keeps its query, key and value projections in one
 packed weight, so the exported graph slices (``Split``) and transposes it before each ``MatMul``: ONNX Runtime
-folds that at session start, but the quantizer saw no constant weight and left those products fp32: in
-Bi-FCFM two of its four products over the frame's visual tokens (``a2v_attention``'s query projection and
-``v2a_attention``'s key and value projection, three fifths of their multiply-adds).
+folds that when it loads the graph, but the quantizer sees no constant weight and would leave those products
+fp32: in Bi-FCFM two of its four products over the frame's visual tokens (``a2v_attention``'s query projection
+and ``v2a_attention``'s key and value projection, three fifths of their multiply-adds).
 :func:`fold_constants` evaluates such constant subgraphs into initializers first (every other node keeps its
-name, so ``keep_fp32`` lists still match); the int8 fusion graph then ran 1.3x faster than with them fp32
-(DEVELOPERS.md, "Session 32").
+name, so ``keep_fp32`` lists still match), so that those products are quantized too.
 
 ``onnxruntime.quantization`` rewrites every ``Gemm`` into ``<name>_MatMul`` + ``Add`` before it reads
-``nodes_to_exclude``, so a ``Gemm`` excluded by its own name was quantized anyway (session 25's per-product
-search kept Gemms "fp32" that were not). :func:`quantize_graph` passes both names and checks the result.
+``nodes_to_exclude``, so a ``Gemm`` excluded by its own name alone would be quantized anyway.
+:func:`quantize_graph` passes both names and checks the result.
 The accuracy cost (HOTA) is measured by ``echotrack eval --backend onnx`` on the int8 export.
 """
 
@@ -61,8 +57,8 @@ MIN_ROWS = 256
 FOLD_MAX_ELEMENTS = 1 << 22
 # quantize_dynamic logs this on every graph; the products it would affect are found on the folded graph here
 PRE_PROCESS_ADVICE = "Please consider to run pre-processing before quantization"
-# The stem's max-pooling stays fp32 between a DequantizeLinear and a QuantizeLinear: with ONNX Runtime's uint8
-# MaxPool the bundle's int8 backbone took 11.0 ms at 1 thread, without it 8.7 (DEVELOPERS.md, "Session 32").
+# The stem's max-pooling stays fp32 between a DequantizeLinear and a QuantizeLinear: ONNX Runtime's uint8
+# MaxPool made the int8 backbone slower than leaving it out.
 BACKBONE_INT8_OPS = ("Conv", "Relu", "Add")
 CALIBRATION_FRAMES = 64
 CALIBRATION_FRAMES_PER_SCENE = 4
@@ -201,7 +197,8 @@ def hota_cost(fp32_dir: str | Path, int8_dir: str | Path, data: str | Path, spli
     (``model.evaluation.metrics.paired_bootstrap``) gives the cost's 95 % interval. Returns ``{"data", "split",
     "fp32", "int8", "cost" (fp32 - int8), "cost_ci95": [low, high], "num_sequences", "out"}``.
     """
-    from model.evaluation.metrics import evaluate_predictions_dir, paired_bootstrap, run_eval
+    from model.evaluation.metrics import evaluate_predictions_dir, paired_bootstrap
+    from model.evaluation.run import run_eval
 
     out_dir = Path(out_dir)
     raw = {}
@@ -223,8 +220,7 @@ def calibration_images(source: str | Path | None = None, frames: int = CALIBRATI
     bundled model's domain); an Echo-KITTI dataset root (``KITTI/training/image_02``) gives frames evenly
     spaced over its training sequences (``model.data.datasets.training_frames``); any other directory is a
     clip (the layout ``echotrack demo --clip`` reads) whose first ``frames`` frames are taken. A single clip
-    is one scene: on the bundle's affine-BatchNorm derivative, the demo clip's ranges gave the test set's
-    features a 52 % error, against 6 % from training frames (DEVELOPERS.md, "Sessions 30-31").
+    is one scene, and its ranges fit other scenes' features much worse than ranges from training frames do.
     """
     from echotrack.preprocess import read_image
 
@@ -265,8 +261,8 @@ def quantize_backbone(fp32_path: str | Path, int8_path: str | Path, calibration:
     """The backbone graph ``fp32_path`` quantized statically into ``int8_path``: QDQ, int8 weights per channel,
     uint8 activations whose ranges are measured on the ``calibration`` feeds (``method``: ``"percentile"``,
     each range the 0.001 to 99.999 percentile, or ``"minmax"``); its convolutions, ReLUs and residual
-    additions (``BACKBONE_INT8_OPS``). On the test set's frames the affine-BatchNorm model's features moved
-    5.8 % with percentile ranges and 6.9 % with min-max ones, both from 64 training frames."""
+    additions (``BACKBONE_INT8_OPS``). Percentile ranges, which ignore the rarest activations, move the
+    features less than min-max ones."""
     import onnx
     from onnxruntime.quantization import (
         CalibrationDataReader,

@@ -16,7 +16,8 @@ import json
 
 import numpy as np
 
-from bench import bench_engine, load_demo
+from bench.inputs import load_demo
+from bench.runners import bench_engine
 from echotrack.engine import Engine
 from echotrack.models import DEFAULT_DIR
 
