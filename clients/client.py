@@ -12,8 +12,11 @@
             for message in stream.end():     # the remaining results, then the "end" totals
                 print(message)
 
-Frames are encoded bytes (JPEG / PNG) or RGB uint8 arrays (encoded here as JPEG). Server errors come
-back as :class:`ServiceError` (HTTP) or as ``{"type": "error"}`` messages (stream; it goes on).
+Frames are encoded bytes (JPEG / PNG, sent as they are) or RGB uint8 arrays (encoded here as JPEG). Server
+errors come back as :class:`ServiceError` (HTTP) or as ``{"type": "error"}`` messages (stream; it goes on); a
+server that cannot be reached at all raises :class:`UnreachableError`. The messages are those of
+``echotrack.wire`` (docs/protocol.md); ``echotrack.wire.parse_server_message`` turns a received dict into
+its model.
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ from urllib.parse import urlencode
 import httpx
 import numpy as np
 
+from echotrack import wire
+
 
 class ServiceError(RuntimeError):
     """A 4xx / 5xx from the service: ``status``, ``code`` and the server's message."""
@@ -36,6 +41,21 @@ class ServiceError(RuntimeError):
     def __init__(self, status: int, code: str, message: str, retry_after_s: float | None = None) -> None:
         super().__init__(f"HTTP {status} {code}: {message}")
         self.status, self.code, self.message, self.retry_after_s = status, code, message, retry_after_s
+
+
+class UnreachableError(ConnectionError):
+    """No connection to the server could be made (refused, timed out, unknown host): ``url`` and ``reason``."""
+
+    def __init__(self, url: str, reason: str) -> None:
+        super().__init__(f"cannot reach {url}: {reason}")
+        self.url, self.reason = url, reason
+
+
+def _reason(exc: BaseException) -> str:
+    return str(exc) or type(exc).__name__
+
+
+CONNECT_ERRORS = (httpx.ConnectError, httpx.ConnectTimeout, OSError, TimeoutError)  # no connection made
 
 
 @dataclass
@@ -107,9 +127,9 @@ def _query_message(audio: str | Path | bytes | None = None, text: str | None = N
     if audio is not None and text is not None:
         raise ValueError("give the stream's query as audio or as text, not both")
     if text is not None:
-        return json.dumps({"type": "query", "text": text})
+        return wire.to_json(wire.QueryMessage(text=text))
     if audio is not None:
-        return json.dumps({"type": "query", "audio_b64": base64.b64encode(_audio_part(audio)[1]).decode()})
+        return wire.to_json(wire.QueryMessage(audio_b64=base64.b64encode(_audio_part(audio)[1]).decode()))
     return None
 
 
@@ -139,29 +159,35 @@ class EchoTrackClient:
     def close(self) -> None:
         self._http.close()
 
+    def _request(self, method: str, url: str, **kwargs: Any) -> httpx.Response:
+        try:
+            return self._http.request(method, url, **kwargs)
+        except CONNECT_ERRORS as exc:
+            raise UnreachableError(self.base_url, _reason(exc)) from None
+
     def health(self) -> dict:
-        return _check(self._http.get("/healthz")).json()
+        return _check(self._request("GET", "/healthz")).json()
 
     def ready(self) -> bool:
-        return self._http.get("/readyz").status_code == 200
+        return self._request("GET", "/readyz").status_code == 200
 
     def model(self) -> dict:
-        return _check(self._http.get("/v1/model")).json()
+        return _check(self._request("GET", "/v1/model")).json()
 
     def metrics(self) -> str:
-        return _check(self._http.get("/metrics")).text
+        return _check(self._request("GET", "/metrics")).text
 
     def create_query(self, audio: str | Path | bytes) -> QueryInfo:
         """Upload a spoken query (a path or the file's bytes)."""
-        r = _check(self._http.post("/v1/queries", files={"audio": _audio_part(audio)}))
+        r = _check(self._request("POST", "/v1/queries", files={"audio": _audio_part(audio)}))
         return QueryInfo.from_json(r.json())
 
     def create_text_query(self, text: str) -> QueryInfo:
         """Create a written query (for a model trained in text mode; ``duration_s`` is None)."""
-        return QueryInfo.from_json(_check(self._http.post("/v1/queries", data={"text": text})).json())
+        return QueryInfo.from_json(_check(self._request("POST", "/v1/queries", data={"text": text})).json())
 
     def delete_query(self, query_id: str) -> None:
-        _check(self._http.delete(f"/v1/queries/{query_id}"))
+        _check(self._request("DELETE", f"/v1/queries/{query_id}"))
 
     def track_video(self, video: str | Path, audio: str | Path | bytes | None = None, query_id: str | None = None,
                     format: str = "json", text: str | None = None) -> dict | str:
@@ -175,7 +201,7 @@ class EchoTrackClient:
             files: dict[str, Any] = {"video": (path.name, f, "application/octet-stream")}
             if audio is not None:
                 files["audio"] = _audio_part(audio)
-            r = _check(self._http.post("/v1/track", files=files, params={"format": format}, data=form or None))
+            r = _check(self._request("POST", "/v1/track", files=files, params={"format": format}, data=form or None))
         return r.text if format == "mot" else r.json()
 
     def stream(self, query_ids: Iterable[str] = (), audio: str | Path | bytes | None = None,
@@ -193,6 +219,8 @@ class EchoTrackClient:
                          open_timeout=open_timeout_s, max_size=None).__enter__()  # Stream closes it
         except InvalidStatus as exc:
             raise _refused(exc) from None
+        except CONNECT_ERRORS as exc:
+            raise UnreachableError(self.base_url, _reason(exc)) from None
         try:
             return Stream(ws, query_message)
         except BaseException:  # e.g. the in-band query was refused: do not leave the stream open
@@ -232,17 +260,17 @@ class Stream:
         self._ws.send(json.dumps(message))
 
     def add_query(self, query_id: str) -> None:
-        self.send_control({"type": "add_query", "query_id": query_id})
+        self._ws.send(wire.to_json(wire.AddQuery(query_id=query_id)))
 
     def remove_query(self, query_id: str) -> None:
-        self.send_control({"type": "remove_query", "query_id": query_id})
+        self._ws.send(wire.to_json(wire.RemoveQuery(query_id=query_id)))
 
     def receive(self, timeout_s: float | None = None) -> dict:
         return json.loads(self._ws.recv(timeout=timeout_s))
 
     def end(self, timeout_s: float | None = 60.0) -> Iterator[dict]:
         """Send ``end``; yields the remaining messages, the last being ``{"type": "end", ...}``."""
-        self.send_control({"type": "end"})
+        self._ws.send(wire.to_json(wire.End()))
         while True:
             message = self.receive(timeout_s)
             yield message
@@ -272,21 +300,27 @@ class AsyncEchoTrackClient:
     async def close(self) -> None:
         await self._http.aclose()
 
+    async def _request(self, method: str, url: str, **kwargs: Any) -> httpx.Response:
+        try:
+            return await self._http.request(method, url, **kwargs)
+        except CONNECT_ERRORS as exc:
+            raise UnreachableError(self.base_url, _reason(exc)) from None
+
     async def health(self) -> dict:
-        return _check(await self._http.get("/healthz")).json()
+        return _check(await self._request("GET", "/healthz")).json()
 
     async def model(self) -> dict:
-        return _check(await self._http.get("/v1/model")).json()
+        return _check(await self._request("GET", "/v1/model")).json()
 
     async def create_query(self, audio: str | Path | bytes) -> QueryInfo:
-        r = _check(await self._http.post("/v1/queries", files={"audio": _audio_part(audio)}))
+        r = _check(await self._request("POST", "/v1/queries", files={"audio": _audio_part(audio)}))
         return QueryInfo.from_json(r.json())
 
     async def create_text_query(self, text: str) -> QueryInfo:
-        return QueryInfo.from_json(_check(await self._http.post("/v1/queries", data={"text": text})).json())
+        return QueryInfo.from_json(_check(await self._request("POST", "/v1/queries", data={"text": text})).json())
 
     async def delete_query(self, query_id: str) -> None:
-        _check(await self._http.delete(f"/v1/queries/{query_id}"))
+        _check(await self._request("DELETE", f"/v1/queries/{query_id}"))
 
     async def stream(self, query_ids: Iterable[str] = (), audio: str | Path | bytes | None = None,
                      open_timeout_s: float = 10.0, text: str | None = None) -> AsyncStream:
@@ -300,6 +334,8 @@ class AsyncEchoTrackClient:
                                open_timeout=open_timeout_s, max_size=None)
         except InvalidStatus as exc:
             raise _refused(exc) from None
+        except CONNECT_ERRORS as exc:
+            raise UnreachableError(self.base_url, _reason(exc)) from None
         stream = AsyncStream(ws)
         try:
             await stream._setup(query_message)
@@ -344,7 +380,7 @@ class AsyncStream:
         return json.loads(await self._ws.recv())
 
     async def end(self) -> AsyncIterator[dict]:
-        await self.send_control({"type": "end"})
+        await self._ws.send(wire.to_json(wire.End()))
         while True:
             message = await self.receive()
             yield message

@@ -27,7 +27,8 @@ from typing import BinaryIO
 import numpy as np
 import soundfile as sf
 
-__all__ = ["AudioError", "load_audio", "resample", "duration_s", "check_duration"]
+__all__ = ["AudioError", "AudioEmptyError", "AudioDecodeError", "AudioDurationError", "load_audio", "resample",
+           "duration_s", "check_duration"]
 
 # Filter design: resampy's "kaiser_best" (64 zero crossings either side, Kaiser beta 14.77, cut-off at
 # 0.9476 of the lower Nyquist frequency). Resampling 44.1 kHz to 16 kHz, the pass band is flat to 0.1 %
@@ -41,7 +42,28 @@ _MAX_REDUCED_RATE = 2000
 
 
 class AudioError(ValueError):
-    """The audio input cannot be used: empty, undecodable, silent of samples or non-finite."""
+    """The audio input cannot be used: empty, undecodable, silent of samples or non-finite. ``code`` names
+    the problem for the service's error responses; the subclasses below narrow it."""
+
+    code = "audio_invalid"
+
+
+class AudioEmptyError(AudioError):
+    """The input has no bytes at all."""
+
+    code = "audio_empty"
+
+
+class AudioDecodeError(AudioError):
+    """soundfile cannot decode the input (not audio, or a codec it does not know)."""
+
+    code = "audio_decode"
+
+
+class AudioDurationError(AudioError):
+    """The decoded audio is shorter or longer than the bounds checked (:func:`check_duration`)."""
+
+    code = "audio_duration"
 
 
 class AudioFileNotFoundError(AudioError, FileNotFoundError):
@@ -66,7 +88,7 @@ def load_audio(source: str | Path | bytes | bytearray | BinaryIO, target_rate: i
         wave, rate = sf.read(io.BytesIO(data), dtype="float32", always_2d=True)
     except (sf.SoundFileError, RuntimeError, TypeError, ValueError, EOFError) as exc:
         reason = getattr(exc, "error_string", None) or str(exc)  # libsndfile's own words, if any
-        raise AudioError(f"could not decode audio from {name}: {reason}") from None
+        raise AudioDecodeError(f"could not decode audio from {name}: {reason}") from None
     # wave: [S, C]
     if wave.shape[0] == 0 or wave.shape[1] == 0:
         raise AudioError(f"audio from {name} has zero samples")
@@ -99,7 +121,7 @@ def _read_bytes(source: str | Path | bytes | bytearray | BinaryIO) -> tuple[str,
     else:
         raise AudioError(f"audio source must be a path, bytes or a binary file object, got {type(source)}")
     if not data:
-        raise AudioError(f"audio from {name} is empty (0 bytes)")
+        raise AudioEmptyError(f"audio from {name} is empty (0 bytes)")
     return name, data
 
 
@@ -163,9 +185,10 @@ def duration_s(wave: np.ndarray, rate: int) -> float:
 def check_duration(
     wave: np.ndarray, rate: int, min_s: float | None = None, max_s: float | None = None
 ) -> None:
-    """Raise :class:`AudioError` unless ``min_s <= duration <= max_s`` (a ``None`` bound is not checked)."""
+    """Raise :class:`AudioDurationError` unless ``min_s <= duration <= max_s`` (a ``None`` bound is not
+    checked)."""
     seconds = duration_s(wave, rate)
     if min_s is not None and seconds < min_s:
-        raise AudioError(f"audio is {seconds:.3f} s long, shorter than the minimum of {min_s} s")
+        raise AudioDurationError(f"audio is {seconds:.3f} s long, shorter than the minimum of {min_s} s")
     if max_s is not None and seconds > max_s:
-        raise AudioError(f"audio is {seconds:.3f} s long, longer than the maximum of {max_s} s")
+        raise AudioDurationError(f"audio is {seconds:.3f} s long, longer than the maximum of {max_s} s")

@@ -1,6 +1,7 @@
-"""``echotrack demo``: the bundled model on the bundled short Echo-Synth clip with its spoken query (a
-model trained in text mode gets the clip's sentence instead); writes an annotated MP4 and the tracks
-JSON and says where they are. Torch-free (ONNX Runtime).
+"""The demo clip: the bundled short Echo-Synth clip with its spoken query (a model trained in text mode gets
+the clip's sentence instead), found on disk and tracked with the torch-free engine. ``echotrack demo``
+(``echotrack/cli/demo.py``) draws the tracks onto an MP4 and writes ``tracks.json`` (the wire format's
+:class:`echotrack.wire.TracksFile`).
 
 A clip directory is either the demo layout (``frames/*.png``, ``query.wav`` (or .flac / .ogg / .mp3),
 optional ``query.txt`` with the sentence) or an Echo-Synth / Echo-KITTI root, of which the first video
@@ -10,16 +11,24 @@ and its first spoken expression are used.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from echotrack import wire
 from echotrack.audio import load_audio
+from echotrack.engine import Engine
+from echotrack.models import DEFAULT_DIR, resolve_model_dir
 from echotrack.preprocess import read_image
-from service.deps import tracks_json
 
 AUDIO_SUFFIXES = (".wav", ".flac", ".ogg", ".mp3")
 FRAME_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
+SAMPLE_RATE_HZ = 16000
 
 
 @dataclass
@@ -30,17 +39,17 @@ class DemoClip:
 
 
 @dataclass
-class DemoResult:
-    video_path: Path
-    tracks_path: Path
-    num_frames: int
-    sentence: str
+class TrackedFrame:
+    """One frame of a clip and the tracks of its query."""
+
+    index: int
+    path: Path
+    rgb: np.ndarray  # [h, w, 3] uint8
+    tracks: list[wire.Track]
 
 
 def default_clip_dir() -> Path:
-    from echotrack.models import DEFAULT_DIR
-
-    return Path(DEFAULT_DIR) / "demo"
+    return DEFAULT_DIR / "demo"
 
 
 def find_clip(clip_dir: str | Path) -> DemoClip:
@@ -72,36 +81,47 @@ def find_clip(clip_dir: str | Path) -> DemoClip:
     return DemoClip(frames, audio[0], sentence)
 
 
-def run_demo(model_dir: str | Path | None = None, clip_dir: str | Path | None = None,
-             out_dir: str | Path = "echotrack-demo", engine: Any = None, threads: int = 2,
-             fps: float = 10.0) -> DemoResult:
-    """Track the clip's referred objects; write ``demo.mp4`` (tracks drawn) and ``tracks.json``."""
-    from clients.render import VideoWriter, draw_tracks
+def load_engine(model_dir: str | Path | None = None, threads: int = 2) -> Engine:
+    """The engine of an exported model directory (None: the bundled model)."""
+    return Engine(resolve_model_dir(model_dir), threads=threads)
 
-    clip = find_clip(clip_dir if clip_dir is not None else default_clip_dir())
-    if engine is None:
-        from echotrack.engine import Engine
-        from service.app import resolve_model_dir
 
-        engine = Engine(resolve_model_dir(model_dir), threads=threads)
-    if getattr(engine, "query_kind", "hubert") == "text":  # a model trained on written queries
-        query = engine.encode_text(clip.sentence)
-    else:
-        query = engine.encode_query(load_audio(clip.audio_path, 16000))
-    session = engine.new_stream()
-    session.add_query("query", query)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    video_path, tracks_path = out / "demo.mp4", out / "tracks.json"
-    frames_out = []
-    with VideoWriter(video_path, fps) as writer:
-        for index, path in enumerate(clip.frame_paths):
+@dataclass
+class ClipTracking:
+    """A clip's query encoded by ``engine``; iterating tracks the frames one by one (:class:`TrackedFrame`)
+    and records them, so that :meth:`tracks_file` is the clip's ``tracks.json`` afterwards. The query's key
+    is the id the service gives the same query (:func:`echotrack.wire.query_id_of`), so the file has the keys
+    ``echotrack-client`` writes for the clip's frames and query."""
+
+    clip: DemoClip
+    engine: Any
+    query: wire.QueryRecord = field(init=False)
+    frames: list[wire.FrameRecord] = field(init=False, default_factory=list)
+
+    def __post_init__(self) -> None:
+        if getattr(self.engine, "query_kind", "hubert") == "text":  # a model trained on written queries
+            data = self.clip.sentence.encode("utf-8")
+            self._encoded = self.engine.encode_text(self.clip.sentence)
+            kind, audio = "text", None
+        else:
+            data = self.clip.audio_path.read_bytes()
+            self._encoded = self.engine.encode_query(load_audio(data, SAMPLE_RATE_HZ))
+            kind, audio = "audio", str(self.clip.audio_path)
+        duration = self._encoded.duration_s
+        self.query = wire.QueryRecord(query_id=wire.query_id_of(kind, data), kind=kind,
+                                      sentence=self.clip.sentence or None, audio=audio,
+                                      duration_s=None if duration is None else round(float(duration), 4))
+
+    def __iter__(self) -> Iterator[TrackedFrame]:
+        session = self.engine.new_stream()
+        session.add_query(self.query.query_id, self._encoded)
+        self.frames.clear()
+        for index, path in enumerate(self.clip.frame_paths):
             rgb = read_image(path)
             result = session.step(rgb)
-            tracks = tracks_json(result.results.get("query", []), (rgb.shape[1], rgb.shape[0]))
-            frames_out.append({"frame": index, "file": path.name, "tracks": tracks})
-            writer.write(draw_tracks(rgb, {"query": tracks}, caption=clip.sentence or None))
-    duration_s = None if query.duration_s is None else round(float(query.duration_s), 3)  # None: text query
-    tracks_path.write_text(json.dumps({"sentence": clip.sentence, "audio": str(clip.audio_path),
-                                       "duration_s": duration_s, "frames": frames_out}, indent=1))
-    return DemoResult(video_path, tracks_path, len(frames_out), clip.sentence)
+            tracks = wire.tracks_in_pixels(result.results.get(self.query.query_id, []), (rgb.shape[1], rgb.shape[0]))
+            self.frames.append(wire.FrameRecord(frame=index, file=path.name, results={self.query.query_id: tracks}))
+            yield TrackedFrame(index, path, rgb, tracks)
+
+    def tracks_file(self) -> wire.TracksFile:
+        return wire.TracksFile(queries=[self.query], frames=list(self.frames))

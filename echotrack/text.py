@@ -16,7 +16,16 @@ TOKENIZER_KIND = "byte"  # the name in the exported manifest: {"kind": "byte", "
 
 
 class TextError(ValueError):
-    """A written query that cannot be used; the message says why."""
+    """A written query that cannot be used; the message says why, ``code`` names the problem for the
+    service's error responses."""
+
+    code = "text_invalid"
+
+
+class TextEmptyError(TextError):
+    """A written query with no character but spaces."""
+
+    code = "text_empty"
 
 
 def encode(sentence: str, max_tokens: int) -> list[int]:
@@ -31,5 +40,5 @@ def check_sentence(sentence: object) -> str:
     if not isinstance(sentence, str):
         raise TextError(f"the text query must be a string, got {type(sentence).__name__}")
     if not sentence.strip():
-        raise TextError("the text query is empty (expected a sentence such as 'the red cars turning left')")
+        raise TextEmptyError("the text query is empty (expected a sentence such as 'the red cars turning left')")
     return sentence

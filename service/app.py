@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import logging
 from contextlib import asynccontextmanager
-from pathlib import Path
 from typing import Any
 
 import anyio
@@ -15,7 +14,9 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.types import ASGIApp, Receive, Scope, Send
 
+from echotrack.models import resolve_model_dir
 from service.deps import make_encoder
+from service.docs import add_docs
 from service.limits import BodySizeLimit, ServiceError, StreamSlots
 from service.metrics import ServiceMetrics
 from service.routers import health, model, queries, stream, track
@@ -26,26 +27,8 @@ log = logging.getLogger("echotrack.service")
 
 DESCRIPTION = """Auditory referring multi-object tracking: upload a spoken query (or, to a model trained in
 text mode, a written one: `GET /v1/model` says which), stream frames, get back the boxes and track IDs of
-exactly the objects the sentence refers to. The WebSocket protocol of `/v1/stream` is described in the
-README and in `service/routers/stream.py`."""
-
-
-def resolve_model_dir(model_dir: str | Path | None) -> Path:
-    """The exported model directory (``manifest.json`` + graphs); None -> the bundled default."""
-    if model_dir is None:
-        from echotrack.models import DEFAULT_DIR
-
-        path = Path(DEFAULT_DIR)
-        if not (path / "manifest.json").is_file():
-            raise FileNotFoundError(
-                f"the bundled default model is missing ({path / 'manifest.json'}); export one with "
-                "`echotrack export` and pass --model DIR (or set ECHOTRACK_MODEL_DIR)"
-            )
-        return path
-    path = Path(model_dir)
-    if not (path / "manifest.json").is_file():
-        raise FileNotFoundError(f"model directory {path} has no manifest.json (expected an `echotrack export` output)")
-    return path
+exactly the objects the sentence refers to. The WebSocket protocol of `/v1/stream` is described in
+`docs/protocol.md` (its JSON Schema: `docs/protocol.schema.json`)."""
 
 
 def load_engine(settings: Settings) -> Any:
@@ -99,7 +82,8 @@ def create_app(settings: Settings | None = None, engine: Any = None) -> FastAPI:
                 app.state.engine = None
                 app.state.store = None
 
-    app = FastAPI(title="EchoTrack", version="0.1.0", description=DESCRIPTION, lifespan=lifespan)
+    app = FastAPI(title="EchoTrack", version="0.1.0", description=DESCRIPTION, lifespan=lifespan, docs_url=None,
+                  redoc_url=None)  # the docs pages load their assets from the service: add_docs
     app.state.settings = settings
     app.state.metrics = ServiceMetrics()
     app.state.slots = StreamSlots(settings.max_streams)
@@ -120,6 +104,7 @@ def create_app(settings: Settings | None = None, engine: Any = None) -> FastAPI:
 
     for router in (health.router, model.router, queries.router, track.router, stream.router):
         app.include_router(router)
+    add_docs(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_upload_bytes)
     app.add_middleware(_RequestMetrics, metrics=app.state.metrics)
     return app

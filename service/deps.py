@@ -1,19 +1,17 @@
 """Shared pieces of the routers: dependencies (settings, engine, store, metrics, API key), the
-query encoder (audio or text, as the model was trained) and its error mapping, and the JSON form of
-referred tracks."""
+query encoder (audio or text, as the model was trained) and its error mapping. The JSON form of referred
+tracks is the wire format's (``echotrack.wire.tracks_in_pixels``)."""
 
 from __future__ import annotations
 
 import hmac
 from typing import Any
 
-import numpy as np
 from fastapi import Request
 from starlette.requests import HTTPConnection
 
-from echotrack.audio import AudioError, check_duration, load_audio
+from echotrack.audio import check_duration, load_audio
 from echotrack.text import TextError, check_sentence
-from echotrack.tracking import ReferredTrack, box_cxcywh_to_xyxy_px
 from service.limits import ServiceError
 from service.metrics import ServiceMetrics
 from service.settings import Settings
@@ -26,6 +24,8 @@ QUERY_KIND_OF_MODEL = {"hubert": "audio", "text": "text"}  # query_encoder.kind 
 
 class QueryKindError(ValueError):
     """An audio query for a model trained on written queries, or text for one trained on speech."""
+
+    code = "wrong_query_kind"
 
 
 def model_query_kind(engine: Any) -> str:
@@ -104,33 +104,16 @@ def make_encoder(engine: Any, settings: Settings):
     return encode
 
 
+QUERY_ERROR_STATUS = {"audio_decode": 415}  # every other query problem is a 422
+
+
 def query_service_error(exc: Exception, field: str = "audio") -> ServiceError:
-    """An ``AudioError`` / ``TextError`` / :class:`QueryKindError` / engine ``ValueError`` as a 4xx naming
-    the field and the problem."""
+    """A query's error as a 4xx naming the field and the problem. The code is the error's own ``code``
+    (``AudioError``, ``TextError``, :class:`QueryKindError` and the engine's ``QueryError`` carry one);
+    ``query_invalid`` for any other ``ValueError``."""
+    code = getattr(exc, "code", None)
+    code = code if isinstance(code, str) else "query_invalid"
     message = f"{field}: {exc}"
-    if isinstance(exc, QueryKindError):
-        return ServiceError(422, "wrong_query_kind", message)
-    if isinstance(exc, TextError):
-        return ServiceError(422, "text_empty" if "empty" in str(exc) else "text_invalid", message)
-    text = str(exc)
-    if isinstance(exc, AudioError):
-        if "empty" in text:
-            return ServiceError(422, "audio_empty", message)
-        if "could not decode" in text:
-            return ServiceError(415, "audio_decode", f"{message} (supported: {SUPPORTED_AUDIO})")
-        if "shorter" in text or "longer" in text:
-            return ServiceError(422, "audio_duration", message)
-        return ServiceError(422, "audio_invalid", message)
-    return ServiceError(422, "query_invalid", message)
-
-
-def tracks_json(tracks: list[ReferredTrack], image_wh: tuple[int, int]) -> list[dict[str, Any]]:
-    """Referred tracks of one query in one frame, boxes in pixels of the frame as sent."""
-    if not tracks:
-        return []
-    boxes = box_cxcywh_to_xyxy_px(np.stack([t.box_cxcywh for t in tracks]), image_wh)  # [T, 4]
-    return [
-        {"track_id": int(t.track_id), "box_xyxy": [round(float(v), 2) for v in box],
-         "score": round(float(t.score), 4), "refer_score": round(float(t.refer_score), 4)}
-        for t, box in zip(tracks, boxes)
-    ]
+    if code == "audio_decode":
+        message += f" (supported: {SUPPORTED_AUDIO})"
+    return ServiceError(QUERY_ERROR_STATUS.get(code, 422), code, message)

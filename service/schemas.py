@@ -1,11 +1,14 @@
-"""Request and response bodies of the HTTP API, and the WebSocket messages (documented in the
-OpenAPI schema at /docs and in the README)."""
+"""Request and response bodies of the HTTP API (documented in the OpenAPI schema at /docs). A track is the
+wire format's :class:`echotrack.wire.Track`; the WebSocket messages are in ``echotrack.wire`` too
+(docs/protocol.md)."""
 
 from __future__ import annotations
 
 from typing import Literal
 
 from pydantic import BaseModel, Field
+
+from echotrack.wire import Track
 
 
 class ErrorBody(BaseModel):
@@ -24,16 +27,9 @@ class QueryCreated(BaseModel):
     duration_s: float | None = Field(description="seconds of a spoken query; null for a written one")
 
 
-class TrackOut(BaseModel):
-    track_id: int
-    box_xyxy: list[float] = Field(description="[x0, y0, x1, y1] in pixels of the frame as sent")
-    score: float
-    refer_score: float
-
-
 class FrameTracks(BaseModel):
     frame: int = Field(description="0-based frame index")
-    tracks: list[TrackOut]
+    tracks: list[Track]
 
 
 class VideoTracks(BaseModel):
@@ -61,20 +57,3 @@ class ModelInfo(BaseModel):
 
 class Status(BaseModel):
     status: str
-
-
-# ---- WebSocket messages (server -> client), for documentation and the client library --------------
-class TracksMessage(BaseModel):
-    type: Literal["tracks"] = "tracks"
-    frame: int
-    results: dict[str, list[TrackOut]]
-    latency_ms: float = Field(description="from the frame's arrival to this message, in the server")
-    timings_ms: dict[str, float] = Field(description="engine stages: preprocess, backbone, fusion, decoder, lifecycle")
-    dropped: list[int] = Field(description="frames overwritten by newer ones since the last message (backpressure)")
-
-
-class StreamErrorMessage(BaseModel):
-    type: Literal["error"] = "error"
-    frame: int | None
-    code: str
-    message: str

@@ -12,7 +12,6 @@ truth; the LRU only caches it). Without a store directory an id lives in its wor
 
 from __future__ import annotations
 
-import hashlib
 import os
 import re
 import tempfile
@@ -22,8 +21,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from echotrack.wire import QUERY_KINDS, query_id_of
+
 _ID_RE = re.compile(r"^[0-9a-f]{64}$")
-KINDS = ("audio", "text")  # what a query's bytes are; the suffix of its file in the store directory
+KINDS = QUERY_KINDS  # what a query's bytes are; the suffix of its file in the store directory
 
 
 class UnknownQueryError(KeyError):
@@ -38,10 +39,9 @@ class UnknownQueryError(KeyError):
 
 
 def content_id(kind: str, data: bytes) -> str:
-    """The id of a query of ``kind`` (``"audio"`` or ``"text"``): hex sha256 of the kind, a NUL byte, ``data``."""
-    if kind not in KINDS:
-        raise ValueError(f"query kind must be one of {list(KINDS)}, got {kind!r}")
-    return hashlib.sha256(kind.encode() + b"\0" + data).hexdigest()
+    """The id of a query of ``kind`` (``"audio"`` or ``"text"``): hex sha256 of the kind, a NUL byte, ``data``
+    (the wire format's :func:`echotrack.wire.query_id_of`)."""
+    return query_id_of(kind, data)
 
 
 class QueryStore:

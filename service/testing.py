@@ -7,7 +7,9 @@ A spoken query "refers to" one colour: channel ``(round(10 * duration_s) - 10) %
 ``FakeEngine(query_kind="text")``) to the first colour word in it, or to nothing. In each
 frame the referred object is the bounding box of the pixels that are saturated in that channel
 (> 200) and dark in the other two (< 80); it keeps its track ID while it stays visible, and a new
-one comes from the stream's ID counter when it reappears. ``delay_s`` makes each step that slow.
+one comes from the stream's ID counter when it reappears. ``delay_s`` makes each step that slow;
+``grow`` widens each box by that share of its size on every side (a box near the frame's edge then reaches
+beyond it, as a real model's boxes can).
 """
 
 from __future__ import annotations
@@ -63,8 +65,9 @@ def text_channel(sentence: str) -> int:
 
 
 class FakeStreamSession:
-    def __init__(self, delay_s: float) -> None:
+    def __init__(self, delay_s: float, grow: float = 0.0) -> None:
         self._delay_s = delay_s
+        self._grow = grow
         self._queries: dict[str, EncodedQuery] = {}
         self._live: dict[str, int] = {}  # query key -> track id seen in the previous frame
         self._ids = itertools.count(1)
@@ -107,8 +110,9 @@ class FakeStreamSession:
                 continue
             ys, xs = np.nonzero(mask)
             x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
-            box = np.array([(x0 + x1) / 2 / width, (y0 + y1) / 2 / height, (x1 - x0) / width, (y1 - y0) / height],
-                           dtype=np.float32)
+            scale = 1 + 2 * self._grow
+            box = np.array([(x0 + x1) / 2 / width, (y0 + y1) / 2 / height, scale * (x1 - x0) / width,
+                            scale * (y1 - y0) / height], dtype=np.float32)
             track_id = self._live.get(key) or next(self._ids)
             self._live[key] = track_id
             results[key] = [ReferredTrack(track_id, box, 0.9, 0.8)]
@@ -123,7 +127,7 @@ class FakeEngine:
     """Same interface as ``echotrack.engine.Engine``; ``query_kind="text"`` makes a text-mode model."""
 
     def __init__(self, config: EchoTrackConfig | None = None, delay_s: float = 0.0,
-                 query_kind: str | None = None) -> None:
+                 query_kind: str | None = None, grow: float = 0.0) -> None:
         config = config if config is not None else load_config("tiny")
         if query_kind is not None:
             config = config.replace(**{"query_encoder.kind": query_kind})
@@ -133,6 +137,7 @@ class FakeEngine:
                           if self.query_kind == "text" else None)
         self.manifest = {"format": "fake", "config": self.config.to_dict(), "graphs": {}}
         self.delay_s = delay_s
+        self.grow = grow
 
     def encode_query(self, waveform_16k: np.ndarray) -> EncodedQuery:
         if self.query_kind != "hubert":
@@ -156,7 +161,7 @@ class FakeEngine:
                             np.zeros((1, num_tokens), bool), None)
 
     def new_stream(self) -> FakeStreamSession:
-        return FakeStreamSession(self.delay_s)
+        return FakeStreamSession(self.delay_s, self.grow)
 
 
 def free_port(host: str = "127.0.0.1") -> int:

@@ -22,3 +22,20 @@ def resolve_weights(weights: str | Path | None) -> Path:
     if not path.exists():
         raise FileNotFoundError(f"weights not found: {path}")
     return path
+
+
+def resolve_model_dir(model_dir: str | Path | None) -> Path:
+    """The exported model directory (``manifest.json`` + graphs) that ``serve`` and ``demo`` run; None -> the
+    bundled default. ``FileNotFoundError`` naming what is missing otherwise."""
+    if model_dir is None:
+        path = DEFAULT_DIR
+        if not (path / "manifest.json").is_file():
+            raise FileNotFoundError(
+                f"the bundled default model is missing ({path / 'manifest.json'}); export one with "
+                "`echotrack export` and pass --model DIR (or set ECHOTRACK_MODEL_DIR)"
+            )
+        return path
+    path = Path(model_dir)
+    if not (path / "manifest.json").is_file():
+        raise FileNotFoundError(f"model directory {path} has no manifest.json (expected an `echotrack export` output)")
+    return path

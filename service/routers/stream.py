@@ -1,20 +1,12 @@
 """``WS /v1/stream``: live frames in, referred tracks out, with backpressure.
 
-Protocol (client -> server):
-
-- binary message: one encoded frame (JPEG or PNG). Frames are numbered 0, 1, ... in arrival order.
-- text message: a JSON control object
-  ``{"type": "add_query", "query_id": ...}``, ``{"type": "remove_query", "query_id": ...}``,
-  ``{"type": "query", "audio_b64": ...}`` (the spoken query itself, base64 of the audio file) or, for a
-  model trained in text mode, ``{"type": "query", "text": ...}`` (the written query; exactly one of the
-  two fields): stored like ``POST /v1/queries``, so the stream needs nothing from any other worker;
-  ``{"type": "reset"}`` (forget the tracks, keep the queries) and ``{"type": "end"}``.
-
-Server -> client: ``ready`` (after the ``query_id`` parameters are resolved), ``query_added``
-(``query_id``, ``duration_s``: null for a written query), ``query_removed``, ``tracks`` (one per processed
-frame: ``frame``, ``results`` by query id, ``latency_ms``, ``timings_ms``, ``dropped``), ``error``
-(``frame`` or null, ``code``, ``message``; the stream goes on) and ``end`` (totals; then the server closes
-with 1000). A query of the kind the model was not trained on gets ``error`` ``wrong_query_kind``.
+The protocol is docs/protocol.md; its messages are the models of ``echotrack.wire``, through which this
+module parses what the client sends (:func:`echotrack.wire.parse_client_message`) and builds what it sends
+back. In short: binary messages are encoded frames (JPEG or PNG), numbered 0, 1, ... in arrival order;
+text messages are JSON control objects (``add_query``, ``remove_query``, ``query`` with the spoken or
+written query in-band, ``reset``, ``end``). The server answers ``ready``, ``query_added``,
+``query_removed``, one ``tracks`` per processed frame, ``error`` (the stream goes on), ``reset`` and
+``end`` (totals; then it closes with 1000).
 
 Backpressure: a reader task receives messages as fast as they come; it keeps only the newest pending
 frame and a frame it overwrites is reported in the next ``dropped`` list, so memory never grows
@@ -36,16 +28,19 @@ from typing import Any
 
 import anyio
 from fastapi import APIRouter, WebSocket
+from pydantic import BaseModel
 from starlette.websockets import WebSocketDisconnect
 
+from echotrack import wire
 from echotrack.preprocess import ImageError, decode_image
-from service.deps import api_key_ok, query_service_error, text_bytes, tracks_json
+from service.deps import api_key_ok, query_service_error, text_bytes
 from service.limits import ServiceError, check_frame_bytes
 from service.store import UnknownQueryError
 
 log = logging.getLogger("echotrack.service")
 router = APIRouter(tags=["stream"])
-CONTROL_TYPES = ("add_query", "remove_query", "query", "reset", "end")
+CONTROL_TYPES = wire.CLIENT_MESSAGE_TYPES
+READY = {"type": "_ready"}  # queued by the server itself: send ``ready`` once the URL's queries are in
 
 
 async def deny(websocket: WebSocket, error: ServiceError, close_code: int) -> None:
@@ -55,8 +50,7 @@ async def deny(websocket: WebSocket, error: ServiceError, close_code: int) -> No
         await websocket.send_denial_response(error.response())
         return
     await websocket.accept()
-    await websocket.send_text(json.dumps({"type": "error", "frame": None, "code": error.code,
-                                          "message": error.message}))
+    await websocket.send_text(wire.to_json(wire.ErrorMessage(frame=None, code=error.code, message=error.message)))
     await websocket.close(code=close_code, reason=error.code)
 
 
@@ -110,8 +104,8 @@ class StreamHandler:
 
     async def run(self, initial_query_ids: list[str]) -> None:
         for query_id in initial_query_ids:
-            self.controls.append({"type": "add_query", "query_id": query_id})
-        self.controls.append({"type": "_ready"})
+            self.controls.append(wire.AddQuery(query_id=query_id).model_dump())
+        self.controls.append(READY)
         self.wake.set()
         async with anyio.create_task_group() as tg:
             tg.start_soon(self._processor)
@@ -192,71 +186,72 @@ class StreamHandler:
                     dropped, self.dropped = self.dropped, []
                     await self._frame(item, dropped)
             if self.ended:
-                await self._send({"type": "end", "frames": self.next_frame, "processed": self.processed,
-                                  "dropped": self.total_dropped})
+                await self._send(wire.EndMessage(frames=self.next_frame, processed=self.processed,
+                                                 dropped=self.total_dropped))
                 await self._close(1000, "end")
                 return
 
-    async def _control(self, message: dict) -> None:
-        kind = message["type"]
-        if kind == "_ready":
-            await self._send({"type": "ready", "query_ids": self.session.query_keys,
-                              "max_queries": self.settings.max_queries_per_stream})
-        elif kind == "add_query":
-            query_id = message.get("query_id")
-            if not isinstance(query_id, str):
-                await self._error(None, "bad_message", "add_query needs a string field 'query_id'")
+    async def _control(self, raw: dict) -> None:
+        if raw is READY:
+            await self._send(wire.Ready(query_ids=self.session.query_keys,
+                                        max_queries=self.settings.max_queries_per_stream))
+            return
+        try:
+            message = wire.parse_client_message(raw)
+        except wire.MessageError as exc:
+            await self._error(None, "bad_message", str(exc))
+            return
+        if isinstance(message, wire.AddQuery):
+            await self._add_stored(message.query_id)
+        elif isinstance(message, wire.RemoveQuery):
+            if message.query_id not in self.session.query_keys:
+                await self._error(None, "unknown_query", f"query_id {message.query_id!r} is not on this stream")
                 return
-            try:
-                query = await anyio.to_thread.run_sync(self.store.get, query_id)
-            except UnknownQueryError as exc:
-                await self._error(None, "unknown_query", str(exc))
-                return
-            except ValueError as exc:
-                err = query_service_error(exc, f"query {query_id}")
-                await self._error(None, err.code, err.message)
-                return
-            await self._add(query_id, query)
-        elif kind == "remove_query":
-            query_id = message.get("query_id")
-            if query_id not in self.session.query_keys:
-                await self._error(None, "unknown_query", f"query_id {query_id!r} is not on this stream")
-                return
-            self.session.remove_query(query_id)
-            await self._send({"type": "query_removed", "query_id": query_id})
-        elif kind == "query":
-            parsed = self._query_payload(message)
-            if isinstance(parsed, str):
-                await self._error(None, "bad_message", parsed)
-                return
-            field, data, query_kind = parsed
-            try:
-                query_id, query = await anyio.to_thread.run_sync(self.store.put, data, query_kind)
-            except ValueError as exc:
-                err = query_service_error(exc, field)
-                await self._error(None, err.code, err.message)
-                return
-            await self._add(query_id, query)
-        elif kind == "reset":
+            self.session.remove_query(message.query_id)
+            await self._send(wire.QueryRemoved(query_id=message.query_id))
+        elif isinstance(message, wire.QueryMessage):
+            await self._add_in_band(message)
+        elif isinstance(message, wire.Reset):
             self.session.reset()
-            await self._send({"type": "reset"})
+            await self._send(wire.ResetDone())
+
+    async def _add_stored(self, query_id: str) -> None:
+        try:
+            query = await anyio.to_thread.run_sync(self.store.get, query_id)
+        except UnknownQueryError as exc:
+            await self._error(None, "unknown_query", str(exc))
+            return
+        except ValueError as exc:
+            err = query_service_error(exc, f"query {query_id}")
+            await self._error(None, err.code, err.message)
+            return
+        await self._add(query_id, query)
+
+    async def _add_in_band(self, message: wire.QueryMessage) -> None:
+        parsed = self._query_payload(message)
+        if isinstance(parsed, str):
+            await self._error(None, "bad_message", parsed)
+            return
+        field, data, query_kind = parsed
+        try:
+            query_id, query = await anyio.to_thread.run_sync(self.store.put, data, query_kind)
+        except ValueError as exc:
+            err = query_service_error(exc, field)
+            await self._error(None, err.code, err.message)
+            return
+        await self._add(query_id, query)
 
     @staticmethod
-    def _query_payload(message: dict) -> tuple[str, bytes, str] | str:
+    def _query_payload(message: wire.QueryMessage) -> tuple[str, bytes, str] | str:
         """``(field, bytes, store kind)`` of an in-band ``query`` message, or what is wrong with it."""
-        if ("audio_b64" in message) == ("text" in message):
-            return ("query needs exactly one of 'audio_b64' (the audio file, base64-encoded) and 'text' "
-                    "(the written query)")
-        if "text" in message:
-            if not isinstance(message["text"], str):
-                return "query 'text' must be a string (the written query)"
+        if message.text is not None:
             try:
-                return "text", text_bytes(message["text"]), "text"
+                return "text", text_bytes(message.text), "text"
             except ValueError as exc:
                 return f"query 'text': {exc}"
         try:
-            return "audio_b64", base64.b64decode(message["audio_b64"] or "", validate=True), "audio"
-        except (binascii.Error, TypeError, ValueError):
+            return "audio_b64", base64.b64decode(message.audio_b64 or "", validate=True), "audio"
+        except (binascii.Error, ValueError):
             return "query needs 'audio_b64': the audio file, base64-encoded"
 
     async def _add(self, query_id: str, query: Any) -> None:
@@ -267,7 +262,7 @@ class StreamHandler:
                 return
             self.session.add_query(query_id, query)
         duration_s = None if query.duration_s is None else round(float(query.duration_s), 4)
-        await self._send({"type": "query_added", "query_id": query_id, "duration_s": duration_s})
+        await self._send(wire.QueryAdded(query_id=query_id, duration_s=duration_s))
 
     def _decode_and_step(self, data: bytes):
         check_frame_bytes(data, self.settings.max_frame_bytes, self.settings.max_frame_pixels)
@@ -296,30 +291,26 @@ class StreamHandler:
         self.metrics.frames.inc(outcome="processed")
         for stage, ms in result.timings_ms.items():
             self.metrics.stage_latency.observe(ms / 1000, stage=stage)
-        results = {key: tracks_json(tracks, image_wh) for key, tracks in result.results.items()}
+        results = {key: wire.tracks_in_pixels(tracks, image_wh) for key, tracks in result.results.items()}
         latency_s = time.perf_counter() - arrived
         self.metrics.frame_latency.observe(latency_s)
-        await self._send({"type": "tracks", "frame": index, "results": results,
-                          "latency_ms": round(latency_s * 1000, 3),
-                          "timings_ms": {k: round(float(v), 3) for k, v in result.timings_ms.items()},
-                          "dropped": dropped})
+        await self._send(wire.TracksMessage(frame=index, results=results, latency_ms=round(latency_s * 1000, 3),
+                                            timings_ms={k: round(float(v), 3) for k, v in result.timings_ms.items()},
+                                            dropped=dropped))
 
     # ---- sending --------------------------------------------------------------------------------
     async def _error(self, frame: int | None, code: str, message: str, dropped: list[int] | None = None) -> None:
         self.metrics.stream_errors.inc(code=code)
         if frame is not None:
             self.metrics.frames.inc(outcome="error")
-        body = {"type": "error", "frame": frame, "code": code, "message": message}
-        if dropped:
-            body["dropped"] = dropped
-        await self._send(body)
+        await self._send(wire.ErrorMessage(frame=frame, code=code, message=message, dropped=dropped or None))
 
-    async def _send(self, body: dict) -> None:
+    async def _send(self, message: BaseModel) -> None:
         if self.closed:
             return
         async with self.send_lock:
             try:
-                await self.ws.send_text(json.dumps(body))
+                await self.ws.send_text(wire.to_json(message))
             except (WebSocketDisconnect, RuntimeError, OSError):
                 self.closed = True
 

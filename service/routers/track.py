@@ -16,7 +16,8 @@ import cv2
 from fastapi import APIRouter, Depends, File, Form, Query, Request, UploadFile
 from fastapi.responses import PlainTextResponse
 
-from service.deps import get_engine, get_metrics, get_settings, get_store, require_api_key, tracks_json
+from echotrack.wire import tracks_in_pixels
+from service.deps import get_engine, get_metrics, get_settings, get_store, require_api_key
 from service.limits import ServiceError
 from service.routers.queries import (
     AUDIO_DESCRIPTION,
@@ -56,8 +57,8 @@ def track_video_file(path: Path, engine: Any, query_id: str, query: Any, max_fra
                 metrics.frames.inc(outcome="processed")
                 for stage, ms in result.timings_ms.items():
                     metrics.stage_latency.observe(ms / 1000, stage=stage)
-            frames.append({"frame": len(frames), "tracks": tracks_json(result.results.get(query_id, []),
-                                                                         (width, height))})
+            frames.append({"frame": len(frames), "tracks": tracks_in_pixels(result.results.get(query_id, []),
+                                                                              (width, height))})
     finally:
         capture.release()
     if not frames:
@@ -70,8 +71,8 @@ def to_mot(frames: list[dict[str, Any]]) -> str:
     lines = []
     for frame in frames:
         for t in frame["tracks"]:
-            x0, y0, x1, y1 = t["box_xyxy"]
-            lines.append(f"{frame['frame'] + 1},{t['track_id']},{x0:.2f},{y0:.2f},{x1 - x0:.2f},{y1 - y0:.2f},1,1,1")
+            x0, y0, x1, y1 = t.box_xyxy
+            lines.append(f"{frame['frame'] + 1},{t.track_id},{x0:.2f},{y0:.2f},{x1 - x0:.2f},{y1 - y0:.2f},1,1,1")
     return "\n".join(lines) + ("\n" if lines else "")
 
 

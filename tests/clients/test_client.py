@@ -1,21 +1,25 @@
 """The client library (sync and async) and the command-line client against a real uvicorn server on
-loopback, serving the fake engine (service/testing.py), spoken and (text-mode model) written queries."""
+loopback, serving the fake engine (service/testing.py), spoken and (text-mode model) written queries; what
+the command-line client writes and prints (help, an unreachable server); the drawing and the MP4 writer."""
 
 from __future__ import annotations
 
 import asyncio
-import json
+import subprocess
+import sys
 
+import av
 import cv2
 import numpy as np
 import pytest
 
 from clients import cli
-from clients.client import AsyncEchoTrackClient, EchoTrackClient, ServiceError
-from clients.render import draw_tracks, track_colour
+from clients.client import AsyncEchoTrackClient, EchoTrackClient, ServiceError, Stream, UnreachableError
+from clients.render import VideoWriter, draw_tracks, track_colour
+from echotrack.wire import TracksFile
 from service.app import create_app
 from service.settings import Settings
-from service.testing import GREEN, RED, FakeEngine, frame_bytes, serve_in_thread, wav_bytes
+from service.testing import GREEN, RED, FakeEngine, frame_bytes, free_port, serve_in_thread, wav_bytes
 
 
 @pytest.fixture(scope="module")
@@ -93,13 +97,16 @@ def test_cli_writes_json_mot_and_mp4(server, tmp_path, capsys):
     assert rc == 0
     out = capsys.readouterr().out
     assert "frame 3:" in out and "annotated video" in out
-    frames = json.loads((tmp_path / "t.json").read_text())["frames"]
-    assert len(frames) == 4
+    tracks = TracksFile.model_validate_json((tmp_path / "t.json").read_text())
+    (query,) = tracks.queries
+    assert query.kind == "audio" and query.audio == str(tmp_path / "q.wav") and query.duration_s == pytest.approx(1.0)
+    assert [f.file for f in tracks.frames] == [f"{t:06d}.png" for t in range(4)]
+    assert tracks.frames[1].results[query.query_id][0].box_xyxy == [4, 10, 24, 30]
     mot = (tmp_path / "t.txt").read_text().splitlines()
     assert mot[0] == "1,1,0.00,10.00,20.00,20.00,1,1,1"  # PNG frames: exact boxes
-    capture = cv2.VideoCapture(str(tmp_path / "t.mp4"))
-    assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == 4
-    capture.release()
+    with av.open(str(tmp_path / "t.mp4")) as container:
+        assert container.streams.video[0].codec_context.name == "h264"
+        assert sum(1 for _ in container.decode(video=0)) == 4
     assert cli.main(["--server", server, "--api-key", "k", "--frames", str(tmp_path / "frames")]) == 2
 
 
@@ -159,3 +166,108 @@ def test_draw_tracks_paints_the_box_in_the_track_colour():
     out = draw_tracks(rgb, {"q": [{"track_id": 7, "box_xyxy": [10, 10, 30, 30], "score": 0.9, "refer_score": 0.8}]})
     assert tuple(out[20, 10]) == track_colour(7) and tuple(out[20, 20]) == (0, 0, 0)
     assert rgb.sum() == 0  # the input is not modified
+
+
+# ---- the command-line client as a new user meets it ------------------------------------------------------
+def _png_folder(root, frames: int = 2):
+    root.mkdir()
+    for t in range(frames):
+        cv2.imwrite(str(root / f"{t:06d}.png"), cv2.cvtColor(_red_frame(t), cv2.COLOR_RGB2BGR))
+    return root
+
+
+def test_cli_without_a_server_says_so_in_one_line(tmp_path, capsys):
+    frames = _png_folder(tmp_path / "frames")
+    (tmp_path / "q.wav").write_bytes(wav_bytes(1.0))
+    url = f"http://127.0.0.1:{free_port()}"  # nobody listens there
+    for query in (["--audio", str(tmp_path / "q.wav")], ["--query-id", "0" * 64]):  # HTTP first / WebSocket first
+        assert cli.main(["--server", url, *query, "--frames", str(frames)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"echotrack-client: cannot reach {url}: ") and err.count("\n") == 1, err
+    proc = subprocess.run([sys.executable, "-m", "clients.cli", "--server", url, "--query-id", "x", "--frames",
+                           str(frames)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.splitlines() == [proc.stderr.strip()] and "cannot reach" in proc.stderr
+    with pytest.raises(UnreachableError, match="cannot reach"):
+        EchoTrackClient(url).health()
+
+
+def test_cli_help_is_whole():
+    text = cli.build_parser().format_help()
+    flat = " ".join(text.split())
+    assert ("Nothing is written unless --json, --mot or --mp4 names a file." in flat
+            and "Each frame's result is awaited before the next is sent, so no frame of a file is dropped." in flat)
+    description, _, rest = text.partition("\n\n")[2].partition("\n\n")
+    assert description.rstrip().endswith(".") and text.rstrip().endswith(".")
+
+
+def test_cli_writes_nothing_unless_asked(server, tmp_path, monkeypatch):
+    frames = _png_folder(tmp_path / "frames")
+    (tmp_path / "q.wav").write_bytes(wav_bytes(1.0))
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)
+    assert cli.main(["--server", server, "--api-key", "k", "--audio", str(tmp_path / "q.wav"),
+                     "--frames", str(frames), "--quiet"]) == 0
+    assert list(cwd.iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["cwd", "frames", "q.wav"]
+
+
+def test_cli_sends_the_files_own_bytes(server, tmp_path, monkeypatch):
+    """A JPEG file goes as its own bytes (not decoded and encoded again); an image the server does not read
+    (BMP) as PNG, losslessly."""
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "0.jpg"), cv2.cvtColor(_red_frame(0), cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 70])
+    cv2.imwrite(str(folder / "1.bmp"), cv2.cvtColor(_red_frame(1), cv2.COLOR_RGB2BGR))
+    sent = []
+    real = Stream.send_frame
+    monkeypatch.setattr(Stream, "send_frame", lambda self, frame: (sent.append(frame), real(self, frame))[1])
+    (tmp_path / "q.wav").write_bytes(wav_bytes(1.0))
+    assert cli.main(["--server", server, "--api-key", "k", "--audio", str(tmp_path / "q.wav"),
+                     "--frames", str(folder), "--quiet"]) == 0
+    assert sent[0] == (folder / "0.jpg").read_bytes()
+    assert sent[1][:8] == b"\x89PNG\r\n\x1a\n"
+    assert np.array_equal(cv2.imdecode(np.frombuffer(sent[1], np.uint8), cv2.IMREAD_COLOR),
+                          cv2.imread(str(folder / "1.bmp")))
+
+
+def test_cli_reports_boxes_clipped_to_the_frame(tmp_path):
+    """The fake model widens boxes beyond the frame; the client's files hold them clipped."""
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    rgb = np.full((64, 96, 3), 128, np.uint8)
+    rgb[44:64, 0:20] = RED  # bottom-left corner: grown to [-10, 34, 30, 74]
+    cv2.imwrite(str(folder / "0.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    (tmp_path / "q.wav").write_bytes(wav_bytes(1.0))
+    with serve_in_thread(create_app(Settings(), engine=FakeEngine(grow=0.5))) as url:
+        assert cli.main(["--server", url, "--audio", str(tmp_path / "q.wav"), "--frames", str(folder), "--quiet",
+                         "--json", str(tmp_path / "t.json"), "--mot", str(tmp_path / "t.txt")]) == 0
+    (frame,) = TracksFile.model_validate_json((tmp_path / "t.json").read_text()).frames
+    (track,) = next(iter(frame.results.values()))
+    assert track.box_xyxy == [0, 34, 30, 64]
+    assert (tmp_path / "t.txt").read_text() == "1,1,0.00,34.00,30.00,30.00,1,1,1\n"
+
+
+# ---- drawing and the MP4 ---------------------------------------------------------------------------------
+def test_mp4_is_h264_in_yuv420p_with_even_sizes(tmp_path):
+    with VideoWriter(tmp_path / "v.mp4", fps=10) as writer:
+        for t in range(3):
+            writer.write(np.full((65, 97, 3), 40 * t, np.uint8))  # odd sizes: padded
+        writer.write(np.zeros((20, 30, 3), np.uint8))  # another size: resized to the first
+    with av.open(str(tmp_path / "v.mp4")) as container:
+        stream = container.streams.video[0]
+        assert stream.codec_context.name == "h264" and stream.codec_context.pix_fmt == "yuv420p"
+        assert (stream.width, stream.height) == (98, 66)
+        assert sum(1 for _ in container.decode(video=0)) == 4
+
+
+def test_caption_is_readable_on_a_pale_frame():
+    white = np.full((120, 200, 3), 255, np.uint8)
+    out = draw_tracks(white, {}, caption="the vehicles that are on the left side of the road")
+    band = out[80:]  # the caption sits along the bottom edge, wrapped to the width
+    assert (band.max(axis=2) < 60).mean() > 0.5  # mostly dark pixels behind the text
+    assert (band.min(axis=2) > 200).any()  # and white text on them
+    assert (out[:40] == 255).all()  # the rest of the frame untouched
+    plain = draw_tracks(white, {"q": [{"track_id": 2, "box_xyxy": [60, 40, 120, 90], "score": 0.9,
+                                       "refer_score": 0.8}]})
+    assert (plain[25:40, 60:120].max(axis=2) < 60).any()  # the track's label is outlined in black

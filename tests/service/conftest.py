@@ -13,11 +13,11 @@ from service.testing import FakeEngine, wav_bytes
 @pytest.fixture
 def make_client():
     """``make_client(**settings)`` -> a started TestClient on a fake-engine app (closed at teardown);
-    ``query_kind="text"`` serves a fake text-mode model."""
+    ``query_kind="text"`` serves a fake text-mode model, ``grow`` widens its boxes (``FakeEngine``)."""
     clients = []
 
-    def make(delay_s: float = 0.0, query_kind: str = "hubert", **settings) -> TestClient:
-        engine = FakeEngine(delay_s=delay_s, query_kind=query_kind)
+    def make(delay_s: float = 0.0, query_kind: str = "hubert", grow: float = 0.0, **settings) -> TestClient:
+        engine = FakeEngine(delay_s=delay_s, query_kind=query_kind, grow=grow)
         client = TestClient(create_app(Settings(**settings), engine=engine))
         client.__enter__()
         clients.append(client)

@@ -10,7 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from service.app import create_app, resolve_model_dir
+from echotrack.models import resolve_model_dir
+from service.app import create_app
 from service.settings import Settings
 from service.testing import BLUE, GREEN, RED, FakeEngine, frame_bytes, wav_bytes
 
@@ -104,6 +105,23 @@ def test_track_video_json_and_mot(client, tmp_path, post_query):
     qid = post_query(client, 1.1)  # green: nothing in this video
     r = client.post("/v1/track", files={"video": files["video"]}, data={"query_id": qid})
     assert r.status_code == 200 and all(f["tracks"] == [] for f in r.json()["frames"])
+
+
+def test_track_video_clips_boxes_to_the_frame(make_client, tmp_path):
+    """A box the (fake) model puts partly outside the frame comes back clipped to it, in JSON and MOT."""
+    client = make_client(grow=0.5)  # boxes widened by half their size on every side
+    rgb = np.full((HEIGHT, WIDTH, 3), 128, np.uint8)
+    rgb[0:20, 76:96] = RED  # top-right corner: grown to about [66, -10, 106, 30]
+    _video(tmp_path / "v.avi", [rgb] * 2)
+    files = {"video": ("v.avi", (tmp_path / "v.avi").read_bytes(), "video/x-msvideo"),
+             "audio": ("q.wav", wav_bytes(1.0), "audio/wav")}
+    body = client.post("/v1/track", files=files).json()
+    for frame in body["frames"]:
+        x0, y0, x1, y1 = frame["tracks"][0]["box_xyxy"]
+        assert y0 == 0 and x1 == WIDTH and 60 <= x0 < x1 and 0 < y1 <= HEIGHT
+    for line in client.post("/v1/track?format=mot", files=files).text.splitlines():
+        _, _, x, y, w, h, *_ = map(float, line.split(","))
+        assert y == 0 and x + w == WIDTH
 
 
 def test_metrics_exposition(client, post_query):

@@ -267,3 +267,28 @@ def test_undecodable_video(client):
     files = {"video": ("v.mp4", b"not a video at all", "video/mp4"), "audio": ("q.wav", wav_bytes(1.0), "audio/wav")}
     r = client.post("/v1/track", files=files)
     assert r.status_code == 415 and r.json()["error"]["code"] == "video_decode"
+
+
+# ---- the error codes come from the errors' types, not from their messages ---------------------------------
+def test_query_error_codes_follow_the_error_types():
+    from echotrack.audio import AudioDecodeError, AudioDurationError, AudioEmptyError, AudioError
+    from echotrack.engine import QueryError
+    from echotrack.text import TextEmptyError, TextError
+    from service.deps import QueryKindError, query_service_error
+
+    cases = [  # messages that would mislead a match on words
+        (AudioDecodeError("could not decode audio from file empty-longer.wav"), 415, "audio_decode"),
+        (AudioEmptyError("audio from bytes input is empty (0 bytes)"), 422, "audio_empty"),
+        (AudioDurationError("audio is 0.100 s long, shorter than the minimum"), 422, "audio_duration"),
+        (AudioError("audio from empty.wav has zero samples"), 422, "audio_invalid"),
+        (TextEmptyError("the text query is empty"), 422, "text_empty"),
+        (TextError("the text query is not valid Unicode (it was empty before)"), 422, "text_invalid"),
+        (QueryKindError("could not decode"), 422, "wrong_query_kind"),
+        (QueryError("waveform_16k: audio is shorter than the minimum"), 422, "query_invalid"),
+        (ValueError("empty"), 422, "query_invalid"),
+    ]
+    for exc, status, code in cases:
+        err = query_service_error(exc, "audio")
+        assert (err.status, err.code) == (status, code), exc
+        assert err.message.startswith("audio: ")
+    assert "supported: wav, flac, ogg or mp3" in query_service_error(cases[0][0]).message

@@ -210,18 +210,21 @@ def test_end_to_end_stream_of_an_echo_synth_clip(tiny_export):
 
 @pytest.mark.slow
 def test_demo_writes_mp4_and_json(tiny_export, tmp_path):
-    import cv2
+    import av
 
-    from echotrack.demo import run_demo
+    from echotrack.cli.demo import run_demo
+    from echotrack.wire import TracksFile
 
     model_dir, synth = tiny_export
     result = run_demo(model_dir, synth, tmp_path / "out", threads=1)
     assert result.num_frames == 4 and result.sentence
-    body = json.loads(result.tracks_path.read_text())
-    assert len(body["frames"]) == 4 and body["frames"][0]["tracks"]
-    capture = cv2.VideoCapture(str(result.video_path))
-    assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == 4
-    capture.release()
+    body = TracksFile.model_validate_json(result.tracks_path.read_text())
+    (query,) = body.queries
+    assert query.kind == "audio" and query.sentence == result.sentence
+    assert len(body.frames) == 4 and body.frames[0].results[query.query_id]
+    with av.open(str(result.video_path)) as container:
+        assert container.streams.video[0].codec_context.name == "h264"
+        assert sum(1 for _ in container.decode(video=0)) == 4
 
 
 @pytest.mark.slow
@@ -259,3 +262,18 @@ def test_end_to_end_text_query_on_an_exported_text_model(tiny_text_export):
             assert num_tracks >= 1  # the stream returned tracks
             ws.send_text(json.dumps({"type": "end"}))
             assert _receive_until(ws, "end")[-1]["processed"] == len(tiny_text_export.frames)
+
+
+def test_boxes_reaching_beyond_the_frame_are_clipped_to_it(make_client, post_query):
+    """The fake model widens each box by half its size on every side: a box at the corner reaches beyond
+    the frame, and the stream reports it clipped to the 96x64 frame."""
+    client = make_client(grow=0.5)
+    red = post_query(client, 1.0)
+    with client.websocket_connect(f"/v1/stream?query_id={red}") as ws:
+        _receive_until(ws, "ready")
+        ws.send_bytes(frame_bytes({RED: (0, 0, 20, 20)}))  # grown: [-10, -10, 30, 30]
+        assert ws.receive_json()["results"][red][0]["box_xyxy"] == [0, 0, 30, 30]
+        ws.send_bytes(frame_bytes({RED: (76, 44, 96, 64)}))  # grown: [66, 34, 106, 74]
+        assert ws.receive_json()["results"][red][0]["box_xyxy"] == [66, 34, 96, 64]
+        ws.send_bytes(frame_bytes({RED: (30, 20, 50, 40)}))  # inside: unchanged
+        assert ws.receive_json()["results"][red][0]["box_xyxy"] == [20, 10, 60, 50]

@@ -1,12 +1,14 @@
 """The ``echotrack`` command. Thin: each subcommand parses its arguments and calls a library function.
 
-Heavy libraries (torch, transformers) are imported inside the subcommands that need them, so the
-serving subcommands work from the base install, where torch is absent.
+``echotrack demo``'s is :mod:`echotrack.cli.demo`; ``python -m echotrack.cli`` runs the command too. Heavy
+libraries (torch, transformers; for ``demo`` the engine, OpenCV and PyAV) are imported inside the subcommands
+that need them, so the serving subcommands work from the base install, where torch is absent.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 from collections.abc import Callable
@@ -53,16 +55,7 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--attributes-only", action="store_true",
                    help="only (re)write the object attribute files of the dataset at --out, drawn again from "
                         "its split.json (for datasets generated before those files existed)")
-
-    def run(args: argparse.Namespace) -> int:
-        if not _has_torch():
-            return _missing_extra("synth")
-        from model.data.synth import run_from_args
-
-        run_from_args(args)
-        return 0
-
-    p.set_defaults(func=run)
+    p.set_defaults(func=_torch_command("synth", "model.data.synth:run_from_args"))
 
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
@@ -125,7 +118,7 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
     def run(args: argparse.Namespace) -> int:
         if not _has_torch():
             return _missing_extra("eval")
-        from model.evaluation.metrics import run_eval
+        from model.evaluation.run import run_eval
 
         run_eval(args.data, args.split, weights=args.weights, predictions=args.predictions, out=args.out,
                  threads=args.threads, progress=not args.no_progress, backend=args.backend, model_dir=args.model,
@@ -144,6 +137,20 @@ def _has_torch() -> bool:
 def _missing_extra(command: str) -> int:
     print(f"echotrack {command} needs the training extra: pip install 'echotrack[train]'", file=sys.stderr)
     return 2
+
+
+def _torch_command(command: str, target: str) -> Callable[[argparse.Namespace], int]:
+    """The ``func`` of a subcommand that needs the training extra: ``target`` (``"module:function"``, imported
+    only when the command runs) called with the parsed arguments, exit status 0; without torch, the hint."""
+
+    def run(args: argparse.Namespace) -> int:
+        if not _has_torch():
+            return _missing_extra(command)
+        module, _, function = target.partition(":")
+        getattr(importlib.import_module(module), function)(args)
+        return 0
+
+    return run
 
 
 def _add_serve(sub: argparse._SubParsersAction) -> None:
@@ -173,17 +180,13 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="track the bundled clip's spoken query; writes an annotated MP4 + JSON")
     p.add_argument("--model", default=None, help="exported model directory (default: the bundled model)")
     p.add_argument("--clip", default=None, help="clip directory (default: the bundled demo clip)")
-    p.add_argument("--out", default="echotrack-demo", help="output directory")
+    p.add_argument("--out", default="echotrack-demo", help="output directory (default: %(default)s)")
+    p.add_argument("--threads", type=int, default=2, help="ONNX Runtime threads (default: %(default)s)")
 
     def run(args: argparse.Namespace) -> int:
-        from echotrack.demo import run_demo
+        from echotrack.cli.demo import run_from_args  # the engine, OpenCV and PyAV: only for this command
 
-        result = run_demo(args.model, args.clip, args.out)
-        if result.sentence:
-            print(f"query: \"{result.sentence}\"")
-        print(f"annotated video ({result.num_frames} frames): {result.video_path}")
-        print(f"tracks JSON: {result.tracks_path}")
-        return 0
+        return run_from_args(args)
 
     p.set_defaults(func=run)
 
@@ -207,19 +210,10 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
                         "write the HOTA cost into manifest.json (int8_hota)")
     p.add_argument("--hota-split", default="test", help="the split --hota-cost tracks (default: test)")
     p.add_argument("--threads", type=int, default=2, help="ONNX Runtime threads for --hota-cost (default: 2)")
-
-    def run(args: argparse.Namespace) -> int:
-        if not _has_torch():
-            return _missing_extra("export")
-        from export.onnx_export import export_from_args
-
-        export_from_args(args)
-        return 0
-
-    p.set_defaults(func=run)
+    p.set_defaults(func=_torch_command("export", "export.onnx_export:export_from_args"))
 
 
-# export.bench.BACKENDS, written out so that building the parser imports no torch (a test keeps the two equal)
+# bench.options.BACKENDS, written out so that building the parser imports no torch (a test keeps the two equal)
 BENCH_BACKENDS = ("torch", "onnx", "onnx-int8", "onnx-pipelined", "onnx-int8-pipelined")
 
 
@@ -243,16 +237,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
                    help="ONNX Runtime threads spin within a run (--no-spin: as the server does by default)")
     p.add_argument("--scaling", action=argparse.BooleanOptionalAction, default=True,
                    help="scaling curves: resolution, live tracks, audio length, queries (onnx)")
-
-    def run(args: argparse.Namespace) -> int:
-        if not _has_torch():
-            return _missing_extra("bench")
-        from bench import bench_from_args
-
-        bench_from_args(args)
-        return 0
-
-    p.set_defaults(func=run)
+    p.set_defaults(func=_torch_command("bench", "bench.cli:bench_from_args"))
 
 
 SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_info, _add_synth, _add_train, _add_eval,
@@ -275,6 +260,3 @@ def main(argv: list[str] | None = None) -> int:
         print(f"echotrack {args.command}: error: {exc}", file=sys.stderr)
         return 2
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,0 +1,7 @@
+"""``python -m echotrack.cli``: the ``echotrack`` command."""
+
+import sys
+
+from echotrack.cli import main
+
+sys.exit(main())
