@@ -1,7 +1,7 @@
 """Track lifecycle at inference: which queries become, stay and stop being tracks. Torch-free.
 
-The PyTorch evaluation (``model/evaluation/inference.py``) and the ONNX engine (``service/``) both run this one
-class, so for the same decoder outputs they give the same tracks (ARCHITECTURE.md, invariant 2).
+The PyTorch evaluation (``model/evaluation/inference.py``) and the ONNX engine (``echotrack/engine.py``) both run
+this one class, so for the same decoder outputs they give the same tracks (ARCHITECTURE.md, invariant 2).
 
 Rules (paper Sec. 5.2; MOTR's runtime tracker, as in the reference code):
 
@@ -10,7 +10,7 @@ Rules (paper Sec. 5.2; MOTR's runtime tracker, as in the reference code):
   score is ``>= referred_det_threshold`` (lower than ``det_threshold``) when its own refer score is ``>=
   referred_det_refer``: an object the sentence clearly names is tracked on weaker evidence that it is an
   object at all. Echo-Synth's small and distant objects are found by the detect queries with class scores
-  well under the birth threshold while the refer head already picks them out (DEVELOPERS, session 26);
+  well under the birth threshold while the refer head already picks them out;
 - a live track whose class score falls below ``keep_threshold`` counts a miss; after
   ``miss_tolerance_frames`` consecutive misses it ends; a score at or above it resets the count;
 - a track is *reported* for a frame when its class score is ``> report_threshold`` (by default the
@@ -46,6 +46,8 @@ from dataclasses import dataclass, field
 from enum import Enum
 
 import numpy as np
+
+from echotrack.config import TrackerConfig
 
 
 class TrackState(Enum):
@@ -96,10 +98,9 @@ class ReferFilter:
 
     def __init__(self, report_threshold: float = 0.7, refer_threshold: float = 0.5,
                  refer_momentum: float = 0.0, report_overlap_iou: float = 1.0) -> None:
-        if not 0.0 <= refer_momentum < 1.0:
-            raise ValueError(f"refer_momentum must be in [0, 1), got {refer_momentum}")
-        if not 0.0 < report_overlap_iou <= 1.0:
-            raise ValueError(f"report_overlap_iou must be in (0, 1], got {report_overlap_iou}")
+        # TrackerConfig's checks of these settings; a filter has no keep threshold to stay above
+        TrackerConfig(keep_threshold=0.0, report_threshold=report_threshold, refer_threshold=refer_threshold,
+                      refer_momentum=refer_momentum, report_overlap_iou=report_overlap_iou).validate("ReferFilter")
         self.report_threshold = report_threshold
         self.refer_threshold = refer_threshold
         self.refer_momentum = refer_momentum
@@ -151,6 +152,11 @@ def iou_matrix(a_cxcywh: np.ndarray, b_cxcywh: np.ndarray) -> np.ndarray:
 def replay(observations: list[list[TrackObservation]], refer_filter: ReferFilter) -> list[list[ReferredTrack]]:
     """The referred tracks of every frame of one recorded (stream, query) under another reporting rule."""
     return [refer_filter(frame) for frame in observations]
+
+
+def _refer_filter_setting(name: str) -> property:
+    """A read-only attribute of :class:`TrackLifecycle`: its ``refer_filter``'s setting ``name``."""
+    return property(lambda self: getattr(self.refer_filter, name), doc=f"The reporting rule's ``{name}``.")
 
 
 @dataclass
@@ -209,23 +215,16 @@ class TrackLifecycle:
         referred_det_threshold: float | None = None,
         referred_det_refer: float = 0.5,
     ) -> None:
-        if not 0.0 <= keep_threshold <= det_threshold <= 1.0:
-            raise ValueError(
-                f"need 0 <= keep_threshold ({keep_threshold}) <= det_threshold ({det_threshold}) <= 1"
-            )
-        if referred_det_threshold is not None and not 0.0 <= referred_det_threshold <= det_threshold:
-            raise ValueError(
-                f"need 0 <= referred_det_threshold ({referred_det_threshold}) <= det_threshold ({det_threshold})"
-            )
-        if not 0.0 <= referred_det_refer <= 1.0:
-            raise ValueError(f"referred_det_refer must be in [0, 1], got {referred_det_refer}")
+        TrackerConfig(
+            det_threshold=det_threshold, refer_threshold=refer_threshold, keep_threshold=keep_threshold,
+            miss_tolerance_frames=miss_tolerance_frames, max_tracks=max_tracks, refer_momentum=refer_momentum,
+            report_threshold=report_threshold, report_overlap_iou=report_overlap_iou,
+            referred_det_threshold=referred_det_threshold, referred_det_refer=referred_det_refer,
+        ).validate("TrackLifecycle")
+        if keep_threshold > det_threshold:  # a track is born at a score that keeps it alive
+            raise ValueError(f"TrackLifecycle.keep_threshold: must be <= det_threshold ({det_threshold}), "
+                             f"got {keep_threshold!r}")
         report_threshold = det_threshold if report_threshold is None else report_threshold
-        if not keep_threshold <= report_threshold <= 1.0:
-            raise ValueError(
-                f"need keep_threshold ({keep_threshold}) <= report_threshold ({report_threshold}) <= 1"
-            )
-        if miss_tolerance_frames < 1:
-            raise ValueError(f"miss_tolerance_frames must be >= 1, got {miss_tolerance_frames}")
         self.det_threshold = det_threshold
         self.referred_det_threshold = referred_det_threshold
         self.referred_det_refer = referred_det_refer
@@ -274,21 +273,11 @@ class TrackLifecycle:
         self.refer_filter = ReferFilter(self.report_threshold, self.refer_threshold, self.refer_momentum,
                                         self.report_overlap_iou)
 
-    @property
-    def refer_threshold(self) -> float:
-        return self.refer_filter.refer_threshold
-
-    @property
-    def report_threshold(self) -> float:
-        return self.refer_filter.report_threshold
-
-    @property
-    def refer_momentum(self) -> float:
-        return self.refer_filter.refer_momentum
-
-    @property
-    def report_overlap_iou(self) -> float:
-        return self.refer_filter.report_overlap_iou
+    # the reporting rule's settings, read from its ReferFilter
+    refer_threshold = _refer_filter_setting("refer_threshold")
+    report_threshold = _refer_filter_setting("report_threshold")
+    refer_momentum = _refer_filter_setting("refer_momentum")
+    report_overlap_iou = _refer_filter_setting("report_overlap_iou")
 
     def step_logits(self, class_logits: np.ndarray, refer_logits: np.ndarray,
                     boxes_cxcywh: np.ndarray) -> LifecycleStep:

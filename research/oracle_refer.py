@@ -21,7 +21,7 @@ tracker missed them), and that only an ungated track overlaps; and, on Echo-Synt
 of the sentence's attributes (class, colour, position, motion) the objects that are wrongly reported fail.
 
     python research/oracle_refer.py --run echotrack/models/default/model.pt --data data/echosynth-val-20 \
-        --out runs/oracle-bundle
+        --out oracle-bundle
 
 The recorded tracks are kept in ``--out/recorded.pkl``; a second call with the same ``--out`` re-scores
 them without running the model (``--rescore``).
@@ -34,15 +34,30 @@ import json
 import pickle
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
+import torch
 from scipy.optimize import linear_sum_assignment
 
 from echotrack.tracking import ReferFilter, ReferredTrack, TrackObservation, iou_matrix, replay
-from model.data.datasets import detect_layout, labels_to_boxes_cxcywh, list_sequences, read_labels
-from model.evaluation.inference import mot_rows
-from model.evaluation.metrics import evaluate_predictions_dir, write_mot
+from model.data.layouts import (
+    ATTRIBUTE_COLOURS,
+    ATTRIBUTE_MOTIONS,
+    ATTRIBUTE_POSITIONS,
+    detect_layout,
+    labels_to_boxes_cxcywh,
+    list_sequences,
+    read_attributes,
+    read_labels,
+)
+from model.data.synth import CLASSES, failed_attributes, sentence_motion
+from model.evaluation.inference import TorchTracker, predict_split
+from model.evaluation.metrics import evaluate_predictions_dir
+from model.evaluation.mot import mot_rows, write_mot
+from model.training.speech_warmup import roc_auc
+from model.training.train import load_trained
 
 IOU_MATCH = 0.5
 
@@ -153,9 +168,6 @@ def refer_by_motion(recorded: dict[str, dict], truth, sentences: dict[str, str],
     of the gated tracks on referred objects compare with those on other objects: their means, the shares
     above ``refer_threshold``, and the ROC AUC between the two (is a movement missed because the refer head
     ranks it wrongly, or because its scores sit under the threshold?)."""
-    from model.data.synth import sentence_motion
-    from model.training.speech_warmup import roc_auc
-
     groups: dict[str, dict] = {}
     for key, rec in recorded.items():
         g = groups.setdefault(sentence_motion(sentences[key]), {"pairs": 0, "tracked": 0, "referred": [], "other": []})
@@ -189,11 +201,6 @@ def false_reports(recorded: dict[str, dict], root, split: str, refer_filter_args
     false reports failing each attribute, the most frequent combinations, and, for the reports that fail one
     attribute only, what was said against what the object is. None without Echo-Synth's attribute files and
     the expression files' ``attributes``."""
-    from collections import Counter
-
-    from model.data.datasets import ATTRIBUTE_COLOURS, ATTRIBUTE_MOTIONS, ATTRIBUTE_POSITIONS, read_attributes
-    from model.data.synth import CLASSES, failed_attributes
-
     layout = detect_layout(root)
     sequences = {s.seq_name: s for s in list_sequences(root, split)}
     objects = frame_objects(root, split)
@@ -242,7 +249,7 @@ RULES = ("rule", "oracle refer", "oracle refer, no gate", "oracle detection", "n
 KEYS = ("HOTA", "DetA", "AssA", "DetRe", "DetPr", "MOTA", "IDF1")
 
 
-def main() -> None:
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run", type=Path, help="a run directory or model.pt (not needed with --rescore)")
     p.add_argument("--data", required=True)
@@ -257,52 +264,51 @@ def main() -> None:
                    help="feed the model frames resized to this size instead of the run's input size (the boxes are "
                         "normalised, so the scoring is unchanged): does a finer input find the small objects?")
     p.add_argument("--threads", type=int, default=2)
-    args = p.parse_args()
-    args.out.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+def _track(args: argparse.Namespace) -> dict:
+    """Track the split once, recording every frame's live tracks (``--det``, ``--input-size`` applied): what
+    ``recorded.pkl`` holds, with the run and its reporting rule's settings."""
+    torch.set_num_threads(args.threads)
+    model, cfg = load_trained(args.run)
+    if args.input_size is not None:
+        height, width = (int(v) for v in args.input_size.lower().split("x"))
+        cfg = cfg.replace(**{"input.image_height": height, "input.image_width": width})
+    if args.det is not None:
+        keep = round(max(args.det - 0.1, 0.0), 3)
+        report_at = cfg.tracker.report_threshold
+        cfg = cfg.replace(**{"tracker.det_threshold": args.det, "tracker.keep_threshold": keep,
+                             "tracker.report_threshold": None if report_at is None else max(report_at, keep)})
+    recorded: dict[str, dict] = {}
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        predict_split(TorchTracker(model, cfg), args.data, args.split, tmp, record=recorded)
+    t = cfg.tracker
+    run_label = str(args.run) + (f" at {args.input_size}" if args.input_size else "")
+    print(f"tracked {len(recorded)} sequences in {time.perf_counter() - t0:.0f} s")
+    return {"run": run_label, "data": args.data, "split": args.split, "recorded": recorded,
+            "filter": (t.report_threshold if t.report_threshold is not None else t.det_threshold,
+                       t.refer_threshold, t.refer_momentum, t.report_overlap_iou)}
+
+
+def _recorded(args: argparse.Namespace) -> dict:
+    """``--out/recorded.pkl``'s contents: read with ``--rescore``, else tracked (:func:`_track`) and written."""
     cache = args.out / "recorded.pkl"
     if args.rescore:
         if not cache.is_file():
             raise SystemExit(f"--rescore: {cache} not found; run once without --rescore")
-        saved = pickle.loads(cache.read_bytes())
-    else:
-        if args.run is None:
-            raise SystemExit("--run is required unless --rescore")
-        import torch
+        return pickle.loads(cache.read_bytes())
+    if args.run is None:
+        raise SystemExit("--run is required unless --rescore")
+    saved = _track(args)
+    cache.write_bytes(pickle.dumps(saved))
+    return saved
 
-        from model.evaluation.inference import TorchTracker, predict_split
-        from model.training.train import load_trained
 
-        torch.set_num_threads(args.threads)
-        model, cfg = load_trained(args.run)
-        if args.input_size is not None:
-            height, width = (int(v) for v in args.input_size.lower().split("x"))
-            cfg = cfg.replace(**{"input.image_height": height, "input.image_width": width})
-        if args.det is not None:
-            keep = round(max(args.det - 0.1, 0.0), 3)
-            report_at = cfg.tracker.report_threshold
-            cfg = cfg.replace(**{"tracker.det_threshold": args.det, "tracker.keep_threshold": keep,
-                                 "tracker.report_threshold": None if report_at is None else max(report_at, keep)})
-        recorded: dict[str, dict] = {}
-        t0 = time.perf_counter()
-        with tempfile.TemporaryDirectory() as tmp:
-            predict_split(TorchTracker(model, cfg), args.data, args.split, tmp, record=recorded)
-        t = cfg.tracker
-        run_label = str(args.run) + (f" at {args.input_size}" if args.input_size else "")
-        saved = {"run": run_label, "data": args.data, "split": args.split, "recorded": recorded,
-                 "filter": (t.report_threshold if t.report_threshold is not None else t.det_threshold,
-                            t.refer_threshold, t.refer_momentum, t.report_overlap_iou)}
-        cache.write_bytes(pickle.dumps(saved))
-        print(f"tracked {len(recorded)} sequences in {time.perf_counter() - t0:.0f} s")
-    recorded, filter_args = saved["recorded"], tuple(saved["filter"])
-    truth = frame_truth(args.data, args.split)
-    results = {"run": saved["run"], "data": args.data, "split": args.split,
-               "report_threshold": filter_args[0], "refer_threshold": filter_args[1],
-               "refer_momentum": filter_args[2],
-               "report_overlap_iou": filter_args[3] if len(filter_args) > 3 else 1.0,
-               "coverage": coverage(recorded, truth, filter_args[0]),
-               "by_motion": refer_by_motion(recorded, truth, {s.seq_name: s.sentence for s in list_sequences(
-                   args.data, args.split)}, filter_args[0], filter_args[1]),
-               "false_reports": false_reports(recorded, args.data, args.split, filter_args), "rules": {}}
+def _rule_scores(recorded: dict[str, dict], truth, data, split: str, filter_args: tuple[float, ...]) -> dict:
+    """``{rule: {metric: value}}``: TrackEval's COMBINED :data:`KEYS` of the tracks reported under each rule."""
+    scores = {}
     for rule in RULES:
         with tempfile.TemporaryDirectory() as tmp:
             for key, frames in report(recorded, truth, rule, filter_args).items():
@@ -310,12 +316,16 @@ def main() -> None:
                 for frame, referred in enumerate(frames):
                     rows += mot_rows(frame + 1, referred, recorded[key]["image_wh"])
                 write_mot(Path(tmp) / f"{key}.txt", rows)
-            combined = evaluate_predictions_dir(args.data, args.split, tmp)["combined"]
-        results["rules"][rule] = {k: float(combined[k]) for k in KEYS}
-    (args.out / "oracle.json").write_text(json.dumps(results, indent=2))
+            combined = evaluate_predictions_dir(data, split, tmp)["combined"]
+        scores[rule] = {k: float(combined[k]) for k in KEYS}
+    return scores
+
+
+def _print_results(results: dict) -> None:
+    """The summary of ``oracle.json``: coverage, the breakdown by movement, the false reports, the rules' table."""
     c = results["coverage"]
-    print(f"{saved['run']} on {args.data} ({args.split}); report > {filter_args[0]}, refer > {filter_args[1]}, "
-          f"momentum {filter_args[2]}")
+    print(f"{results['run']} on {results['data']} ({results['split']}); report > {results['report_threshold']}, "
+          f"refer > {results['refer_threshold']}, momentum {results['refer_momentum']}")
     print(f"referred (frame, object) pairs: {c['referred_pairs']}; overlapped by a reported-class track "
           f"{c['gated']:.1%}, only by a lower-scored live track {c['ungated_only']:.1%}, by none {c['missed']:.1%}")
     print("  by box area: " + ", ".join(f"{k} {v['gated']:.0%} of {v['pairs']}" for k, v in c["gated_by_area"].items()
@@ -342,6 +352,24 @@ def main() -> None:
     for rule, m in results["rules"].items():
         print(f"| {rule} | " + " | ".join(f"{m[k]:.2f}" for k in KEYS) + " |")
 
+
+def main() -> None:
+    args = _parser().parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    saved = _recorded(args)
+    recorded, filter_args = saved["recorded"], tuple(saved["filter"])
+    truth = frame_truth(args.data, args.split)
+    sentences = {s.seq_name: s.sentence for s in list_sequences(args.data, args.split)}
+    results = {"run": saved["run"], "data": args.data, "split": args.split,
+               "report_threshold": filter_args[0], "refer_threshold": filter_args[1],
+               "refer_momentum": filter_args[2],
+               "report_overlap_iou": filter_args[3] if len(filter_args) > 3 else 1.0,
+               "coverage": coverage(recorded, truth, filter_args[0]),
+               "by_motion": refer_by_motion(recorded, truth, sentences, filter_args[0], filter_args[1]),
+               "false_reports": false_reports(recorded, args.data, args.split, filter_args),
+               "rules": _rule_scores(recorded, truth, args.data, args.split, filter_args)}
+    (args.out / "oracle.json").write_text(json.dumps(results, indent=2))
+    _print_results(results)
 
 if __name__ == "__main__":
     main()

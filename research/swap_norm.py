@@ -1,8 +1,8 @@
 """Turn a GroupNorm model's backbone into one whose normalisation folds into its convolutions.
 
 GroupNorm (the ``edge`` preset's ``backbone.norm``) normalises every frame by its own statistics, so its
-exported graph keeps 24 normalisations between the convolutions: they cost the fp32 backbone a third of its
-time and hold its static int8 version to about 1.2x (``research/int8_ceiling.py --backbone``). A per-channel
+exported graph keeps 24 normalisations between the convolutions, which cost the fp32 backbone time and limit
+what its static int8 version gains (``research/int8_ceiling.py --backbone`` measures both). A per-channel
 affine with fixed statistics (``backbone.norm = "affine_bn"``, :class:`model.network.backbone.AffineBatchNorm2d`)
 folds into the convolution before it. This script makes such a model from a trained GroupNorm one, as a
 start for fine-tuning (``echotrack train --init-from OUT``):
@@ -22,11 +22,11 @@ start for fine-tuning (``echotrack train --init-from OUT``):
 ``OUT/model.pt`` (and ``config.json``) carry everything else of the source (its speech head included), so
 ``echotrack train --init-from OUT/model.pt --config OUT/config.json`` fine-tunes the whole model next.
 
-    python research/swap_norm.py --from default --data data/echosynth-train-v48x3-720 --out runs/affine-init --steps 1500
+    python research/swap_norm.py --from default --data data/echosynth-train-v48x3-720 --out OUT --steps 1500
 
-Session 28 found the conversion alone does not reproduce the features (mean relative error 0.33 / 0.27 /
-0.19 at ``layer2``-``layer4`` after 1,400 steps): GroupNorm's per-frame statistics are not a fixed affine.
-What fine-tuning recovers is in DEVELOPERS.md ("Session 29").
+The conversion alone does not reproduce the features (a mean relative error of 0.33 / 0.27 / 0.19 at
+``layer2``-``layer4`` after 1,400 steps): GroupNorm's per-frame statistics are not a fixed affine. What
+fine-tuning recovers is in DEVELOPERS.md.
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ import json
 import math
 import random
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -120,9 +121,8 @@ def relative_errors(student: EchoTrack, teacher: EchoTrack, frames: Tensor) -> l
 
 def distilled_parameters(model: EchoTrack) -> list[nn.Parameter]:
     """What step 3 trains: the backbone (convolutions, normalisations' scale and shift) and its input
-    projection (and the fine level's, if any); every other parameter keeps the source's value."""
-    modules = [model.backbone, model.input_proj] + ([model.fine_proj] if model.fine_proj is not None else [])
-    return [p for module in modules for p in module.parameters()]
+    projection; every other parameter keeps the source's value."""
+    return [p for module in (model.backbone, model.input_proj) for p in module.parameters()]
 
 
 def learning_rate(step: int, steps: int, lr: float, lr_final: float) -> float:
@@ -140,7 +140,7 @@ def save(out: Path, student: EchoTrack, cfg: EchoTrackConfig, source_state: dict
     (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
 
 
-def main(argv: list[str] | None = None) -> None:
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--from", dest="source", default="default",
                    help="a GroupNorm model: run directory, model.pt, or 'default' (the bundle)")
@@ -156,11 +156,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true", help="go on from OUT/checkpoint.pt")
-    args = p.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    return p
 
-    source = DEFAULT_DIR / WEIGHTS if args.source == "default" else Path(args.source)
+
+def load_teacher(source_arg: str) -> tuple[Path, dict, EchoTrackConfig, EchoTrack]:
+    """``--from``'s ``(model.pt path, checkpoint, config, frozen model)``; refuses a backbone that is not
+    GroupNorm."""
+    source = DEFAULT_DIR / WEIGHTS if source_arg == "default" else Path(source_arg)
     source = source / WEIGHTS if source.is_dir() else source
     _, source_state = read_source(source, "--from")
     cfg = EchoTrackConfig.from_dict(source_state["config"])
@@ -169,9 +171,96 @@ def main(argv: list[str] | None = None) -> None:
     teacher = build_echotrack(cfg)
     teacher.load_state_dict(source_state["model"])
     teacher.eval().requires_grad_(False)
+    return source, source_state, cfg, teacher
+
+
+@dataclass
+class Distillation:
+    """Step 3 of one ``--out``: the models, the optimiser and what a checkpoint saves (``step``, ``history``,
+    ``rng``, the frame sampler's state)."""
+
+    args: argparse.Namespace
+    source: Path
+    source_state: dict
+    cfg: EchoTrackConfig  # the teacher's: its preprocessing
+    teacher: EchoTrack
+    student: EchoTrack
+    student_cfg: EchoTrackConfig
+    optimizer: torch.optim.Optimizer
+    rng: random.Random
+    step: int = 0
+    history: list[dict] = field(default_factory=list)
+
+    @property
+    def checkpoint(self) -> Path:
+        return self.args.out / CHECKPOINT
+
+    def resume(self) -> None:
+        """Go on from ``OUT/checkpoint.pt``: the student, optimiser, step, history and sampler state."""
+        if not self.checkpoint.exists():
+            raise SystemExit(f"--resume: no {self.checkpoint}")
+        saved = torch.load(self.checkpoint, map_location="cpu", weights_only=False)
+        self.student.load_state_dict(saved["model"])
+        self.optimizer.load_state_dict(saved["optimizer"])
+        self.step, self.history, self.rng = saved["step"], saved["history"], random.Random()
+        self.rng.setstate(saved["rng"])
+        print(f"resumed at step {self.step}")
+
+    def calibrate(self, frames: list[Path], eval_batch: Tensor) -> None:
+        """Step 2 on ``frames`` (in batches of 32), then the first history entry."""
+        t0 = time.perf_counter()
+        calibrate(self.student, [load_batch(frames[i:i + 32], self.cfg) for i in range(0, len(frames), 32)])
+        errors = relative_errors(self.student, self.teacher, eval_batch)
+        self.history.append({"step": 0, "relative_error": errors})
+        print(f"calibrated on {len(frames)} frames in {time.perf_counter() - t0:.0f} s; relative error per "
+              f"level {[round(e, 3) for e in errors]}")
+
+    def write_checkpoint(self) -> None:
+        """``OUT/checkpoint.pt`` and, through :func:`save`, ``OUT/model.pt`` and ``OUT/config.json``."""
+        args = self.args
+        args.out.mkdir(parents=True, exist_ok=True)
+        tmp = self.checkpoint.with_suffix(".tmp")
+        torch.save({"model": self.student.state_dict(), "optimizer": self.optimizer.state_dict(), "step": self.step,
+                    "history": self.history, "rng": self.rng.getstate()}, tmp)
+        tmp.replace(self.checkpoint)
+        save(args.out, self.student, self.student_cfg, self.source_state,
+             {"from": str(self.source), "data": str(args.data), "steps": self.step, "history": self.history})
+
+    def train(self, pool: list[Path], eval_batch: Tensor) -> None:
+        """Distil up to ``--steps`` on batches drawn from ``pool``; every ``--save-every`` steps (and at the last)
+        the relative errors on ``eval_batch`` join the history and a checkpoint is written."""
+        args = self.args
+        t0, losses = time.perf_counter(), []
+        while self.step < args.steps:
+            batch = load_batch(self.rng.sample(pool, args.batch), self.cfg)
+            with torch.no_grad():
+                target = self.teacher.encode_frame(batch)
+            loss = distillation_loss(self.student.encode_frame(batch), target)
+            for group in self.optimizer.param_groups:
+                group["lr"] = learning_rate(self.step, args.steps, args.lr, args.lr_final)
+            self.optimizer.zero_grad()
+            loss.backward()
+            self.optimizer.step()
+            losses.append(loss.item())
+            self.step += 1
+            if self.step % args.save_every == 0 or self.step == args.steps:
+                errors = relative_errors(self.student, self.teacher, eval_batch)
+                self.history.append({"step": self.step, "loss": float(np.mean(losses)), "relative_error": errors})
+                rate = (time.perf_counter() - t0) / len(losses)
+                print(f"step {self.step}/{args.steps}: loss {np.mean(losses):.4f}, relative error per level "
+                      f"{[round(e, 3) for e in errors]} ({rate:.2f} s/step, "
+                      f"{rate * (args.steps - self.step) / 60:.0f} min left)", flush=True)
+                losses, t0 = [], time.perf_counter()
+                self.write_checkpoint()
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    source, source_state, cfg, teacher = load_teacher(args.source)
     student, student_cfg = swapped_model(teacher, cfg)
     student.eval()  # no dropout; the normalisations have no training mode
-
     try:
         frames = training_frames(args.data)
     except FileNotFoundError as err:
@@ -186,64 +275,17 @@ def main(argv: list[str] | None = None) -> None:
         q.requires_grad_(False)
     for q in params:
         q.requires_grad_(True)
-    optimizer = torch.optim.Adam(params, lr=args.lr)
-    checkpoint = args.out / CHECKPOINT
-    history: list[dict] = []
-    step = 0
+    run = Distillation(args, source, source_state, cfg, teacher, student, student_cfg,
+                       torch.optim.Adam(params, lr=args.lr), rng)
     if args.resume:
-        if not checkpoint.exists():
-            raise SystemExit(f"--resume: no {checkpoint}")
-        saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
-        student.load_state_dict(saved["model"])
-        optimizer.load_state_dict(saved["optimizer"])
-        step, history, rng = saved["step"], saved["history"], random.Random()
-        rng.setstate(saved["rng"])
-        print(f"resumed at step {step}")
+        run.resume()
     else:
-        t0 = time.perf_counter()
-        calibration = pool[:args.calibrate_frames]
-        calibrate(student, [load_batch(calibration[i:i + 32], cfg) for i in range(0, len(calibration), 32)])
-        errors = relative_errors(student, teacher, eval_batch)
-        history.append({"step": 0, "relative_error": errors})
-        print(f"calibrated on {len(calibration)} frames in {time.perf_counter() - t0:.0f} s; relative error per "
-              f"level {[round(e, 3) for e in errors]}")
-
-    def write_checkpoint() -> None:
-        args.out.mkdir(parents=True, exist_ok=True)
-        tmp = checkpoint.with_suffix(".tmp")
-        torch.save({"model": student.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
-                    "history": history, "rng": rng.getstate()}, tmp)
-        tmp.replace(checkpoint)
-        save(args.out, student, student_cfg, source_state,
-             {"from": str(source), "data": str(args.data), "steps": step, "history": history})
-
-    t0, losses = time.perf_counter(), []
-    while step < args.steps:
-        batch = load_batch(rng.sample(pool, args.batch), cfg)
-        with torch.no_grad():
-            target = teacher.encode_frame(batch)
-        loss = distillation_loss(student.encode_frame(batch), target)
-        for group in optimizer.param_groups:
-            group["lr"] = learning_rate(step, args.steps, args.lr, args.lr_final)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        losses.append(loss.item())
-        step += 1
-        if step % args.save_every == 0 or step == args.steps:
-            errors = relative_errors(student, teacher, eval_batch)
-            history.append({"step": step, "loss": float(np.mean(losses)), "relative_error": errors})
-            rate = (time.perf_counter() - t0) / len(losses)
-            print(f"step {step}/{args.steps}: loss {np.mean(losses):.4f}, relative error per level "
-                  f"{[round(e, 3) for e in errors]} ({rate:.2f} s/step, "
-                  f"{rate * (args.steps - step) / 60:.0f} min left)", flush=True)
-            losses, t0 = [], time.perf_counter()
-            write_checkpoint()
-    if not checkpoint.exists():
-        write_checkpoint()
+        run.calibrate(pool[:args.calibrate_frames], eval_batch)
+    run.train(pool, eval_batch)
+    if not run.checkpoint.exists():
+        run.write_checkpoint()
     print(f"{args.out / WEIGHTS}: fine-tune it with `echotrack train --config {args.out / 'config.json'} "
           f"--init-from {args.out / WEIGHTS} ...`")
-
 
 if __name__ == "__main__":
     main()

@@ -9,7 +9,7 @@ bundle afterwards (``echotrack export --weights default --out echotrack/models/d
 manifest carries them::
 
     python scripts/bundle_default_model.py --retune --set-tracker refer_momentum=0.7 report_threshold=0.65 \
-        --eval runs/bundle/eval/metrics.json --tune-command "..." --eval-command "..." --eval-note "..."
+        --eval EVAL_OUT/metrics.json --tune-command "..." --eval-command "..." --eval-note "..."
 """
 
 from __future__ import annotations
@@ -17,11 +17,14 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import re
 from pathlib import Path
 
 import torch
 
+from echotrack.config import EchoTrackConfig
 from echotrack.models import DEFAULT_DIR
+from model.training.train import _parse_override  # train --set's FIELD=VALUE (VALUE as JSON)
 
 METRICS = ("HOTA", "DetA", "AssA", "MOTA", "IDF1", "DetRe", "DetPr", "AssRe", "AssPr", "LocA")
 
@@ -76,8 +79,6 @@ moving average {tracker.get('refer_momentum', 0.0)}{overlap_line} (the paper: 0.
 def _previous_card(path: Path) -> dict:
     """What a card this script wrote says about the history it records: hours, runs, the warm-up and speech
     stage lines, the loss table's rows and the reproduce block (for ``--continues-card``)."""
-    import re
-
     card = path.read_text()
     hours = re.search(r"in (\d+) run\(s\), ([\d.]+) h of wall time", card)
     block = re.search(r"## Reproduce\n\n```bash\n(.*?)\n```", card, re.S)
@@ -97,9 +98,6 @@ def _previous_card(path: Path) -> dict:
 def retune(args: argparse.Namespace) -> None:
     """New tracker settings for the bundle in ``args.out``; the card's status, reproduce block and test
     metrics follow ``args.eval``."""
-    from echotrack.config import EchoTrackConfig
-    from model.training.train import _parse_override  # train --set's FIELD=VALUE (VALUE as JSON)
-
     if not args.set_tracker:
         raise SystemExit("--retune needs --set-tracker FIELD=VALUE ...")
     state = torch.load(args.out / "model.pt", map_location="cpu", weights_only=False)
@@ -126,7 +124,7 @@ def retune(args: argparse.Namespace) -> None:
           "now re-export it: echotrack export --weights default --out " + str(args.out))
 
 
-def main() -> None:
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--retune", action="store_true", help="only new tracker settings for the bundle in --out")
     p.add_argument("--set-tracker", nargs="*", default=[], metavar="FIELD=VALUE",
@@ -154,22 +152,21 @@ def main() -> None:
                         "(research/compare_speech_frontends.py --save): its steps, time and word AUCs go into the card")
     p.add_argument("--speech-encoder-command", default=None, help="the command that trained --speech-encoder")
     p.add_argument("--out", type=Path, default=DEFAULT_DIR)
-    args = p.parse_args()
-    if args.retune:
-        retune(args)
-        return
-    needed = ("run", "train_command", "eval_command")
-    needed += () if args.continues_card else ("data_command", "test_command")
-    missing = [f"--{name.replace('_', '-')}" for name in needed if getattr(args, name) is None]
-    if missing:
-        p.error(f"bundling a run needs {', '.join(missing)} (or --retune)")
+    return p
 
-    soup = None
-    if args.weights is not None:
-        if not (args.weights / "soup.json").exists():
-            raise SystemExit(f"--weights {args.weights}: no soup.json (write the weights with "
-                             "research/average_weights.py)")
-        soup = json.loads((args.weights / "soup.json").read_text())
+
+def _read_soup(weights: Path | None) -> dict | None:
+    """``--weights``' ``soup.json`` (research/average_weights.py); None without ``--weights``."""
+    if weights is None:
+        return None
+    if not (weights / "soup.json").exists():
+        raise SystemExit(f"--weights {weights}: no soup.json (write the weights with research/average_weights.py)")
+    return json.loads((weights / "soup.json").read_text())
+
+
+def _write_weights(args: argparse.Namespace) -> dict:
+    """``OUT/model.pt`` (float16 weights, config, epoch and the run's speech word head) and ``OUT/config.json``;
+    returns the bundled checkpoint as it was read."""
     state = torch.load((args.weights or args.run) / "model.pt", map_location="cpu", weights_only=False)
     half = {k: (v.half() if v.is_floating_point() else v) for k, v in state["model"].items()}
     args.out.mkdir(parents=True, exist_ok=True)
@@ -181,12 +178,13 @@ def main() -> None:
             bundle["speech"] = speech
     torch.save(bundle, args.out / "model.pt")
     (args.out / "config.json").write_text(json.dumps(state["config"], indent=2) + "\n")
+    return state
 
-    # Every run of the model's history, oldest first (--init-from chains), counts towards its epochs and time.
-    previous = _previous_card(args.continues_card) if args.continues_card else {
-        "runs": 0, "hours": 0.0, "reproduce": None, "lines": [], "rows": []}
+
+def _run_history(runs: list[Path], first_number: int) -> tuple[list[dict], list[dict], list[dict]]:
+    """``(epochs, warm-ups, speech stages)`` of ``runs`` (oldest first, numbered from ``first_number``)."""
     epochs, warmups, stages = [], [], []
-    for number, run in enumerate([*args.history, args.run], start=previous["runs"] + 1):
+    for number, run in enumerate(runs, start=first_number):
         with (run / "metrics.csv").open() as f:
             rows_csv = list(csv.DictReader(f))
         epochs += [{**r, "run": number} for r in rows_csv if r["kind"] == "epoch"]
@@ -195,51 +193,74 @@ def main() -> None:
         warmups += [r for r in rows_csv if r["kind"] == "speech_warmup_done" and int(float(r["epoch"])) == 0]
         stages_path = run / "speech_stages.json"  # research/speech_stage.py, between epochs
         stages += [{**st, "run": number} for st in json.loads(stages_path.read_text())] if stages_path.exists() else []
-    hours = (sum(float(r["seconds"] or 0) for r in epochs + warmups) + sum(st["seconds"] for st in stages)) / 3600
-    hours += previous["hours"]
-    encoder_line = ""
-    if args.speech_encoder is not None:
-        encoder = torch.load(args.speech_encoder, map_location="cpu", weights_only=False)
-        trained = encoder.get("speech_warmup")
-        if not trained or "steps" not in trained:
-            raise SystemExit(f"--speech-encoder {args.speech_encoder}: no 'speech_warmup' record with its steps "
-                             "(write it with research/compare_speech_frontends.py --save)")
-        hours += trained["seconds"] / 3600
-        frontend = encoder["config"]["query_encoder"].get("frontend", "conv")
-        encoder_line = (f"\n- speech encoder trained alone before run {previous['runs'] + 1} "
-                        f"(`research/compare_speech_frontends.py`, {frontend} front end, then `train --speech-init`): "
-                        f"{trained['steps']} steps from scratch, {trained['seconds'] / 60:.1f} min, final "
-                        f"bag-of-words loss {trained['loss']:.3f}, content-word AUC on the test voices "
-                        f"{trained['content_word_auc']:.3f} (colour words {trained['colour_word_auc']:.3f}); it "
-                        "replaced the audio encoder and word head of the model it continued")
+    return epochs, warmups, stages
+
+
+def _speech_encoder_line(path: Path | None, run_number: int) -> tuple[str, float]:
+    """The card's line on an audio encoder trained alone (``--speech-encoder``) and its hours; ``("", 0)``
+    without one."""
+    if path is None:
+        return "", 0.0
+    encoder = torch.load(path, map_location="cpu", weights_only=False)
+    trained = encoder.get("speech_warmup")
+    if not trained or "steps" not in trained:
+        raise SystemExit(f"--speech-encoder {path}: no 'speech_warmup' record with its steps "
+                         "(write it with research/compare_speech_frontends.py --save)")
+    frontend = encoder["config"]["query_encoder"].get("frontend", "conv")
+    line = (f"\n- speech encoder trained alone before run {run_number} "
+            f"(`research/compare_speech_frontends.py`, {frontend} front end, then `train --speech-init`): "
+            f"{trained['steps']} steps from scratch, {trained['seconds'] / 60:.1f} min, final "
+            f"bag-of-words loss {trained['loss']:.3f}, content-word AUC on the test voices "
+            f"{trained['content_word_auc']:.3f} (colour words {trained['colour_word_auc']:.3f}); it "
+            "replaced the audio encoder and word head of the model it continued")
+    return line, trained["seconds"] / 3600
+
+
+def _stage_lines(previous: dict, encoder_line: str, stages: list[dict], soup: dict | None, soup_run: int) -> str:
+    """The card's history lines after the warm-up: the earlier card's, the encoder's, each speech stage's and
+    the model soup's."""
     soup_line = "" if soup is None else (
-        f"\n- weights of run {previous['runs'] + len(args.history) + 1}'s bundle: the element-wise mean of "
+        f"\n- weights of run {soup_run}'s bundle: the element-wise mean of "
         f"{' and '.join(f'`{r}`' for r in soup['runs'])} (`research/average_weights.py`; a model soup, Wortsman et "
         "al. 2022), thresholds tuned on it; the speech word head is the run's")
-    stage_line = "".join(f"\n{line}" for line in previous["lines"]) + encoder_line + "".join(
+    return "".join(f"\n{line}" for line in previous["lines"]) + encoder_line + "".join(
         f"\n- speech stage {_stage_position(st)} of run {st['run']} (`research/speech_stage.py`"
         f"{', max-pooled word head' if st.get('pool') == 'max' else ''}"
         f"{', words weighed by rarity' if st.get('balance_words') else ''}): "
         f"{st['steps']} steps, {st['seconds'] / 60:.1f} min, content-word AUC on the test voices "
         f"{st['auc_before']:.3f} -> {st['auc_after']:.3f}" for st in stages) + soup_line
-    warmup_line = ""
-    if warmups:
-        summaries = [r / "speech_warmup.json" for r in [*args.history, args.run] if (r / "speech_warmup.json").exists()]
-        vocab = (f" over {int(json.loads(summaries[0].read_text())['vocabulary'])} words"
-                 if summaries else "")  # speech_warmup.json: newer runs; else only the csv row
-        warmup_line = (f"\n- speech warm-up (`model/training/speech_warmup.py`): {int(float(warmups[0]['step']))} steps, "
-                       f"{float(warmups[0]['seconds']) / 60:.1f} min, final bag-of-words loss "
-                       f"{float(warmups[0]['loss']):.3f}{vocab}, then kept as an auxiliary loss")
-    report = json.loads(args.eval.read_text())
+
+
+def _warmup_line(runs: list[Path], warmups: list[dict]) -> str:
+    """The card's line on train's own speech warm-up (the first run's), if any."""
+    if not warmups:
+        return ""
+    summaries = [r / "speech_warmup.json" for r in runs if (r / "speech_warmup.json").exists()]
+    vocab = (f" over {int(json.loads(summaries[0].read_text())['vocabulary'])} words"
+             if summaries else "")  # speech_warmup.json: newer runs; else only the csv row
+    return (f"\n- speech warm-up (`model/training/speech_warmup.py`): {int(float(warmups[0]['step']))} steps, "
+            f"{float(warmups[0]['seconds']) / 60:.1f} min, final bag-of-words loss "
+            f"{float(warmups[0]['loss']):.3f}{vocab}, then kept as an auxiliary loss")
+
+
+def _card(args: argparse.Namespace, state: dict, report: dict, previous: dict, soup: dict | None) -> str:
+    """The model card of a bundled run (every number from the runs' files and ``--eval``)."""
+    runs = [*args.history, args.run]
+    epochs, warmups, stages = _run_history(runs, previous["runs"] + 1)
+    hours = (sum(float(r["seconds"] or 0) for r in epochs + warmups) + sum(st["seconds"] for st in stages)) / 3600
+    encoder_line, encoder_hours = _speech_encoder_line(args.speech_encoder, previous["runs"] + 1)
+    hours += previous["hours"]
+    hours += encoder_hours
+    num_epochs, num_runs = len(epochs) + len(previous["rows"]), previous["runs"] + len(args.history) + 1
+    stage_line = _stage_lines(previous, encoder_line, stages, soup, num_runs)
     loss_rows = "\n".join([*previous["rows"], *(
         f"| {r['run']} | {r['epoch']} | {float(r['loss']):.3f} | {float(r['loss_refer'] or 'nan'):.3f} | "
         f"{float(r.get('loss_words') or 'nan'):.3f} | {float(r['seconds'] or 0) / 60:.1f} |" for r in epochs)])
     params = sum(v.numel() for v in state["model"].values())
-    num_epochs, num_runs = len(epochs) + len(previous["rows"]), previous["runs"] + len(args.history) + 1
     reproduce = "\n".join(c for c in (previous["reproduce"], args.data_command, args.test_command, args.val_command,
                                        args.speech_encoder_command, args.train_command, args.tune_command,
                                        args.eval_command) if c)
-    card = f"""# Default model: EchoTrack `edge`, trained on Echo-Synth
+    return f"""# Default model: EchoTrack `edge`, trained on Echo-Synth
 
 Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `echotrack eval`'s
 `metrics.json`; nothing here is typed by hand.
@@ -247,7 +268,7 @@ Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `e
 - config: `edge` (`config.json` beside this card); {params / 1e6:.2f} M values in the state dict,
   stored as float16 and loaded into float32
 - trained for {num_epochs} epochs in {num_runs} run(s), {hours:.2f} h of wall time on a
-  2-core CPU (shared with other work while it ran){warmup_line}{stage_line}
+  2-core CPU (shared with other work while it ran){_warmup_line(runs, warmups)}{stage_line}
 
 ## Status
 
@@ -266,9 +287,27 @@ Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `e
 {loss_rows}
 
 {_metrics_section(state["config"]["tracker"], report, args.eval_note)}"""
-    (args.out / "MODEL_CARD.md").write_text(card)
-    print(f"bundled {args.weights or args.run} into {args.out} (HOTA {report['HOTA']:.2f})")
 
+
+def main() -> None:
+    p = _parser()
+    args = p.parse_args()
+    if args.retune:
+        retune(args)
+        return
+    needed = ("run", "train_command", "eval_command")
+    needed += () if args.continues_card else ("data_command", "test_command")
+    missing = [f"--{name.replace('_', '-')}" for name in needed if getattr(args, name) is None]
+    if missing:
+        p.error(f"bundling a run needs {', '.join(missing)} (or --retune)")
+    soup = _read_soup(args.weights)
+    state = _write_weights(args)
+    # Every run of the model's history, oldest first (--init-from chains), counts towards its epochs and time.
+    previous = _previous_card(args.continues_card) if args.continues_card else {
+        "runs": 0, "hours": 0.0, "reproduce": None, "lines": [], "rows": []}
+    report = json.loads(args.eval.read_text())
+    (args.out / "MODEL_CARD.md").write_text(_card(args, state, report, previous, soup))
+    print(f"bundled {args.weights or args.run} into {args.out} (HOTA {report['HOTA']:.2f})")
 
 if __name__ == "__main__":
     main()

@@ -27,7 +27,7 @@ The first five decide which tracks live, so the model runs once per combination 
 decide only which live tracks are reported (``echotrack.tracking.ReferFilter``), so each of their
 combinations replays the recorded tracks (``model.evaluation.inference.write_replayed``) instead of tracking again.
 
-    python scripts/tune_thresholds.py --run runs/edge --data data/echosynth-val --write
+    python scripts/tune_thresholds.py --run RUN_DIR --data data/echosynth-val --write
 """
 
 from __future__ import annotations
@@ -64,7 +64,7 @@ def _tracker_fields(det: float, refer: float, momentum: float, report: float | N
     return fields if miss is None else {**fields, "tracker.miss_tolerance_frames": miss}
 
 
-def main() -> None:
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run", type=Path, required=True)
     p.add_argument("--data", required=True, help="a validation set (not the test set)")
@@ -94,51 +94,86 @@ def main() -> None:
                    help="an earlier thresholds.json on the same --data: its grid joins this one's in the choice "
                         "(tune in stages without re-running points)")
     p.add_argument("--write", action="store_true", help="store the best setting in the run")
-    args = p.parse_args()
+    return p
+
+
+def _merged_grid(args: argparse.Namespace, run_miss: int) -> list[dict]:
+    """The grid rows of ``--merge`` (none without it), each with every setting this script now tunes."""
+    if args.merge is None:
+        return []
+    earlier = json.loads(args.merge.read_text())
+    if earlier["data"] != args.data:
+        raise SystemExit(f"--merge: {args.merge} was tuned on {earlier['data']}, not on {args.data}")
+    # rows from before a setting was tuned ran at its default (the miss tolerance: the run's)
+    return [{"momentum": 0.0, "report": None, "overlap": 1.0, "keep_gap": 0.1, "miss": run_miss,
+             "referred_det": None, "referred_refer": 0.5, **row} for row in earlier["grid"]]
+
+
+def _model_passes(args: argparse.Namespace, run_miss: int) -> list[tuple]:
+    """``(det, keep_gap, miss, referred_det, referred_refer)`` of every lifecycle setting: one model pass each."""
+    births = [(d, r) for d, r in itertools.product(args.referred_det, args.referred_refer)
+              if d is not None or r == args.referred_refer[0]]  # off is one pass, whatever --referred-refer
+    return [(det, keep_gap, miss, referred_det, referred_refer) for det, keep_gap, miss, (referred_det, referred_refer)
+            in itertools.product(args.det, args.keep_gap, args.miss or [run_miss], births)]
+
+
+def _track_and_replay(model, cfg, args: argparse.Namespace, det: float, keep_gap: float, miss: int,
+                      referred_det: float | None, referred_refer: float) -> list[dict]:
+    """One model pass with this lifecycle setting, then every reporting rule replayed on its recorded tracks and
+    scored: the grid rows (none when ``referred_det`` is above ``det``)."""
+    recorded: dict[str, dict] = {}
+    keep = _keep(det, keep_gap)
+    lifecycle = f"det {det:g} keep {keep:g} miss {miss}"
+    if referred_det is not None:
+        if referred_det > det:
+            print(f"{lifecycle}: referred det {referred_det:g} skipped (above det)")
+            return []
+        lifecycle += f" referred det {referred_det:g} at refer {referred_refer:g}"
+    t0 = time.perf_counter()
+    passing = cfg.replace(**_tracker_fields(det, 0.5, 0.0, keep_gap=keep_gap, miss=miss,
+                                            referred_det=referred_det, referred_refer=referred_refer))
+    with tempfile.TemporaryDirectory() as tmp:  # one model pass; its reporting rule does not matter
+        predict_split(TorchTracker(model, passing), args.data, args.split, tmp, progress=False, record=recorded)
+    print(f"{lifecycle}: tracked {len(recorded)} sequences in {time.perf_counter() - t0:.0f} s", flush=True)
+    rows = []
+    for refer, momentum, report, overlap in itertools.product(args.refer, args.momentum, args.report or [None],
+                                                              args.overlap):
+        report_at = det if report is None else report
+        if not keep <= report_at <= 1.0:
+            print(f"{lifecycle}: report {report_at:.2f} skipped (outside [{keep}, 1])")
+            continue
+        with tempfile.TemporaryDirectory() as tmp:
+            write_replayed(recorded, tmp, report_at, refer, momentum, overlap)
+            combined = evaluate_predictions_dir(args.data, args.split, tmp)["combined"]
+        rows.append({"det": det, "keep_gap": keep_gap, "miss": miss, "referred_det": referred_det,
+                     "referred_refer": referred_refer, "refer": refer, "momentum": momentum,
+                     "report": report, "overlap": overlap,
+                     **{k: combined[k] for k in ("HOTA", "DetA", "AssA", "MOTA")}})
+        print(f"{lifecycle} refer {refer:g} momentum {momentum:g} report {report_at:g} overlap {overlap:g}: "
+              f"HOTA {combined['HOTA']:.2f} DetA {combined['DetA']:.2f} AssA {combined['AssA']:.2f}", flush=True)
+    return rows
+
+
+def _write_best(run: Path, cfg, best: dict) -> None:
+    """The best setting into the run's ``config.json`` and ``model.pt``."""
+    tuned = cfg.replace(**_tracker_fields(best["det"], best["refer"], best["momentum"], best["report"],
+                                          best["overlap"], best["keep_gap"], best["miss"],
+                                          best["referred_det"], best["referred_refer"]))
+    tuned.to_json(run / CONFIG)
+    state = torch.load(run / WEIGHTS, map_location="cpu", weights_only=False)
+    state["config"] = tuned.to_dict()
+    torch.save(state, run / WEIGHTS)
+    print(f"thresholds written to {run / CONFIG} and {run / WEIGHTS}")
+
+
+def main() -> None:
+    args = _parser().parse_args()
     torch.set_num_threads(args.threads)
     model, cfg = load_trained(args.run)
     run_miss = cfg.tracker.miss_tolerance_frames
-    grid = []
-    if args.merge is not None:
-        earlier = json.loads(args.merge.read_text())
-        if earlier["data"] != args.data:
-            raise SystemExit(f"--merge: {args.merge} was tuned on {earlier['data']}, not on {args.data}")
-        # rows from before a setting was tuned ran at its default (the miss tolerance: the run's)
-        grid = [{"momentum": 0.0, "report": None, "overlap": 1.0, "keep_gap": 0.1, "miss": run_miss,
-                 "referred_det": None, "referred_refer": 0.5, **row} for row in earlier["grid"]]
-    births = [(d, r) for d, r in itertools.product(args.referred_det, args.referred_refer)
-              if d is not None or r == args.referred_refer[0]]  # off is one pass, whatever --referred-refer
-    for det, keep_gap, miss, (referred_det, referred_refer) in itertools.product(
-            args.det, args.keep_gap, args.miss or [run_miss], births):
-        recorded: dict[str, dict] = {}
-        keep = _keep(det, keep_gap)
-        lifecycle = f"det {det:g} keep {keep:g} miss {miss}"
-        if referred_det is not None:
-            if referred_det > det:
-                print(f"{lifecycle}: referred det {referred_det:g} skipped (above det)")
-                continue
-            lifecycle += f" referred det {referred_det:g} at refer {referred_refer:g}"
-        t0 = time.perf_counter()
-        passing = cfg.replace(**_tracker_fields(det, 0.5, 0.0, keep_gap=keep_gap, miss=miss,
-                                                referred_det=referred_det, referred_refer=referred_refer))
-        with tempfile.TemporaryDirectory() as tmp:  # one model pass; its reporting rule does not matter
-            predict_split(TorchTracker(model, passing), args.data, args.split, tmp, progress=False, record=recorded)
-        print(f"{lifecycle}: tracked {len(recorded)} sequences in {time.perf_counter() - t0:.0f} s", flush=True)
-        for refer, momentum, report, overlap in itertools.product(args.refer, args.momentum, args.report or [None],
-                                                                  args.overlap):
-            report_at = det if report is None else report
-            if not keep <= report_at <= 1.0:
-                print(f"{lifecycle}: report {report_at:.2f} skipped (outside [{keep}, 1])")
-                continue
-            with tempfile.TemporaryDirectory() as tmp:
-                write_replayed(recorded, tmp, report_at, refer, momentum, overlap)
-                combined = evaluate_predictions_dir(args.data, args.split, tmp)["combined"]
-            grid.append({"det": det, "keep_gap": keep_gap, "miss": miss, "referred_det": referred_det,
-                         "referred_refer": referred_refer, "refer": refer, "momentum": momentum,
-                         "report": report, "overlap": overlap,
-                         **{k: combined[k] for k in ("HOTA", "DetA", "AssA", "MOTA")}})
-            print(f"{lifecycle} refer {refer:g} momentum {momentum:g} report {report_at:g} overlap {overlap:g}: "
-                  f"HOTA {combined['HOTA']:.2f} DetA {combined['DetA']:.2f} AssA {combined['AssA']:.2f}", flush=True)
+    grid = _merged_grid(args, run_miss)
+    for setting in _model_passes(args, run_miss):
+        grid += _track_and_replay(model, cfg, args, *setting)
     best = max(grid, key=lambda row: row["HOTA"])
     print(f"best on {args.data}: det {best['det']} keep {_keep(best['det'], best['keep_gap'])} "
           f"miss {best['miss']} referred det {best['referred_det']} at refer {best['referred_refer']} "
@@ -147,15 +182,7 @@ def main() -> None:
           f"(HOTA {best['HOTA']:.2f})")
     (args.run / "thresholds.json").write_text(json.dumps({"data": args.data, "grid": grid, "best": best}, indent=2))
     if args.write:
-        tuned = cfg.replace(**_tracker_fields(best["det"], best["refer"], best["momentum"], best["report"],
-                                              best["overlap"], best["keep_gap"], best["miss"],
-                                              best["referred_det"], best["referred_refer"]))
-        tuned.to_json(args.run / CONFIG)
-        state = torch.load(args.run / WEIGHTS, map_location="cpu", weights_only=False)
-        state["config"] = tuned.to_dict()
-        torch.save(state, args.run / WEIGHTS)
-        print(f"thresholds written to {args.run / CONFIG} and {args.run / WEIGHTS}")
-
+        _write_best(args.run, cfg, best)
 
 if __name__ == "__main__":
     main()

@@ -1,8 +1,7 @@
 """Fixtures shared by the test packages: the tiny spoken-query model and a tiny text-mode model, each
 exported to ONNX once per session (the export, engine, service and bench tests use them; the dynamo
-exporter is the slow part: ~30 s for a tiny decoder graph on 2 cores); ``export_under_config`` serves the
-same graphs under other tracker thresholds without exporting again, and ``export_reusing`` exports a
-variant of a model that copies the graphs it shares with it. Under pytest-xdist (``pyproject.toml``
+exporter is the slow part); ``export_under_config`` serves the same graphs under other tracker thresholds
+without exporting again. Under pytest-xdist (``pyproject.toml``
 runs the suite on two or more workers) the exported models are built by the first worker that needs
 them and shared with the others (:func:`_shared_root`)."""
 
@@ -25,11 +24,9 @@ if os.environ.get("PYTEST_XDIST_WORKER_COUNT") and "OMP_NUM_THREADS" not in os.e
     os.environ["OMP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
 
 
-def _save_and_export(model, cfg, root: Path, reuse_from: Path | None = None,
-                     reuse: frozenset[str] = frozenset()) -> Path:
+def _save_and_export(model, cfg, root: Path) -> Path:
     """Save ``root/model.pt`` (``{"config", "model"}``, what ``load_trained`` reads) and export it into
-    ``root/onnx`` with ``export_model``; the graphs named in ``reuse`` are copied from ``reuse_from`` instead
-    of exported. Returns ``root/onnx``."""
+    ``root/onnx`` with ``export_model``. Returns ``root/onnx``."""
     import torch
 
     from export import onnx_export
@@ -38,14 +35,7 @@ def _save_and_export(model, cfg, root: Path, reuse_from: Path | None = None,
     root.mkdir(parents=True, exist_ok=True)
     checkpoint = root / "model.pt"
     torch.save({"config": cfg.to_dict(), "model": model.state_dict()}, checkpoint)
-    real = onnx_export.export_graph
-
-    def export_graph(spec, path):
-        return Path(shutil.copy(reuse_from / spec.file, path)) if spec.name in reuse else real(spec, path)
-
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(onnx_export, "export_graph", export_graph)
-        onnx_export.export_model(model, cfg, root / "onnx", source_checkpoint=checkpoint)
+    onnx_export.export_model(model, cfg, root / "onnx", source_checkpoint=checkpoint)
     return root / "onnx"
 
 
@@ -80,12 +70,12 @@ def _check_same_export(model, cfg, root: Path) -> None:
                            "deterministic (seeded) to be shared between workers")
 
 
-def _export_once(model, cfg, root: Path, built: bool, **reusing) -> Path:
+def _export_once(model, cfg, root: Path, built: bool) -> Path:
     """:func:`_save_and_export` unless another worker has (``built``): then check that it exported this model."""
     if built:
         _check_same_export(model, cfg, root)
         return root / "onnx"
-    return _save_and_export(model, cfg, root, **reusing)
+    return _save_and_export(model, cfg, root)
 
 
 @pytest.fixture(scope="session")
@@ -195,36 +185,12 @@ def export_under_config():
     return under
 
 
-@pytest.fixture(scope="session")
-def export_reusing():
-    """``export_reusing(model, cfg, out, source, reuse) -> out / "onnx"``: ``export_model(model, cfg, out /
-    "onnx", source_checkpoint=out / "model.pt")`` (the checkpoint saved first) that copies ``source``'s files
-    for the graphs named in ``reuse`` instead of exporting them: a variant whose weights and inputs in those
-    graphs are ``source``'s. Only a test that compares the variant's tracks or outputs with PyTorch's (which
-    proves the copies right) should use it."""
+@pytest.fixture(scope="module")
+def synth_data(tmp_path_factory):
+    """A tiny Echo-Synth dataset (2 videos x 4 frames, 96x64) for the model and research tests."""
+    from model.data.synth import generate
 
-    def export(model, cfg, out: Path, source, reuse: set[str]) -> Path:
-        return _save_and_export(model, cfg, out, reuse_from=source.dir, reuse=frozenset(reuse))
-
-    return export
-
-
-@pytest.fixture(scope="session")
-def tiny_pixel_export(tmp_path_factory, tiny_audio_export):
-    """``tiny_audio_export`` with a refer head on the pixels (``heads.refer_box_grid = 3``,
-    ``refer_box_source = "image"``): its weights, and a box descriptor that has learned something (its last
-    layer starts at zero); the decoder graph is exported, the other three are ``tiny_audio_export``'s."""
-    torch = pytest.importorskip("torch")
-    from model.network.echotrack import build_echotrack
-
-    cfg = tiny_audio_export.cfg.replace(**{"heads.refer_box_grid": 3, "heads.refer_box_source": "image"})
-    torch.manual_seed(2)
-    model = build_echotrack(cfg).eval()
-    model.load_state_dict(tiny_audio_export.model.state_dict(), strict=False)
-    with torch.no_grad():
-        torch.nn.init.normal_(model.box_descriptor.mlp.layers[-1].weight, std=0.5)
-    with _shared_root(tmp_path_factory, "pixel-model") as (root, built):
-        onnx_dir = _export_once(model, cfg, root, built, reuse_from=tiny_audio_export.dir,
-                                reuse=frozenset({"audio_encoder", "backbone", "fusion"}))
-    return SimpleNamespace(model=model, cfg=cfg, dir=onnx_dir, checkpoint=root / "model.pt",
-                           manifest=json.loads((onnx_dir / "manifest.json").read_text()))
+    root = tmp_path_factory.mktemp("synth")
+    generate(root, num_videos=2, num_frames=4, seed=3, voices=["en-US"], speeds=[1.0], snr_db=[None],
+             size_hw=(64, 96), progress=False)
+    return root

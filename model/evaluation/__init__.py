@@ -1,1 +1,2 @@
-"""Evaluation: TrackEval metrics and the PyTorch tracker that feeds them."""
+"""Evaluation: MOT files (``mot``), the TrackEval metrics (``metrics``), the PyTorch tracker that feeds them
+(``inference``) and ``echotrack eval`` (``run``)."""

@@ -9,13 +9,18 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
+from echotrack.audio import load_audio
 from echotrack.config import EchoTrackConfig
-from echotrack.preprocess import preprocess_rgb
-from echotrack.tracking import ReferredTrack, TrackLifecycle, box_cxcywh_to_xyxy_px
+from echotrack.preprocess import preprocess_rgb, read_image
+from echotrack.tracking import ReferFilter, ReferredTrack, TrackLifecycle, replay
+from model.data.layouts import detect_layout, list_sequences
+from model.evaluation.mot import mot_rows, write_mot
 from model.network.echotrack import EchoTrack, TrackQueries
 
 
@@ -66,7 +71,7 @@ class TorchTracker:
         features = self.model.encode_frame(image)
         results = {}
         for key, state in self.queries.items():
-            out = self.model(features, state.audio, state.audio_mask, state.tracks, image)
+            out = self.model(features, state.audio, state.audio_mask, state.tracks)
             decision = state.lifecycle.step_logits(out.pred_logits[-1, 0].numpy(),
                                                    out.refer_logits[-1, 0].numpy(), out.pred_boxes[-1, 0].numpy())
             state.tracks = out.carry(torch.from_numpy(decision.keep_query_idx))
@@ -79,26 +84,11 @@ class TorchTracker:
             yield self.step(rgb)
 
 
-
-def mot_rows(frame: int, referred: list[ReferredTrack], image_wh: tuple[int, int]) -> list[list]:
-    """MOT rows (``frame,id,x,y,w,h,1,1,1``, pixels, 1-based ``frame``) of one frame's referred tracks."""
-    rows = []
-    for r in referred:
-        x0, y0, x1, y1 = box_cxcywh_to_xyxy_px(r.box_cxcywh, image_wh)[0].tolist()
-        rows.append([frame, r.track_id, x0, y0, x1 - x0, y1 - y0, 1, 1, 1])
-    return rows
-
-
 def write_replayed(recorded: dict[str, dict], pred_dir, report_threshold: float, refer_threshold: float,
                    refer_momentum: float, report_overlap_iou: float = 1.0) -> None:
     """MOT files of ``predict_split(..., record=recorded)``'s sequences under another reporting rule: a
     fresh ``echotrack.tracking.ReferFilter`` with these settings replays each sequence's observations.
     Equal to a run with that rule (``tests/echotrack/test_tracking.py``, ``tests/model/test_inference.py``)."""
-    from pathlib import Path
-
-    from echotrack.tracking import ReferFilter, replay
-    from model.evaluation.metrics import write_mot
-
     for key, rec in recorded.items():
         rows = []
         refer_filter = ReferFilter(report_threshold, refer_threshold, refer_momentum, report_overlap_iou)
@@ -116,15 +106,6 @@ def predict_split(tracker: TorchTracker, root, split: str, pred_dir, progress: b
     ``record``, a dict, receives per sequence ``{"image_wh": (w, h), "frames": [observations, ...]}``: every
     frame's live tracks before the reporting rule (``LifecycleStep.observations``), for
     :func:`write_replayed`. ``tracker`` is a ``TorchTracker`` or ``echotrack.engine.EngineTracker``."""
-    from pathlib import Path
-
-    from tqdm import tqdm
-
-    from echotrack.audio import load_audio
-    from echotrack.preprocess import read_image
-    from model.data.datasets import detect_layout, list_sequences
-    from model.evaluation.metrics import write_mot
-
     layout = detect_layout(root)
     pred_dir = Path(pred_dir)
     pred_dir.mkdir(parents=True, exist_ok=True)

@@ -6,8 +6,9 @@ sequence, and the headline numbers are TrackEval's COMBINED over all of them. Th
 array over the 19 localisation thresholds alpha = 0.05 ... 0.95; like TrackEval's summaries we report
 its mean. Every number is on a 0-100 scale.
 
-Files are MOT text, one box a line, ``frame,id,x,y,w,h,1,1,1`` in pixels with 1-based frames
-(frame = 0-based frame index + 1). Rows in memory are float64 ``[R, 6]``: ``frame, id, x, y, w, h``.
+Predictions and ground truth are MOT rows (``model.evaluation.mot``): float64 ``[R, 6]``, ``frame, id, x, y,
+w, h`` in pixels with 1-based frames. ``echotrack eval`` (tracking a split, then scoring it) is
+``model.evaluation.run``.
 
 The metric classes are fed the data dict ``MotChallenge2DBox.get_preprocessed_seq_data`` would build
 (ids relabelled 0..n-1 per sequence, IoU of ``xywh`` boxes per timestep), without its MOT17-specific
@@ -25,7 +26,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from model.data.datasets import DatasetError, ExpressionSequence, detect_layout, list_sequences, read_labels
+from model.data.layouts import DatasetError, ExpressionSequence, detect_layout, list_sequences, read_labels
+from model.data.synth import sentence_motion
+from model.evaluation.mot import as_rows, read_mot
 
 
 def _numpy2_aliases_for_old_trackeval() -> None:
@@ -56,10 +59,9 @@ __all__ = [
     "evaluate_predictions_dir",
     "format_table",
     "ground_truth_rows",
-    "read_mot",
+    "paired_bootstrap",
     "sequence_metrics",
     "summarise",
-    "write_mot",
 ]
 
 METRIC_NAMES = ("HOTA", "DetA", "AssA", "MOTA", "IDF1", "DetRe", "DetPr", "AssRe", "AssPr", "LocA")
@@ -70,44 +72,6 @@ BREAKDOWN_KEYS = ("gender", "speed", "snr_db", "condition", "length", "motion")
 def _metrics() -> dict[str, Any]:
     quiet = {"PRINT_CONFIG": False}
     return {"HOTA": HOTA(), "CLEAR": CLEAR(dict(quiet)), "Identity": Identity(dict(quiet))}
-
-
-# ---- MOT files ---------------------------------------------------------------------------------
-def write_mot(path: str | Path, rows: np.ndarray | Iterable[Iterable[float]]) -> None:
-    """Write rows ``[R, >=6]`` (``frame, id, x, y, w, h`` in pixels, 1-based frames) as a MOT text file."""
-    rows = _as_rows(rows, str(path))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    lines = [f"{int(f)},{int(i)},{x:.2f},{y:.2f},{w:.2f},{h:.2f},1,1,1\n" for f, i, x, y, w, h in rows]
-    path.write_text("".join(lines))
-
-
-def read_mot(path: str | Path) -> np.ndarray:
-    """A MOT text file as float64 ``[R, 6]`` rows ``frame, id, x, y, w, h``; extra columns are ignored."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"MOT file not found: {path}")
-    rows = []
-    for line_no, line in enumerate(path.read_text().splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            values = [float(v) for v in line.replace(" ", "").split(",")]
-        except ValueError:
-            values = []
-        if len(values) < 6 or not np.isfinite(values[:6]).all():
-            raise ValueError(f"{path}, line {line_no}: expected 'frame,id,x,y,w,h,...', got {line!r}")
-        rows.append(values[:6])
-    return np.asarray(rows, dtype=np.float64).reshape(-1, 6)
-
-
-def _as_rows(rows: Any, name: str) -> np.ndarray:
-    array = np.asarray(rows if isinstance(rows, np.ndarray) else list(rows), dtype=np.float64)
-    if array.size == 0:
-        return np.zeros((0, 6), dtype=np.float64)
-    if array.ndim != 2 or array.shape[1] < 6:
-        raise ValueError(f"{name}: rows must be [R, >=6] (frame, id, x, y, w, h), got shape {array.shape}")
-    return array[:, :6]
 
 
 # ---- ground truth ------------------------------------------------------------------------------
@@ -188,7 +152,7 @@ def sequence_metrics(
     gt: np.ndarray, pred: np.ndarray, num_timesteps: int, name: str = "seq"
 ) -> dict[str, Any]:
     """TrackEval's raw per-sequence results ``{"HOTA": ..., "CLEAR": ..., "Identity": ...}``."""
-    data = _seq_data(_as_rows(gt, name), _as_rows(pred, name), num_timesteps, name)
+    data = _seq_data(as_rows(gt, name), as_rows(pred, name), num_timesteps, name)
     return {metric_name: metric.eval_sequence(data) for metric_name, metric in _metrics().items()}
 
 
@@ -227,8 +191,8 @@ def evaluate(
         raise ValueError(f"predictions for sequences without ground truth: {unknown[:5]}")
     raw = {}
     for seq, gt_rows in gt.items():
-        gt_rows = _as_rows(gt_rows, seq)
-        pred_rows = _as_rows(pred.get(seq, np.zeros((0, 6))), seq)
+        gt_rows = as_rows(gt_rows, seq)
+        pred_rows = as_rows(pred.get(seq, np.zeros((0, 6))), seq)
         if num_frames is not None and seq in num_frames:
             steps = int(num_frames[seq])
         else:
@@ -346,8 +310,6 @@ def evaluate_predictions_dir(root: str | Path, split: str, pred_dir: str | Path,
 def _breakdown_metadata(sequence: ExpressionSequence) -> dict[str, Any]:
     """The expression's metadata plus ``motion``, the movement its sentence names (``sentence_motion``),
     unless the expression file has its own."""
-    from model.data.synth import sentence_motion
-
     return {"motion": sentence_motion(sequence.sentence), **sequence.metadata}
 
 
@@ -382,68 +344,3 @@ def format_table(results: Mapping[str, Any], per_sequence: bool = False) -> str:
             lines.append(row(seq, 1, metrics))
     return "\n".join(lines) + "\n"
 
-
-def run_eval(
-    data: str | Path,
-    split: str = "test",
-    weights: str | Path | None = None,
-    predictions: str | Path | None = None,
-    out: str | Path | None = None,
-    threads: int | None = None,
-    progress: bool = True,
-    backend: str = "torch",
-    model_dir: str | Path | None = None,
-    pipelined: bool = True,
-) -> dict[str, Any]:
-    """``echotrack eval``: track the split with a model (``weights``: a run directory, a ``model.pt``, or
-    ``None`` / ``"default"`` for the bundled model) or score existing ``predictions``; print the table
-    and write ``<out>/metrics.json`` (headline ``HOTA`` on a 0-100 scale) and the predictions.
-
-    ``backend="onnx"`` tracks with the exported graphs of ``model_dir`` (an ``echotrack export`` directory;
-    ``None``: the bundled model's) through ``echotrack.engine``, with the same lifecycle and metrics; its
-    ``threads`` are the cores it uses (default 2). With ``pipelined`` and 2 cores or more the frames overlap
-    (``StreamSession.run``: the two stages at once on ``threads // 2`` ONNX Runtime threads each; the edge model
-    1.2x faster, the paper preset's decoder-bound frame 0.75x); otherwise they run one at a time on ``threads``.
-    The predictions are the same either way."""
-    import json
-    import tempfile
-
-    if backend not in ("torch", "onnx"):
-        raise ValueError(f"backend must be 'torch' or 'onnx', got {backend!r}")
-    out_dir = Path(out) if out is not None else None
-    if predictions is None and backend == "onnx":
-        from echotrack.engine import Engine, EngineTracker
-        from echotrack.models import DEFAULT_DIR
-        from model.evaluation.inference import predict_split
-
-        model_dir = Path(model_dir) if model_dir is not None else DEFAULT_DIR
-        pred_dir = out_dir / "predictions" if out_dir is not None else Path(tempfile.mkdtemp(prefix="echotrack-"))
-        cores = threads or 2
-        overlap = pipelined and cores >= 2  # two stages at once, on half the cores each
-        tracker = EngineTracker(Engine(model_dir, threads=cores // 2 if overlap else cores), pipelined=overlap)
-        predict_split(tracker, data, split, pred_dir, progress=progress)
-    elif predictions is None:
-        import torch
-
-        from echotrack.models import resolve_weights
-        from model.evaluation.inference import TorchTracker, predict_split
-        from model.training.train import load_trained
-
-        if threads:
-            torch.set_num_threads(threads)
-        model, cfg = load_trained(resolve_weights(weights))
-        pred_dir = out_dir / "predictions" if out_dir is not None else Path(tempfile.mkdtemp(prefix="echotrack-"))
-        predict_split(TorchTracker(model, cfg), data, split, pred_dir, progress=progress)
-    else:
-        pred_dir = Path(predictions)
-    results = evaluate_predictions_dir(data, split, pred_dir)
-    report = {"HOTA": results["combined"]["HOTA"], "split": split, "data": str(data),
-              "weights": None if predictions is not None or backend == "onnx" else str(weights or "default"),
-              "backend": backend, "model": str(model_dir) if predictions is None and backend == "onnx" else None,
-              "predictions": str(pred_dir), **results}
-    print(format_table(results))
-    if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / "metrics.json").write_text(json.dumps(report, indent=2) + "\n")
-        print(f"metrics written to {out_dir / 'metrics.json'}")
-    return report

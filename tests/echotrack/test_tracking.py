@@ -176,6 +176,25 @@ def test_report_overlap_from_config_and_validated():
         TrackerConfig(report_overlap_iou=1.5).validate()
 
 
+def test_lifecycle_and_filter_settings_are_validated_as_the_tracker_config_is():
+    """TrackLifecycle and ReferFilter check their settings with TrackerConfig.validate: an error names the class
+    and the setting; a filter, which has no keep threshold, accepts a report threshold below the config's."""
+    for kwargs, name in [(dict(max_tracks=0), "max_tracks"), (dict(det_threshold=1.2), "det_threshold"),
+                         (dict(refer_threshold=-0.1), "refer_threshold"), (dict(miss_tolerance_frames=0),
+                                                                            "miss_tolerance_frames")]:
+        with pytest.raises(ValueError, match=f"TrackLifecycle.{name}"):
+            TrackLifecycle(**kwargs)
+        with pytest.raises(ValueError, match=f"tracker.{name}"):
+            TrackerConfig(**kwargs).validate()
+    with pytest.raises(ValueError, match="TrackLifecycle.keep_threshold: must be <= det_threshold"):
+        TrackLifecycle(keep_threshold=0.8, det_threshold=0.7)
+    with pytest.raises(ValueError, match="ReferFilter.refer_threshold"):
+        ReferFilter(0.7, 1.5)
+    with pytest.raises(ValueError, match="ReferFilter.report_threshold"):
+        ReferFilter(-0.2)
+    assert ReferFilter(0.3, 0.2).report_threshold == 0.3 < TrackerConfig().keep_threshold
+
+
 def test_referred_birth_threshold():
     """A detect query under det_threshold is born when its refer score reaches referred_det_refer and its
     class score the lower referred_det_threshold; without the option, MOTR's single threshold."""

@@ -5,17 +5,6 @@ from echotrack.config import load_config
 from model.training.losses import FrameTargets
 
 
-@pytest.fixture(scope="module")
-def synth_data(tmp_path_factory):
-    """A tiny Echo-Synth dataset (2 videos x 4 frames, 96x64) for training tests."""
-    from model.data.synth import generate
-
-    root = tmp_path_factory.mktemp("synth")
-    generate(root, num_videos=2, num_frames=4, seed=3, voices=["en-US"], speeds=[1.0], snr_db=[None],
-             size_hw=(64, 96), progress=False)
-    return root
-
-
 @pytest.fixture(autouse=True)
 def _seed():
     torch.manual_seed(0)

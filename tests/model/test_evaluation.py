@@ -1,4 +1,4 @@
-"""TrackEval-based evaluation (model/evaluation/metrics.py)."""
+"""TrackEval-based evaluation (model/evaluation/metrics.py) and MOT files (model/evaluation/mot.py)."""
 
 import json
 from pathlib import Path
@@ -15,11 +15,10 @@ from model.evaluation.metrics import (
     format_table,
     ground_truth_rows,
     paired_bootstrap,
-    read_mot,
     sequence_metrics,
     summarise,
-    write_mot,
 )
+from model.evaluation.mot import read_mot, write_mot
 
 W, H = 100, 50  # fixture image size in pixels
 

@@ -7,7 +7,8 @@ from echotrack.preprocess import read_image
 from model.data.datasets import detect_layout, list_sequences
 from model.data.synth import generate
 from model.evaluation.inference import TorchTracker, predict_split, write_replayed
-from model.evaluation.metrics import read_mot, run_eval
+from model.evaluation.mot import read_mot
+from model.evaluation.run import run_eval
 from model.network.echotrack import build_echotrack
 
 

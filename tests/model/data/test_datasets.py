@@ -1,4 +1,4 @@
-"""Dataset layouts, label parsing and training clips (model/data/datasets.py)."""
+"""Dataset layouts, label parsing (model/data/layouts.py) and training clips (model/data/datasets.py)."""
 
 import json
 from pathlib import Path
@@ -10,16 +10,8 @@ import soundfile as sf
 import torch
 
 from echotrack.config import load_config
-from model.data.datasets import (
-    ClipDataset,
-    DatasetError,
-    build_clip_dataset,
-    clip_collate,
-    detect_layout,
-    labels_to_boxes_cxcywh,
-    list_sequences,
-    read_labels,
-)
+from model.data.datasets import ClipDataset, build_clip_dataset, clip_collate
+from model.data.layouts import DatasetError, detect_layout, labels_to_boxes_cxcywh, list_sequences, read_labels
 
 IMAGE_HW = (24, 40)  # original frames
 MEAN = (0.485, 0.456, 0.406)

@@ -1,4 +1,4 @@
-"""Tests of the Echo-Synth generator (model/data/synth.py) and its speech synthesis (model/data/tts.py)."""
+"""Tests of the Echo-Synth generator (model/data/synth/) and its speech synthesis (model/data/tts.py)."""
 
 import hashlib
 import json
@@ -10,6 +10,8 @@ import pytest
 import soundfile as sf
 
 from model.data import synth
+from model.data.synth.scenes import SceneObject
+from model.data.synth.sentences import Query, referred_label
 from model.data.tts import SAMPLE_RATE_HZ, add_noise, synthesize, voice_gender
 
 SMALL = dict(voices=["en-US", "en+f4"], speeds=[0.8, 1.2], snr_db=[None, 10.0], size_hw=(96, 160))
@@ -149,14 +151,14 @@ def test_time_varying_reference_for_a_turning_object():
     frames = 10
     x_m = np.concatenate([np.zeros(4), -np.cumsum(np.full(3, 0.3)), np.full(3, -0.9)])
     motion = ["same-direction"] * 3 + ["turning-left"] * 3 + ["same-direction"] * 4
-    car = synth._Object(1, "car", "red", x_m, np.linspace(10.0, 12.0, frames), motion, "rear")
-    truck = synth._Object(
+    car = SceneObject(1, "car", "red", x_m, np.linspace(10.0, 12.0, frames), motion, "rear")
+    truck = SceneObject(
         2, "truck", "red", np.full(frames, 3.5), np.full(frames, 15.0), ["stopped"] * 10, "rear"
     )
     visible = [[(car, None), (truck, None)] for _ in range(frames)]
-    label = synth._referred(synth._Query("car", None, None, "turning-left"), visible, frames)
+    label = referred_label(Query("car", None, None, "turning-left"), visible, frames)
     assert [t for t in range(frames) if label[str(t)]] == [3, 4, 5]
-    label = synth._referred(synth._Query("vehicle", "red", "right", None), visible, frames)
+    label = referred_label(Query("vehicle", "red", "right", None), visible, frames)
     assert all(label[str(t)] == [2] for t in range(frames))
 
 
@@ -250,7 +252,7 @@ def _every_query():
         for colour in (None, *synth.COLOURS):
             for position in (None, *synth.POSITIONS):
                 for motion in (None, *synth.MOTIONS):
-                    yield synth._Query(noun, colour, position, motion)
+                    yield Query(noun, colour, position, motion)
 
 
 def test_sentence_attributes_read_back_what_built_the_sentence():
@@ -315,5 +317,5 @@ def test_failed_attributes_names_what_an_object_lacks():
     assert f("vehicle", None, None, None, "cyclist", "red", "left", "stopped") == ("class",)
     assert f("bus", "blue", None, "turning-left", "car", "red", "ahead", "same-direction") == (
         "class", "colour", "motion")
-    assert synth._Query("car", "red", None, None).matches("car", "red", "left", "oncoming")
-    assert not synth._Query("car", "red", None, None).matches("car", "blue", "left", "oncoming")
+    assert Query("car", "red", None, None).matches("car", "red", "left", "oncoming")
+    assert not Query("car", "red", None, None).matches("car", "blue", "left", "oncoming")
