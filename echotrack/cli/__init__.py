@@ -42,11 +42,20 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--videos", type=int, default=64, help="number of videos")
     p.add_argument("--frames", type=int, default=40, help="frames per video (10 fps)")
-    p.add_argument("--seed", type=int, default=0, help="same arguments and seed give an identical dataset")
+    p.add_argument("--seed", type=int, default=None,
+                   help="same arguments and seed give an identical dataset (default 0; with --fresh-from, drawn)")
+    p.add_argument("--engines", default="espeak",
+                   help="comma-separated speech engines: espeak (espeak-ng), flite (apt-get install flite); each "
+                        "expression draws one voice of all the engines' voices")
     p.add_argument("--voices", default="en-US,en-US+f3,en-GB-x-rp+m3,en+f4",
-                   help="comma-separated espeak-ng voices with variants (+f* female, +m* male)")
+                   help="comma-separated espeak-ng voices (engine espeak) with variants (+f* female, +m* male)")
+    p.add_argument("--flite-voices", default="slt,awb,rms,kal16",
+                   help="comma-separated flite voices, with --engines ...,flite (flite -lv lists them)")
     p.add_argument("--speeds", default="0.8,1.0,1.2", help="comma-separated speaking-rate factors, 0.5-1.5")
     p.add_argument("--snr-db", default="none,20,10", help="comma-separated SNRs in dB; 'none' = clean")
+    p.add_argument("--fresh-from", action="append", default=[], metavar="DATASET",
+                   help="(repeatable) a fresh evaluation draw: a seed, voices, speeds and SNRs that none of these "
+                        "datasets used; --voices, --flite-voices, --speeds, --snr-db then only say how many")
     p.add_argument("--size", default="192x320", help="frame size HxW (the edge model's input size)")
     p.add_argument("--test-fraction", type=float, default=0.25, help="share of videos in the test split")
     p.add_argument("--renditions", type=int, default=1,

@@ -13,6 +13,10 @@ is spoken by a ``fork()`` of it, i.e. by a library in its pristine just-initiali
 espeak's random generator (``espeak_ng_SetRandSeed``) and libc's ``rand()`` reseeded. Requests are
 serialised by a process-wide lock. The 22050 Hz int16 samples are resampled to 16 kHz with
 ``scipy.signal.resample_poly(x, 320, 441)``. (POSIX only: the helper needs ``os.fork``.)
+
+A second engine, flite (CMU's small synthesizer, the Debian package ``flite``), runs as a command per
+sentence; it is deterministic by itself. Both sit behind one interface, :class:`Synthesizer`, in the
+registry :data:`SYNTHESIZERS` (``"espeak"``, ``"flite"``): a further engine is one more subclass there.
 """
 
 from __future__ import annotations
@@ -22,10 +26,15 @@ import ctypes
 import ctypes.util
 import json
 import os
+import shutil
 import struct
 import subprocess
 import sys
+import tempfile
 import threading
+import wave
+from abc import ABC, abstractmethod
+from math import gcd
 
 import numpy as np
 from scipy.signal import resample_poly
@@ -199,10 +208,7 @@ def synthesize(text: str, voice: str = "en-US", speed: float = 1.0) -> np.ndarra
     arguments always give the same samples. Returns ``waveform_16k``: float32 ``[S]`` in ``[-1, 1]``.
     """
     global _SERVER
-    if not text.strip():
-        raise ValueError("text: expected a non-empty sentence")
-    if not speed > 0:
-        raise ValueError(f"speed: expected a positive factor, got {speed}")
+    _check_request(text, speed)
     words_per_min = int(np.clip(round(BASE_WORDS_PER_MIN * speed), MIN_WORDS_PER_MIN, MAX_WORDS_PER_MIN))
     with _LOCK:
         if _SERVER is None or not _SERVER.alive():
@@ -231,6 +237,175 @@ def voice_gender(voice: str) -> str:
         except (ImportError, OSError):
             pass
     return "female" if variant.lower().startswith("f") else "male"
+
+
+# ----------------------------------------------------------------------------- the engines
+
+
+class SynthesizerUnavailableError(FileNotFoundError):
+    """A speech engine is not installed here; the message says how to install it."""
+
+
+class Synthesizer(ABC):
+    """One speech engine. ``speak`` is deterministic: the same arguments always give the same samples."""
+
+    name: str
+    default_voices: tuple[str, ...]
+
+    @abstractmethod
+    def check(self) -> None:
+        """Raise :class:`SynthesizerUnavailableError` (saying how to install it) if the engine cannot run here."""
+
+    @abstractmethod
+    def voices(self) -> list[str]:
+        """The voice names this engine can speak with here (the candidates of a fresh evaluation draw)."""
+
+    @abstractmethod
+    def speak(self, text: str, voice: str, speed: float = 1.0, pitch: float | None = None) -> tuple[np.ndarray, int]:
+        """``(waveform, sample_rate)``: ``text`` spoken by ``voice`` at ``speed`` times the normal rate, with a mean
+        F0 of ``pitch`` Hz (None: the voice's own); float32 ``[S]`` in ``[-1, 1]`` at ``SAMPLE_RATE_HZ``. An
+        unknown voice raises a ``ValueError`` naming it."""
+
+    @abstractmethod
+    def gender(self, voice: str) -> str:
+        """``"female"``, ``"male"`` or ``"unknown"``."""
+
+    def speaker(self, voice: str) -> str:
+        """The part of a voice name that identifies the speaker (two voices of one speaker sound alike)."""
+        return voice
+
+    def pitches(self, voice: str) -> tuple[float, ...]:
+        """The mean F0 values (Hz) a draw of ``voice`` picks one of; empty: its pitch is not drawn."""
+        return ()
+
+
+def _check_request(text: str, speed: float) -> None:
+    if not text.strip():
+        raise ValueError("text: expected a non-empty sentence")
+    if not speed > 0:
+        raise ValueError(f"speed: expected a positive factor, got {speed}")
+
+
+class EspeakSynthesizer(Synthesizer):
+    """espeak-ng (module docstring). A voice is a language with an optional variant, ``"en-GB-x-rp+m3"``; the
+    variant sets the pitch, so ``pitch`` must be None."""
+
+    name = "espeak"
+    default_voices = ("en-US", "en-US+f3", "en-GB-x-rp+m3", "en+f4")
+
+    def check(self) -> None:
+        try:
+            import espeakng_loader  # noqa: F401  (the training extra)
+        except ImportError:
+            raise SynthesizerUnavailableError(
+                "espeak-ng is not installed: pip install espeakng-loader (part of the training extra)") from None
+
+    def voices(self) -> list[str]:
+        """Every English language espeak-ng ships (``lang/gmw/en*``; not ``en-Shaw``, which reads Shavian
+        script), bare and with every variant of ``voices/!v``."""
+        import espeakng_loader
+
+        data = espeakng_loader.get_data_path()
+        languages = sorted(n for n in os.listdir(os.path.join(data, "lang", "gmw"))
+                           if n.startswith("en") and n != "en-Shaw")
+        variants = sorted(os.listdir(os.path.join(data, "voices", "!v")))
+        return [f"{lang}{'+' + v if v else ''}" for lang in languages for v in ("", *variants)]
+
+    def speak(self, text: str, voice: str, speed: float = 1.0, pitch: float | None = None) -> tuple[np.ndarray, int]:
+        if pitch is not None:
+            raise ValueError("pitch: espeak-ng voices take their pitch from the variant (+f3, +m3, ...)")
+        return synthesize(text, voice, speed), SAMPLE_RATE_HZ
+
+    def gender(self, voice: str) -> str:
+        return voice_gender(voice)
+
+    def speaker(self, voice: str) -> str:
+        """The variant (``"f3"``; ``""``: espeak's default voice), whatever the language."""
+        return voice.partition("+")[2]
+
+
+# Mean F0 (Hz) of flite's voices as they ship (int_f0_target_mean); rms does not follow the feature.
+_FLITE_F0_HZ = {"slt": 173.0, "awb": 132.0, "kal": 95.0, "kal16": 95.0}
+_FLITE_GENDERS = {"slt": "female", "awb": "male", "rms": "male", "kal": "male", "kal16": "male"}
+_FLITE_LIMITED_DOMAIN = ("awb_time",)  # speaks clock times only
+_FLITE_SPEAKERS = {"kal16": "kal"}  # one speaker's diphones at 16 and 8 kHz
+FLITE_PITCH_FACTORS = (0.85, 0.925, 1.0, 1.075, 1.15)
+FLITE_INSTALL_HINT = "install it with `apt-get install flite` (Debian/Ubuntu; `brew install flite` on macOS)"
+
+
+class FliteSynthesizer(Synthesizer):
+    """flite, run as ``flite -voice V --setf duration_stretch=1/speed [--setf int_f0_target_mean=P]`` per
+    sentence; its 16 kHz (``kal``: 8 kHz) int16 output is resampled to ``SAMPLE_RATE_HZ`` where needed. A draw
+    of a voice picks its mean F0 from ``FLITE_PITCH_FACTORS`` times the voice's own (not for ``rms``)."""
+
+    name = "flite"
+    default_voices = ("slt", "awb", "rms", "kal16")
+
+    def __init__(self) -> None:
+        self._voices: list[str] | None = None
+
+    def _executable(self) -> str:
+        path = shutil.which("flite")
+        if path is None:
+            raise SynthesizerUnavailableError(f"flite is not installed (no `flite` on PATH): {FLITE_INSTALL_HINT}")
+        return path
+
+    def check(self) -> None:
+        self._executable()
+
+    def voices(self) -> list[str]:
+        """The voices ``flite -lv`` lists, but the limited-domain ``awb_time``."""
+        if self._voices is None:
+            listing = subprocess.run([self._executable(), "-lv"], capture_output=True, text=True, check=True).stdout
+            names = listing.partition(":")[2].split()
+            self._voices = [n for n in names if n not in _FLITE_LIMITED_DOMAIN]
+        return list(self._voices)
+
+    def speak(self, text: str, voice: str, speed: float = 1.0, pitch: float | None = None) -> tuple[np.ndarray, int]:
+        _check_request(text, speed)
+        command = [self._executable(), "-voice", voice, "--setf", f"duration_stretch={1.0 / speed:.6g}"]
+        if voice not in self.voices():  # flite itself falls back to its default voice
+            raise ValueError(f"voice {voice!r}: not a flite voice (installed: {', '.join(self.voices())})")
+        if pitch is not None:
+            command += ["--setf", f"int_f0_target_mean={pitch:.6g}"]
+        with tempfile.TemporaryDirectory(prefix="flite-") as folder:
+            path = os.path.join(folder, "speech.wav")
+            done = subprocess.run([*command, "-t", text, "-o", path], capture_output=True, text=True, check=False)
+            if done.returncode != 0 or not os.path.isfile(path):
+                raise RuntimeError(f"flite failed on {text!r} (exit {done.returncode}): {done.stderr.strip()}")
+            with wave.open(path, "rb") as f:
+                rate, width, channels = f.getframerate(), f.getsampwidth(), f.getnchannels()
+                raw = f.readframes(f.getnframes())
+        if width != 2 or channels != 1:
+            raise RuntimeError(f"flite wrote {channels}-channel {8 * width}-bit audio; expected mono 16-bit")
+        waveform = np.frombuffer(raw, dtype="<i2").astype(np.float32) / 32768.0
+        if rate != SAMPLE_RATE_HZ:
+            common = gcd(rate, SAMPLE_RATE_HZ)
+            waveform = resample_poly(waveform, SAMPLE_RATE_HZ // common, rate // common).astype(np.float32)
+        return np.clip(waveform, -1.0, 1.0), SAMPLE_RATE_HZ
+
+    def gender(self, voice: str) -> str:
+        return _FLITE_GENDERS.get(voice, "unknown")
+
+    def speaker(self, voice: str) -> str:
+        return _FLITE_SPEAKERS.get(voice, voice)
+
+    def pitches(self, voice: str) -> tuple[float, ...]:
+        base = _FLITE_F0_HZ.get(voice)
+        return () if base is None else tuple(round(base * f, 1) for f in FLITE_PITCH_FACTORS)
+
+
+SYNTHESIZERS: dict[str, Synthesizer] = {s.name: s for s in (EspeakSynthesizer(), FliteSynthesizer())}
+
+
+def get_synthesizer(name: str) -> Synthesizer:
+    """The engine ``name`` of :data:`SYNTHESIZERS`; an unknown name raises a ``ValueError`` listing them."""
+    if name not in SYNTHESIZERS:
+        raise ValueError(f"speech engine {name!r}: expected one of {', '.join(SYNTHESIZERS)}")
+    return SYNTHESIZERS[name]
+
+
+# ----------------------------------------------------------------------------- noise
 
 
 def _noise(kind: str, num_samples: int, rng: np.random.Generator) -> np.ndarray:

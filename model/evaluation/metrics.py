@@ -66,7 +66,7 @@ __all__ = [
 
 METRIC_NAMES = ("HOTA", "DetA", "AssA", "MOTA", "IDF1", "DetRe", "DetPr", "AssRe", "AssPr", "LocA")
 _HOTA_FIELDS = ("HOTA", "DetA", "AssA", "DetRe", "DetPr", "AssRe", "AssPr", "LocA")
-BREAKDOWN_KEYS = ("gender", "speed", "snr_db", "condition", "length", "motion")
+BREAKDOWN_KEYS = ("gender", "speed", "snr_db", "condition", "length", "motion", "engine", "voice")
 
 
 def _metrics() -> dict[str, Any]:
@@ -308,9 +308,12 @@ def evaluate_predictions_dir(root: str | Path, split: str, pred_dir: str | Path,
 
 
 def _breakdown_metadata(sequence: ExpressionSequence) -> dict[str, Any]:
-    """The expression's metadata plus ``motion``, the movement its sentence names (``sentence_motion``),
-    unless the expression file has its own."""
-    return {"motion": sentence_motion(sequence.sentence), **sequence.metadata}
+    """The expression's metadata plus ``motion``, the movement its sentence names (``sentence_motion``), and
+    ``engine`` and ``voice``, the speech engine and voice of its ``tts`` entry (Echo-Synth), unless the
+    expression file has its own."""
+    tts = sequence.metadata.get("tts")
+    spoken = {k: tts[k] for k in ("engine", "voice") if k in tts} if isinstance(tts, dict) else {}
+    return {"motion": sentence_motion(sequence.sentence), **spoken, **sequence.metadata}
 
 
 def _image_wh(path: Path) -> tuple[int, int]:

@@ -32,8 +32,9 @@ def label_rows(video: str, frame: int) -> list[list[float]]:
 def write_dataset(root: Path) -> Path:
     """Two videos of 3 frames in the Echo-KITTI layout (no audio: evaluation does not need it)."""
     expressions = {
-        ("0005", "first"): ({0: [1], 1: [1], 2: [1, 2]}, {"gender": "female", "speed": "fast"}),
-        ("0011", "second"): ({1: [2], 2: [2]}, {"gender": "male"}),
+        ("0005", "first"): ({0: [1], 1: [1], 2: [1, 2]},
+                            {"gender": "female", "speed": "fast", "tts": {"engine": "flite", "voice": "slt"}}),
+        ("0011", "second"): ({1: [2], 2: [2]}, {"gender": "male", "voice": "en-US"}),
     }
     for video in ("0005", "0011"):
         image_dir = root / "KITTI/training/image_02" / video
@@ -183,11 +184,17 @@ def test_evaluate_predictions_dir(tmp_path):
     assert results["breakdown"]["speed"] == {"fast": results["breakdown"]["speed"]["fast"]}
     # the movement the sentence names (model.data.synth.sentence_motion): these two name none
     assert results["breakdown"]["motion"] == {"none": {**results["combined"], "num_sequences": 2}}
+    # the speech engine and voice of an Echo-Synth expression's "tts" entry (or its own "voice")
+    assert results["breakdown"]["engine"] == {"flite": {**results["per_sequence"]["0005+first"], "num_sequences": 1}}
+    assert results["breakdown"]["voice"]["slt"]["HOTA"] == pytest.approx(100.0)
+    assert results["breakdown"]["voice"]["en-US"]["HOTA"] == 0.0
     table = format_table(results, per_sequence=True)
     lines = table.splitlines()
     assert lines[0].startswith("| rows | n | HOTA | DetA | AssA | MOTA | IDF1")
     assert lines[2].startswith("| COMBINED | 2 |")
     assert any(line.startswith("| gender=female | 1 | 100.00") for line in lines)
+    assert any(line.startswith("| engine=flite | 1 | 100.00") for line in lines)
+    assert any(line.startswith("| voice=en-US | 1 | 0.00") for line in lines)
     assert any(line.startswith("| 0011+second | 1 | 0.00") for line in lines)
 
 

@@ -69,8 +69,10 @@ def test_layout_labels_and_expressions(dataset: Path):
                 "condition",
                 "length",
                 "attributes",
+                "tts",
             }
             assert keys <= record.keys() and record["video_name"] == video
+            assert record["tts"] == {"engine": "espeak", "voice": record["voice"]}
             assert sorted(record["label"], key=int) == [str(t) for t in range(8)]
             assert any(record["label"].values())
             for frame, ids in record["label"].items():
