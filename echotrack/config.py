@@ -1,4 +1,5 @@
-"""Typed configuration of EchoTrack, one dataclass per concern, with the `paper` and `edge` presets.
+"""Typed configuration of EchoTrack, one dataclass per concern, with the `paper`, `edge`, `tiny` and `default`
+presets (`default` is the bundled model's configuration, ``echotrack/models/default/config.json``).
 
 Torch-free on purpose: the ONNX service reads the same config from an exported manifest.
 
@@ -9,7 +10,8 @@ Every ablation of the paper (Tables on fusion and ACTL, Sec. 5.5) is a field her
 that differ from the defaults below.
 
 Construction validates every field; a bad value or combination raises ``ValueError`` naming the
-field (``fusion.kind``, ``transformer.d_model``, ...).
+field (``fusion.kind``, ``transformer.d_model``, ...). Fields that were removed are listed in
+:data:`RETIRED_FIELDS`: a saved config that still holds one at the value every model had loads without it.
 """
 
 from __future__ import annotations
@@ -21,11 +23,22 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-PRESETS = ("paper", "edge", "tiny")
+PRESETS = ("paper", "edge", "tiny", "default")
 
-
-# Pooling of the speech word head over audio tokens (model/training/speech_warmup.py): "mean" (Avg, Eq. 12) or "max".
-SPEECH_POOLS = ("mean", "max")
+# Removed fields -> the value every model had. Old checkpoints (and the bundled model.pt) embed a config dict
+# that still holds them; ``EchoTrackConfig.from_dict`` drops such a field at this value and refuses any other.
+RETIRED_FIELDS: dict[str, Any] = {
+    "transformer.fine_level": False,
+    "transformer.fine_gate_init": 0.0,
+    "heads.refer_box_grid": 0,
+    "heads.refer_box_source": "fused",
+    "heads.refer_motion_lateral": False,
+    "train.attribute_aux_weight": 0.0,
+    "train.audio_speed_perturb": None,
+    "train.speech_pool": "mean",
+    "train.fine_level_lr_multiplier": 1.0,
+    "train.trainable": None,
+}
 
 
 def _fail(field_name: str, message: str) -> None:
@@ -202,16 +215,6 @@ class TransformerConfig:
     num_feature_levels: int = 4  # backbone stages 2-4 plus one stride-2 conv
     enc_points: int = 4
     dec_points: int = 4
-    # True: every decoder layer also samples a stride-4 map (backbone layer1, its own 1x1 projection) through
-    # a second deformable attention whose output is added with a learned, zero-initialised per-channel gate,
-    # so that the smallest objects are localised on a finer grid than stride 8. The encoder and Bi-FCFM do
-    # not see the map (no cost there). Not in the paper; False (the paper's decoder) leaves it out.
-    fine_level: bool = False
-    # Where that gate starts, every channel: 0 (the default) keeps a model loaded with --init-from from a model
-    # without the level exactly as it was; a value > 0 opens the level from the first step, at the cost of that
-    # exact warm start (the fine attention then learns through an open gate instead of a closed one). Gates that
-    # --init-from finds in its source (a model that has the level) are loaded instead.
-    fine_gate_init: float = 0.0
 
     def validate(self, prefix: str = "transformer") -> None:
         _positive(prefix, self, "d_model", "num_heads", "enc_layers", "dec_layers", "dim_feedforward",
@@ -222,13 +225,6 @@ class TransformerConfig:
             _fail(f"{prefix}.num_feature_levels", f"must be 1..4, got {self.num_feature_levels}")
         if not 0.0 <= self.dropout < 1.0:
             _fail(f"{prefix}.dropout", f"must be in [0, 1), got {self.dropout}")
-        if not isinstance(self.fine_level, bool):
-            _fail(f"{prefix}.fine_level", f"must be true or false, got {self.fine_level!r}")
-        if isinstance(self.fine_gate_init, bool) or not isinstance(self.fine_gate_init, (int, float)) \
-                or not 0.0 <= self.fine_gate_init <= 1.0:
-            _fail(f"{prefix}.fine_gate_init", f"must be a number in [0, 1], got {self.fine_gate_init!r}")
-        if self.fine_gate_init and not self.fine_level:
-            _fail(f"{prefix}.fine_gate_init", "is set but transformer.fine_level is false (there is no gate)")
 
 
 @dataclass
@@ -239,38 +235,17 @@ class HeadsConfig:
     refer_head: str = "actl"  # "actl" (Eq. 12-13) or "linear" (TransRMOT's refer head)
     actl_init_temperature: float = 0.07  # e^phi at initialisation (CLIP's choice)
     prior_prob: float = 0.01  # focal-loss bias initialisation of the class and refer logits
-    # k > 0: the refer head also sees what lies inside each query's box, an MLP of the mean of k x k samples
-    # of the fused stride-8 map there, added to the unit-norm Q'_t before Eq. 13 (model.heads.BoxDescriptor).
-    # Not in the paper; 0 (the paper) leaves the refer head as Eq. 13 has it.
-    refer_box_grid: int = 0
-    # What the box descriptor samples: "fused" (the stride-8 map of F'_v) or "image" (the normalised input
-    # frame; the mean and variance of its pixels in the box, so the refer head sees the object's colour).
-    refer_box_source: str = "fused"
     # True: the refer head also sees how each track query's box moved since the previous frame (an MLP of
-    # the shift and scale change, zero for detect queries; model.heads.MotionDescriptor), added like the box
-    # descriptor. Not in the paper: for movements that come and go ("turning"). False: Eq. 13 as it is.
+    # the shift and scale change, zero for detect queries; model.network.heads.MotionDescriptor), added to the
+    # unit-norm Q'_t before Eq. 13. Not in the paper: for movements that come and go ("turning").
+    # False: Eq. 13 as it is.
     refer_motion: bool = False
-    # True (with refer_motion): the motion descriptor also sees the sideways shift that approaching or
-    # receding does not explain (a turning car, not an oncoming one in the next lane). Not in the paper.
-    refer_motion_lateral: bool = False
-
-    @property
-    def needs_image(self) -> bool:
-        """Whether the decoder needs the normalised frame itself (a box descriptor of its pixels)."""
-        return self.refer_box_grid > 0 and self.refer_box_source == "image"
 
     def validate(self, prefix: str = "heads") -> None:
         _positive(prefix, self, "num_classes")
-        if not isinstance(self.refer_box_grid, int) or isinstance(self.refer_box_grid, bool) \
-                or not 0 <= self.refer_box_grid <= 8:
-            _fail(f"{prefix}.refer_box_grid", f"must be an integer in 0..8, got {self.refer_box_grid!r}")
         _choice(prefix, self, "refer_head", ("actl", "linear"))
-        _choice(prefix, self, "refer_box_source", ("fused", "image"))
-        for name in ("refer_motion", "refer_motion_lateral"):
-            if not isinstance(getattr(self, name), bool):
-                _fail(f"{prefix}.{name}", f"must be true or false, got {getattr(self, name)!r}")
-        if self.refer_motion_lateral and not self.refer_motion:
-            _fail(f"{prefix}.refer_motion_lateral", "needs heads.refer_motion = true")
+        if not isinstance(self.refer_motion, bool):
+            _fail(f"{prefix}.refer_motion", f"must be true or false, got {self.refer_motion!r}")
         if self.actl_init_temperature <= 0:
             _fail(f"{prefix}.actl_init_temperature", "must be > 0")
         if not 0 < self.prior_prob < 1:
@@ -359,25 +334,9 @@ class TrainConfig:
     speech_warmup_lr: float = 1e-3
     speech_warmup_batch: int = 8
     speech_aux_weight: float = 0.0  # > 0 keeps the bag-of-words loss on every clip's query
-    speech_pool: str = "mean"  # the word head's pooling over audio tokens, one of SPEECH_POOLS
     # True: the bag-of-words loss weighs each word's presence by its rarity in the training transcripts
     # (model/training/speech_warmup.py, word_pos_weight), so a rare word (a colour) counts as much as a frequent one.
     speech_word_balance: bool = False
-    # > 0: linear heads read each matched query's colour and motion from its embedding, with this weight on
-    # their cross-entropy (training only; needs the object attribute files that echotrack synth writes).
-    attribute_aux_weight: float = 0.0
-    # Speed perturbation of each training clip's spoken query (Ko et al. 2015, Kaldi's 0.9 / 1.0 / 1.1):
-    # a factor drawn uniformly from [low, high] in steps of 0.05 plays the waveform that much faster
-    # (shorter, higher-pitched), so one voice stands for several. None: the audio as recorded.
-    audio_speed_perturb: list[float] | None = None
-    # The learning rate of the parameters of transformer.fine_level (the stride-4 projection, the decoder's
-    # fine attention and its gates), as a multiple of lr: their gates start at zero, so a model warm-started
-    # without the level learns to open them slowly (after 600 clips at 1x, |gate| averaged 0.001).
-    fine_level_lr_multiplier: float = 1.0
-    # Train only the model parameters whose names start with one of these prefixes (module paths in the
-    # model's parameter names, e.g. ["refer_embed", "motion_descriptor"]); the rest stay as loaded
-    # (with --init-from). None: every parameter trains. The speech and attribute aux heads train either way.
-    trainable: list[str] | None = None
 
     def validate(self, prefix: str = "train") -> None:
         _positive(prefix, self, "epochs", "clip_frames", "batch_size", "lr_drop_epoch", "speech_warmup_batch")
@@ -385,30 +344,15 @@ class TrainConfig:
             _fail(f"{prefix}.speech_warmup_steps", f"must be a non-negative integer, got {self.speech_warmup_steps!r}")
         if self.speech_aux_weight < 0:
             _fail(f"{prefix}.speech_aux_weight", "must be >= 0")
-        if not isinstance(self.attribute_aux_weight, (int, float)) or self.attribute_aux_weight < 0:
-            _fail(f"{prefix}.attribute_aux_weight", f"must be a number >= 0, got {self.attribute_aux_weight!r}")
         if self.speech_warmup_lr <= 0:
             _fail(f"{prefix}.speech_warmup_lr", "must be > 0")
-        _choice(prefix, self, "speech_pool", SPEECH_POOLS)
         if not isinstance(self.speech_word_balance, bool):
             _fail(f"{prefix}.speech_word_balance", f"must be true or false, got {self.speech_word_balance!r}")
         if self.lr <= 0:
             _fail(f"{prefix}.lr", "must be > 0")
-        if not isinstance(self.fine_level_lr_multiplier, (int, float)) or self.fine_level_lr_multiplier <= 0:
-            _fail(f"{prefix}.fine_level_lr_multiplier", f"must be a number > 0, got {self.fine_level_lr_multiplier!r}")
-        prefixes = self.trainable
-        if prefixes is not None and (not isinstance(prefixes, (list, tuple)) or not prefixes
-                                     or not all(isinstance(t, str) and t for t in prefixes)):
-            _fail(f"{prefix}.trainable", f"must be null or a non-empty list of parameter name prefixes, got "
-                                         f"{self.trainable!r}")
         if self.clip_frames < 1:
             _fail(f"{prefix}.clip_frames", "must be >= 1")
         _unit_interval(prefix, self, "track_drop_prob", "track_fp_prob")
-        if self.audio_speed_perturb is not None:
-            r = self.audio_speed_perturb
-            if (not isinstance(r, (list, tuple)) or len(r) != 2 or not all(isinstance(x, (int, float)) for x in r)
-                    or not 0.5 <= r[0] <= r[1] <= 2.0):
-                _fail(f"{prefix}.audio_speed_perturb", f"must be [low, high] with 0.5 <= low <= high <= 2, got {r!r}")
 
 
 @dataclass
@@ -458,7 +402,9 @@ class EchoTrackConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> EchoTrackConfig:
-        return cls(**_build_kwargs(cls, data, prefix=""))
+        """The config of a dict written by :meth:`to_dict`; retired fields (:data:`RETIRED_FIELDS`) are dropped
+        at the value every model had, and refused (``ValueError``) at any other."""
+        return cls(**_build_kwargs(cls, _drop_retired(data), prefix=""))
 
     @classmethod
     def from_json(cls, path: str | Path) -> EchoTrackConfig:
@@ -477,6 +423,23 @@ class EchoTrackConfig:
         for dotted, value in overrides.items():
             _set_dotted(data, dotted, value)
         return EchoTrackConfig.from_dict(data)
+
+
+def _drop_retired(data: Any) -> Any:
+    """``data`` without the :data:`RETIRED_FIELDS` it holds at their old value; another value raises."""
+    if not isinstance(data, dict):
+        return data
+    data = {key: dict(value) if isinstance(value, dict) else value for key, value in data.items()}
+    for dotted, old in RETIRED_FIELDS.items():
+        section, name = dotted.split(".")
+        fields = data.get(section)
+        if not isinstance(fields, dict) or name not in fields:
+            continue
+        value = fields.pop(name)
+        if value != old or isinstance(value, bool) != isinstance(old, bool):
+            raise ValueError(f"config field '{dotted}' was removed (every shipped model had {json.dumps(old)}, this "
+                             f"config has {json.dumps(value, default=repr)}); this checkpoint needs an older EchoTrack")
+    return data
 
 
 def _build_kwargs(cls: type, data: dict[str, Any], prefix: str) -> dict[str, Any]:
@@ -523,7 +486,7 @@ _SECTIONS: dict[str, type] = {
 
 
 def load_config(name_or_path: str | Path) -> EchoTrackConfig:
-    """A preset by name (``paper``, ``edge``, ``tiny``) or a JSON file written by ``to_json``."""
+    """A preset by name (``paper``, ``edge``, ``tiny``, ``default``) or a JSON file written by ``to_json``."""
     name = str(name_or_path)
     if name in PRESETS:
         text = resources.files("echotrack").joinpath("presets", f"{name}.json").read_text()

@@ -23,16 +23,16 @@ thread and sequential execution, so a stream never uses more than ``threads`` co
 shared by streams on several threads (``InferenceSession.run`` is thread-safe; all per-stream state is
 in the ``StreamSession``, used by one thread at a time). Intra-op threads spin while a run lasts,
 between its operators, and stop when it returns (``session.force_spinning_stop = 1``): the four sessions
-run one after another on the same cores, and threads of one that kept spinning after its run stole the
-cores from the next (edge model, 2 cores: 9.3 FPS, against 16.7 with no spinning at all), while waking
-sleeping threads for each of the decoder's hundreds of small operators costs a few per cent of the frame
-(demo clip, 2 threads, 20 alternating rounds: 22.3 FPS median without spinning, 24.1 with, faster in 18 of
-20). With several streams at once spinning threads fight over the cores, so the server does not spin
-unless ``ECHOTRACK_SPIN=1`` (``Engine(spin=...)``).
+run one after another on the same cores, and threads of one that kept spinning after its run would steal
+the cores from the next, while waking sleeping threads for each of the decoder's hundreds of small
+operators costs a few per cent of the frame. With several streams at once spinning threads fight over the
+cores, so the server does not spin unless ``ECHOTRACK_SPIN=1`` (``Engine(spin=...)``).
 The CPU memory arena, which keeps the largest buffers it ever served, is kept for the per-frame graphs
 (backbone: fixed shapes; fusion and decoder: ``M`` bounded by ``input.max_audio_s`` or
-``query_encoder.max_text_tokens``, and ``T`` by ``tracker.max_tracks``, so the arena is bounded too;
-16.7 -> 19.1 FPS) and disabled for the audio and text encoders, which run once per query.
+``query_encoder.max_text_tokens``, and ``T`` by ``tracker.max_tracks``, so the arena is bounded too)
+and disabled for the audio and text encoders, which run once per query.
+
+Every graph input and output name comes from ``echotrack.model_format`` (the graph contract).
 
 This module imports no torch (ARCHITECTURE.md, invariant 1): numpy, onnxruntime and ``echotrack`` only.
 """
@@ -54,14 +54,27 @@ from echotrack import text
 from echotrack.audio import AudioError, check_duration
 from echotrack.config import EchoTrackConfig
 from echotrack.model_format import (
-    BACKBONE_OUTPUTS,
-    DECODER_INPUTS,
-    FINE_MAP,
+    AUDIO_FEATURES,
+    AUDIO_PADDING_MASK,
+    CARRIED,
+    DECODER_OUTPUTS,
     FORMAT_VERSION,
+    FRAME_GRAPHS,
+    FUSED_AUDIO,
+    FUSED_VISUAL,
+    GRAPH_IO,
+    IMAGE,
     MANIFEST,
+    PRED_BOXES,
+    PRED_LOGITS,
     QUERY_GRAPHS,
-    backbone_output_names,
-    decoder_input_names,
+    REFER_LOGITS,
+    TOKEN_IDS,
+    TOKEN_PADDING_MASK,
+    TRACK_BOXES,
+    TRACK_INPUTS,
+    VISUAL_TOKENS,
+    WAVEFORM,
     file_sha256,
     graph_names,
     manifest_query,
@@ -69,20 +82,19 @@ from echotrack.model_format import (
 from echotrack.preprocess import preprocess_rgb
 from echotrack.tracking import ReferredTrack, TrackLifecycle
 
-GRAPHS = {  # name -> (inputs, outputs): the contract of export/onnx_export.py
-    "audio_encoder": (["waveform_16k"], ["audio_features", "audio_padding_mask"]),
-    "text_encoder": (["token_ids", "token_padding_mask"], ["audio_features", "audio_padding_mask"]),
-    "backbone": (["image"], list(BACKBONE_OUTPUTS)),  # + "fine_map" for a fine_level model
-    "fusion": (["visual_tokens", "audio_features", "audio_padding_mask"], ["fused_visual", "fused_audio"]),
-    "decoder": (list(DECODER_INPUTS),  # + "image" for a model that needs it (decoder_input_names)
-                ["pred_logits", "pred_boxes_cxcywh", "refer_logits", "hs", "query_pos", "tgt"]),
-}
-STATIC_SHAPE_GRAPHS = ("backbone", "fusion", "decoder")  # keep the memory arena (see the module docstring)
+STATIC_SHAPE_GRAPHS = FRAME_GRAPHS  # keep the memory arena (see the module docstring)
 STAGES = ("preprocess", "backbone", "fusion", "decoder", "lifecycle")
 
 
 class EngineError(ValueError):
     """A model directory or an input the engine cannot use; the message names it."""
+
+
+class QueryError(EngineError):
+    """A query the engine cannot encode (:meth:`Engine.encode_query`, :meth:`Engine.encode_text`); ``code``
+    names the problem for the service's error responses."""
+
+    code = "query_invalid"
 
 
 @dataclass
@@ -161,7 +173,7 @@ def session_options(threads: int, graph: str, spin: bool = True) -> ort.SessionO
     options.enable_cpu_mem_arena = graph in STATIC_SHAPE_GRAPHS
     # Spin-wait between a run's operators (waking sleeping threads for each small op is slow), but stop
     # when the run returns: the four sessions run one after another on the same cores, and threads still
-    # spinning after their run would steal the cores from the next session (fusion 19 ms instead of 4 ms).
+    # spinning after their run would steal the cores from the next session.
     options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
     options.add_session_config_entry("session.force_spinning_stop", "1")
     return options
@@ -169,9 +181,8 @@ def session_options(threads: int, graph: str, spin: bool = True) -> ort.SessionO
 
 # ONNX Runtime graph rewrites the engine turns off because they make its graphs slower on CPU. Fusing each
 # residual Add into the LayerNormalization after it (SkipLayerNormalization) made the bundle's decoder
-# graph slower: demo clip, 2 threads, alternating rounds, 15.06 -> 13.69 ms with it off on an idle machine,
-# 47.1 -> 38.5 ms while training shared the cores, faster in every round; outputs within 1.1e-5. In ORT's
-# profile each fused node over the encoder's 1,275 tokens took ~2 ms under load.
+# graph slower in every alternating round, idle or under load, with outputs within 1.1e-5; each fused node
+# runs over all of the encoder's tokens.
 # `python research/profile_graph.py --graph decoder --optimizers-off ""` measures it again with ORT's defaults.
 DISABLED_OPTIMIZERS = ("SkipLayerNormFusion",)
 
@@ -226,12 +237,7 @@ class Engine:
             session = create_session(file, self.threads, name, self.spin)
         except Exception as exc:  # ORT raises its own exception types for unreadable graphs
             raise EngineError(f"graph file {file} could not be loaded by ONNX Runtime: {exc}") from None
-        inputs, outputs = GRAPHS[name]
-        fine_level = self.config.transformer.fine_level
-        if name == "backbone":
-            outputs = backbone_output_names(fine_level)
-        if name == "decoder":
-            inputs = decoder_input_names(self.config.heads.needs_image, fine_level)
+        inputs, outputs = list(GRAPH_IO[name].inputs), list(GRAPH_IO[name].outputs)
         got_in = [i.name for i in session.get_inputs()]
         got_out = [o.name for o in session.get_outputs()]
         if got_in != inputs or got_out != outputs:
@@ -244,57 +250,52 @@ class Engine:
         outputs in order."""
         return self.sessions[name].run(None, feeds)
 
-    def run_backbone(self, image: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        """``image [1, 3, H, W]`` (from :meth:`preprocess`) -> ``visual_tokens [1, N, d]`` and the decoder's
-        other per-frame feeds, shared by every query: the stride-4 ``fine_map`` of a ``transformer.fine_level``
-        model and the ``image`` itself for a refer head that samples its pixels (``heads.needs_image``)."""
-        visual_tokens, *fine = self.run("backbone", {"image": image})
-        frame_feeds = {FINE_MAP: fine[0]} if fine else {}
-        if self.config.heads.needs_image:
-            frame_feeds["image"] = image
-        return visual_tokens, frame_feeds
+    def run_backbone(self, image: np.ndarray) -> np.ndarray:
+        """``image [1, 3, H, W]`` (from :meth:`preprocess`) -> ``visual_tokens [1, N, d]``, shared by every query."""
+        (visual_tokens,) = self.run("backbone", {IMAGE: image})
+        return visual_tokens
 
     def encode_query(self, waveform_16k: np.ndarray) -> EncodedQuery:
         """A 16 kHz mono waveform ``[S]`` (or ``[1, S]``) in ``[-1, 1]`` -> its :class:`EncodedQuery`.
 
-        Raises ``EngineError`` for a wrong shape, non-finite samples, a duration outside
+        Raises :class:`QueryError` for a wrong shape, non-finite samples, a duration outside
         ``input.min_audio_s .. input.max_audio_s``, or a model trained on written queries.
         """
         if self.query_kind != "hubert":
-            raise EngineError("this model was trained on written queries (query_encoder.kind 'text'): "
+            raise QueryError("this model was trained on written queries (query_encoder.kind 'text'): "
                               "send the query as text, not audio")
         wave = np.asarray(waveform_16k, dtype=np.float32)
         if wave.ndim == 2 and wave.shape[0] == 1:
             wave = wave[0]
         if wave.ndim != 1:
-            raise EngineError(f"waveform_16k must be a mono waveform [S], got shape {wave.shape}")
+            raise QueryError(f"waveform_16k must be a mono waveform [S], got shape {wave.shape}")
         if not np.isfinite(wave).all():
-            raise EngineError("waveform_16k contains non-finite samples (NaN or inf)")
+            raise QueryError("waveform_16k contains non-finite samples (NaN or inf)")
         i = self.config.input
         try:
             check_duration(wave, i.sample_rate_hz, i.min_audio_s, i.max_audio_s)
         except AudioError as exc:
-            raise EngineError(f"waveform_16k: {exc}") from None
-        features, padding_mask = self.run("audio_encoder", {"waveform_16k": wave[None]})
+            raise QueryError(f"waveform_16k: {exc}") from None
+        features, padding_mask = self.run("audio_encoder", {WAVEFORM: wave[None]})
         return EncodedQuery(features, padding_mask.astype(bool), wave.shape[0] / i.sample_rate_hz)
 
     def encode_text(self, sentence: str) -> EncodedQuery:
         """A written query -> its :class:`EncodedQuery` (``duration_s`` None), for a text-mode model.
 
         The sentence is tokenized as PyTorch's ``ByteTokenizer`` does (``echotrack.text.encode``: its
-        UTF-8 bytes, truncated to ``max_tokens`` with [CLS] and [SEP]). Raises ``EngineError`` for an
+        UTF-8 bytes, truncated to ``max_tokens`` with [CLS] and [SEP]). Raises :class:`QueryError` for an
         empty sentence or a model trained on spoken queries.
         """
         if self.query_kind != "text":
-            raise EngineError("this model was trained on spoken queries (query_encoder.kind 'hubert'): "
+            raise QueryError("this model was trained on spoken queries (query_encoder.kind 'hubert'): "
                               "send the query as audio, not text")
         try:
             sentence = text.check_sentence(sentence)
         except text.TextError as exc:
-            raise EngineError(str(exc)) from None
+            raise QueryError(str(exc)) from None
         token_ids = np.asarray([text.encode(sentence, self.tokenizer["max_tokens"])], dtype=np.int64)  # [1, M]
-        features, padding_mask = self.run("text_encoder", {"token_ids": token_ids,
-                                                           "token_padding_mask": np.zeros(token_ids.shape, bool)})
+        features, padding_mask = self.run("text_encoder", {TOKEN_IDS: token_ids,
+                                                           TOKEN_PADDING_MASK: np.zeros(token_ids.shape, bool)})
         return EncodedQuery(features, padding_mask.astype(bool), None)
 
     def preprocess(self, rgb: np.ndarray) -> np.ndarray:
@@ -318,7 +319,6 @@ class _EncodedFrame:
     """A frame after the stages that need no track state (``StreamSession._encode_frame``)."""
 
     visual_tokens: np.ndarray  # [1, N, d]
-    frame_feeds: dict[str, np.ndarray]  # the decoder's other per-frame inputs (Engine.run_backbone)
     fused: dict[str, tuple[EncodedQuery, np.ndarray, np.ndarray]]  # key -> (query, fused_visual, fused_audio)
     timings: dict[str, float]
 
@@ -358,9 +358,7 @@ class StreamSession:
 
     def _empty_tracks(self) -> dict[str, np.ndarray]:
         d = self.engine.config.transformer.d_model
-        z = np.zeros((1, 0, d), dtype=np.float32)
-        return {"track_hs": z, "track_query_pos": z, "track_tgt": z,
-                "track_boxes_cxcywh": np.zeros((1, 0, 4), dtype=np.float32)}
+        return {name: np.zeros((1, 0, 4 if name == TRACK_BOXES else d), dtype=np.float32) for name in TRACK_INPUTS}
 
     def step(self, rgb: np.ndarray) -> FrameResult:
         """One RGB uint8 frame ``[h, w, 3]`` -> the referred tracks of every query (boxes normalised
@@ -410,10 +408,10 @@ class StreamSession:
         t0 = time.perf_counter()
         image = self.engine.preprocess(rgb)
         t1 = time.perf_counter()
-        visual_tokens, frame_feeds = self.engine.run_backbone(image)
+        visual_tokens = self.engine.run_backbone(image)
         self.backbone_runs += 1
         timings["preprocess"], timings["backbone"] = 1e3 * (t1 - t0), 1e3 * (time.perf_counter() - t1)
-        encoded = _EncodedFrame(visual_tokens, frame_feeds, {}, timings)
+        encoded = _EncodedFrame(visual_tokens, {}, timings)
         for key, query in queries.items():
             encoded.fused[key] = (query, *self._fuse(encoded, query))
         return encoded
@@ -421,8 +419,8 @@ class StreamSession:
     def _fuse(self, encoded: _EncodedFrame, query: EncodedQuery) -> list[np.ndarray]:
         """Bi-FCFM of one query on an encoded frame: ``[fused_visual, fused_audio]``."""
         t0 = time.perf_counter()
-        fused = self.engine.run("fusion", {"visual_tokens": encoded.visual_tokens, "audio_features": query.features,
-                                           "audio_padding_mask": query.padding_mask})
+        fused = self.engine.run("fusion", {VISUAL_TOKENS: encoded.visual_tokens, AUDIO_FEATURES: query.features,
+                                           AUDIO_PADDING_MASK: query.padding_mask})
         encoded.timings["fusion"] += 1e3 * (time.perf_counter() - t0)
         return fused
 
@@ -435,14 +433,14 @@ class StreamSession:
             if query is not state.query:  # added (or replaced) after this frame was encoded
                 fused_visual, fused_audio = self._fuse(encoded, state.query)
             t0 = time.perf_counter()
-            logits, boxes, refer, hs, query_pos, tgt = self.engine.run("decoder", {
-                "fused_visual": fused_visual, "fused_audio": fused_audio,
-                "audio_padding_mask": state.query.padding_mask, **state.tracks, **encoded.frame_feeds})
+            out = dict(zip(DECODER_OUTPUTS, self.engine.run("decoder", {
+                FUSED_VISUAL: fused_visual, FUSED_AUDIO: fused_audio,
+                AUDIO_PADDING_MASK: state.query.padding_mask, **state.tracks}), strict=True))
             t1 = time.perf_counter()
-            decision = state.lifecycle.step_logits(logits[0], refer[0], boxes[0])  # [Q, C], [Q], [Q, 4]
+            decision = state.lifecycle.step_logits(out[PRED_LOGITS][0], out[REFER_LOGITS][0],
+                                                   out[PRED_BOXES][0])  # [Q, C], [Q], [Q, 4]
             keep = decision.keep_query_idx  # [T_next]
-            state.tracks = {"track_hs": hs[:, keep], "track_query_pos": query_pos[:, keep],
-                            "track_tgt": tgt[:, keep], "track_boxes_cxcywh": boxes[:, keep]}
+            state.tracks = {name: out[output][:, keep] for name, output in CARRIED.items()}
             timings["decoder"] += 1e3 * (t1 - t0)
             timings["lifecycle"] += 1e3 * (time.perf_counter() - t1)
             results[key] = decision.referred

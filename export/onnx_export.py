@@ -20,6 +20,8 @@ The split is the one of ``model.network.echotrack.EchoTrack`` (paper Sec. 3, Fig
   0 included) -> the last decoder layer's ``pred_logits [1, Q, C]``, ``pred_boxes_cxcywh [1, Q, 4]``,
   ``refer_logits [1, Q]`` and the decoder state ``hs``, ``query_pos``, ``tgt`` ``[1, Q, d]``, ``Q = T + D``.
 
+Every input and output name is the graph contract's (``echotrack.model_format.GRAPH_IO``).
+
 Exported with the dynamo exporter (``torch.onnx.export(..., dynamo=True)``), opset 18 (17 produced an
 invalid ``Split`` in the decoder). One post-processing step: every ``Reshape`` gets ``allowzero=1``.
 The exporter computes target shapes such as ``[1, T, nH, dh]`` from PyTorch sizes at run time; with
@@ -44,7 +46,7 @@ from torch import Tensor, nn
 
 from echotrack import text
 from echotrack.config import EchoTrackConfig
-from echotrack.model_format import backbone_output_names, decoder_input_names, query_entry
+from echotrack.model_format import GRAPH_IO, query_entry
 from export.manifest import build_manifest, file_sha256, write_manifest
 from export.quiet import quiet
 from model.network.echotrack import EchoTrack, TrackQueries
@@ -83,18 +85,15 @@ class TextEncoderGraph(nn.Module):
 
 
 class BackboneGraph(nn.Module):
-    """``image [1, 3, H, W]`` (normalised) -> ``visual_tokens [1, N, d]`` (levels flattened, concatenated)
-    and, for a ``transformer.fine_level`` model, ``fine_map [1, d, H/4, W/4]`` (the decoder's stride-4 map)."""
+    """``image [1, 3, H, W]`` (normalised) -> ``visual_tokens [1, N, d]`` (levels flattened, concatenated)."""
 
     def __init__(self, model: EchoTrack) -> None:
         super().__init__()
         self.model = model
 
-    def forward(self, image: Tensor) -> Tensor | tuple[Tensor, Tensor]:
-        features = self.model.encode_frame(image)
-        visual_tokens, _ = self.model.flatten_frame(features)
-        fine = self.model.fine_map(features)
-        return visual_tokens if fine is None else (visual_tokens, fine)
+    def forward(self, image: Tensor) -> Tensor:
+        visual_tokens, _ = self.model.flatten_frame(self.model.encode_frame(image))
+        return visual_tokens
 
 
 class FusionGraph(nn.Module):
@@ -114,10 +113,7 @@ class DecoderGraph(nn.Module):
 
     Inputs: ``fused_visual [1, N, d]``, ``fused_audio [1, M, d]``, ``audio_padding_mask [1, M]`` and the
     track queries ``track_hs``, ``track_query_pos``, ``track_tgt`` ``[1, T, d]``,
-    ``track_boxes_cxcywh [1, T, 4]``, then for a ``transformer.fine_level`` model the backbone's
-    ``fine_map [1, d, H/4, W/4]``, and for a model whose refer head samples the frame's pixels
-    (``heads.refer_box_source = "image"``, ``EchoTrack.needs_image``) the normalised ``image [1, 3, H, W]``
-    last (``echotrack.model_format.decoder_input_names``). Outputs: the last layer's ``pred_logits [1, Q, C]``,
+    ``track_boxes_cxcywh [1, T, 4]``. Outputs: the last layer's ``pred_logits [1, Q, C]``,
     ``pred_boxes_cxcywh [1, Q, 4]``, ``refer_logits [1, Q]``, then ``hs``, ``query_pos``, ``tgt`` ``[1, Q, d]``.
     """
 
@@ -128,15 +124,9 @@ class DecoderGraph(nn.Module):
 
     def forward(self, fused_visual: Tensor, fused_audio: Tensor, audio_padding_mask: Tensor,
                 track_hs: Tensor, track_query_pos: Tensor, track_tgt: Tensor,
-                track_boxes_cxcywh: Tensor, extra_0: Tensor | None = None,
-                extra_1: Tensor | None = None) -> tuple[Tensor, ...]:
+                track_boxes_cxcywh: Tensor) -> tuple[Tensor, ...]:
         tracks = TrackQueries(track_hs, track_query_pos, track_tgt, track_boxes_cxcywh)
-        # the optional inputs in decoder_input_names' order (torch.export takes no *args with dynamic shapes)
-        extras = [t for t in (extra_0, extra_1) if t is not None]
-        fine = extras[0] if self.model.fine_proj is not None else None
-        image = extras[-1] if self.model.needs_image else None
-        out = self.model.decode(fused_visual, fused_audio, audio_padding_mask, tracks, self.spatial_shapes, image,
-                                fine)
+        out = self.model.decode(fused_visual, fused_audio, audio_padding_mask, tracks, self.spatial_shapes)
         return out.pred_logits[-1], out.pred_boxes[-1], out.refer_logits[-1], out.hs, out.query_pos, out.tgt
 
 
@@ -154,6 +144,14 @@ class GraphSpec:
     @property
     def file(self) -> str:
         return f"{self.name}.onnx"
+
+
+def contract_spec(name: str, module: nn.Module, example_inputs: tuple[Tensor, ...],
+                  dynamic_axes: list[dict[int, str]]) -> GraphSpec:
+    """The :class:`GraphSpec` of graph ``name`` with the contract's input and output names
+    (``echotrack.model_format.GRAPH_IO``)."""
+    io = GRAPH_IO[name]
+    return GraphSpec(name, module, example_inputs, list(io.inputs), list(io.outputs), dynamic_axes)
 
 
 def query_spec(model: EchoTrack, cfg: EchoTrackConfig) -> dict[str, Any]:
@@ -178,12 +176,9 @@ def _query_graph(model: EchoTrack, cfg: EchoTrackConfig, generator: torch.Genera
     """The query encoder's graph with its example input: 1 s of noise, or :data:`EXAMPLE_SENTENCE`."""
     if cfg.query_encoder.kind == "hubert":
         waveform = 0.1 * torch.randn(1, cfg.input.sample_rate_hz, generator=generator)  # 1 s: [1, S]
-        return GraphSpec("audio_encoder", AudioEncoderGraph(model), (waveform,), ["waveform_16k"],
-                         ["audio_features", "audio_padding_mask"], [{1: "S"}])
+        return contract_spec("audio_encoder", AudioEncoderGraph(model), (waveform,), [{1: "S"}])
     token_ids, token_padding_mask = model.query_encoder.tokenize([EXAMPLE_SENTENCE])  # [1, M], [1, M]
-    return GraphSpec("text_encoder", TextEncoderGraph(model), (token_ids, token_padding_mask),
-                     ["token_ids", "token_padding_mask"], ["audio_features", "audio_padding_mask"],
-                     [{1: "M"}, {1: "M"}])
+    return contract_spec("text_encoder", TextEncoderGraph(model), (token_ids, token_padding_mask), [{1: "M"}, {1: "M"}])
 
 
 def graph_specs(model: EchoTrack, cfg: EchoTrackConfig, example_tracks: int = 3) -> list[GraphSpec]:
@@ -199,28 +194,18 @@ def graph_specs(model: EchoTrack, cfg: EchoTrackConfig, example_tracks: int = 3)
     query = _query_graph(model, cfg, generator)
     image = torch.randn(1, 3, height, width, generator=generator)
     with torch.no_grad():
-        features = model.encode_frame(image)
-        visual, spatial_shapes = model.flatten_frame(features)  # [1, N, d]
-        fine = model.fine_map(features)  # [1, d, H/4, W/4] or None
+        visual, spatial_shapes = model.flatten_frame(model.encode_frame(image))  # [1, N, d]
         audio, audio_mask = model.encode_query(*query.example_inputs)  # [1, M, d], [1, M]
     tracks = [torch.randn(1, example_tracks, d, generator=generator) for _ in range(3)]
     boxes = torch.rand(1, example_tracks, 4, generator=generator)
     audio_axes = {1: "M"}
     track_axes = {1: "T"}
-    fine_level = fine is not None
-    decoder_inputs = decoder_input_names(model.needs_image, fine_level)
-    extras = ((fine,) if fine_level else ()) + ((image,) if model.needs_image else ())
-    decoder_examples = (visual, audio, audio_mask, *tracks, boxes, *extras)
     return [
         query,
-        GraphSpec("backbone", BackboneGraph(model), (image,), ["image"], backbone_output_names(fine_level), [{}]),
-        GraphSpec("fusion", FusionGraph(model), (visual, audio, audio_mask),
-                  ["visual_tokens", "audio_features", "audio_padding_mask"], ["fused_visual", "fused_audio"],
-                  [{}, audio_axes, audio_axes]),
-        GraphSpec("decoder", DecoderGraph(model, spatial_shapes), decoder_examples, decoder_inputs,
-                  ["pred_logits", "pred_boxes_cxcywh", "refer_logits", "hs", "query_pos", "tgt"],
-                  [{}, audio_axes, audio_axes, track_axes, track_axes, track_axes, track_axes]
-                  + [{}] * len(extras)),
+        contract_spec("backbone", BackboneGraph(model), (image,), [{}]),
+        contract_spec("fusion", FusionGraph(model), (visual, audio, audio_mask), [{}, audio_axes, audio_axes]),
+        contract_spec("decoder", DecoderGraph(model, spatial_shapes), (visual, audio, audio_mask, *tracks, boxes),
+                  [{}, audio_axes, audio_axes, track_axes, track_axes, track_axes, track_axes]),
     ]
 
 

@@ -4,13 +4,13 @@ Runs that continue the same checkpoint with different data orders, clip lengths 
 basin of the loss, and the mean of their weights often scores better than each of them (Wortsman et al.,
 "Model soups", ICML 2022); it costs one forward pass, like any one of them. The runs must share the
 architecture: every tensor of the first run's ``model.pt`` must be in each other run with the same shape.
-A parameter that one run adds through a switch whose weights start at zero (``heads.refer_motion_lateral``'s
-``lateral_weight``, which leaves the output unchanged while it is zero) is averaged with zeros for the runs
-that lack it when ``--missing-as-zero`` is given; the run that has it must then come first, since the
-soup takes the first run's config. The tracker thresholds are the first run's: tune them again on
+A parameter that one run adds through a switch whose output starts at zero (``heads.refer_motion``'s
+``motion_descriptor``, whose last layer is zero-initialised) is averaged with zeros for the runs that lack
+it when ``--missing-as-zero`` is given; the run that has it must then come first, since the soup takes the
+first run's config. The tracker thresholds are the first run's: tune them again on
 validation (``scripts/tune_thresholds.py --run OUT ... --write``).
 
-    python research/average_weights.py --runs runs/edge-27L8 runs/edge-27m8 --missing-as-zero --out runs/soup
+    python research/average_weights.py --runs RUN_A RUN_B --missing-as-zero --out SOUP
 """
 
 from __future__ import annotations

@@ -2,14 +2,15 @@
 
 For each ``--frontends`` value it builds the ``--config`` model's audio encoder with
 ``query_encoder.frontend`` set to it (same seed), trains it ``--steps`` steps of the speech warm-up
-(``model.training.speech_warmup``: bag-of-words loss, batch ``train.speech_warmup_batch``, lr ``train.speech_warmup_lr``,
-speed perturbation) on ``--data``'s training utterances and prints its final loss and the per-word ROC AUC
-of the content words on ``--eval-data``'s test utterances (unseen voices), the colour words first.
+(``model.training.speech_warmup``: bag-of-words loss, batch ``train.speech_warmup_batch``, lr
+``train.speech_warmup_lr``, speed perturbation) on ``--data``'s training utterances and prints its final
+loss and the per-word ROC AUC of the content words on ``--eval-data``'s test utterances (unseen voices), the
+colour words first.
 
     python research/compare_speech_frontends.py --data data/echosynth-train-v48x3-720 \\
-        --eval-data data/echosynth-test --steps 600 --json runs/frontends-600.json
+        --eval-data data/echosynth-test --steps 600 --json frontends-600.json
 
-600 steps take ~5.5 min per front end on the 2 cores (DEVELOPERS.md has the result). ``--weights MODEL.pt``
+DEVELOPERS.md has the result. ``--weights MODEL.pt``
 instead scores a trained model's audio encoder and speech word head (e.g. the bundle's) on ``--eval-data``
 without training anything. ``--save DIR`` writes each trained encoder and word head as ``DIR/FRONTEND.pt``,
 which ``echotrack train --init-from echotrack/models/default/model.pt --speech-init DIR/logmel.pt --set
@@ -44,7 +45,7 @@ def _score_trained(weights: Path, eval_data: str) -> None:
     cfg = EchoTrackConfig.from_dict(state["config"])
     model = build_echotrack(cfg)
     model.load_state_dict({k: v.float() for k, v in state["model"].items()})
-    speech = SpeechAux(cfg.transformer.d_model, state["speech"]["vocab"], cfg.train.speech_pool)
+    speech = SpeechAux(cfg.transformer.d_model, state["speech"]["vocab"])
     speech.load_state_dict(state["speech"])
     test = build_clip_dataset(cfg, eval_data, "test").utterances()
     _print_aucs(str(weights), *content_word_auc(model.query_encoder, speech.head, speech.vocab, test))
@@ -95,7 +96,7 @@ def main() -> None:
         torch.manual_seed(args.seed)
         cfg = base.replace(**{"query_encoder.frontend": frontend})
         encoder = build_echotrack(cfg).query_encoder
-        speech = SpeechAux(cfg.transformer.d_model, vocab, cfg.train.speech_pool)
+        speech = SpeechAux(cfg.transformer.d_model, vocab)
         result = warmup_speech_encoder(encoder, train, args.steps, cfg.train.speech_warmup_lr, head=speech.head,
                                        vocab=vocab, batch_size=cfg.train.speech_warmup_batch, seed=args.seed,
                                        progress=True, speed_range=(0.6, 1.5))

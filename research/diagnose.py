@@ -18,7 +18,7 @@ linear probes of each localised object's class, colour and motion from its decod
 set and scored on ``--data``. A low colour accuracy means the refer head cannot match spoken colours,
 however well the audio encoder hears them.
 
-    python research/diagnose.py --run runs/edge-3 --data data/echosynth-test --clips 300 \
+    python research/diagnose.py --run RUN --data data/echosynth-test --clips 300 \
         --probe-data data/echosynth-train-v48x3
 """
 
@@ -28,19 +28,51 @@ import argparse
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from model.data.datasets import build_clip_dataset
 from model.data.synth import sentence_attributes
 from model.network.box_ops import box_cxcywh_to_xyxy, box_iou
 from model.network.echotrack import TrackQueries
-from model.network.heads import box_offsets, pool_boxes
 from model.training.speech_warmup import roc_auc
 from model.training.train import load_trained, query_inputs
 
 PROBE_SOURCES = ("query", "box", "pixels")
 PROBE_LABELS = {"query": "query embeddings", "box": "stride-8 map pooled in the box",
                 "pixels": "the frame's R, G, B in the box (mean and variance)"}
-_BOX_OFFSETS = box_offsets(3)  # the 3 x 3 samples of heads.refer_box_grid = 3
+
+
+def box_offsets(grid: int, extent: float = 0.6) -> torch.Tensor:
+    """Where :func:`pool_boxes` samples along each box side, as fractions of it around the centre: ``[grid]``."""
+    return ((torch.arange(grid) + 0.5) / grid - 0.5) * extent
+
+
+_BOX_OFFSETS = box_offsets(3)  # 3 x 3 samples in the central 60 % of each box
+
+
+def pool_boxes(feature_map: torch.Tensor, boxes_cxcywh: torch.Tensor, offsets: torch.Tensor,
+               variance: bool = False) -> torch.Tensor:
+    """The mean of ``k x k`` bilinear samples (``k = len(offsets)``) of ``feature_map [B, d, H, W]`` in each
+    normalised box of ``boxes_cxcywh [B, Q, 4]``: ``[B, Q, d]``; with ``variance``, the samples' (biased)
+    variance per channel follows: ``[B, Q, 2d]``."""
+    batch_size, num_queries = boxes_cxcywh.shape[:2]
+    cx, cy, w, h = boxes_cxcywh.unbind(-1)  # [B, Q] each
+    xs = cx.unsqueeze(-1) + w.unsqueeze(-1) * offsets  # [B, Q, k]
+    ys = cy.unsqueeze(-1) + h.unsqueeze(-1) * offsets
+    k = offsets.shape[0]
+    grid = torch.stack([xs.unsqueeze(-2).expand(-1, -1, k, -1), ys.unsqueeze(-1).expand(-1, -1, -1, k)], dim=-1)
+    grid = grid.reshape(batch_size, num_queries, k * k, 2) * 2 - 1  # grid_sample's (-1, 1) coordinates
+    sampled = F.grid_sample(feature_map, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    pooled = sampled.mean(-1)  # [B, d, Q, k*k] -> [B, d, Q]
+    if variance:
+        pooled = torch.cat([pooled, (sampled - pooled.unsqueeze(-1)).pow(2).mean(-1)], dim=1)  # [B, 2d, Q]
+    return pooled.transpose(1, 2)  # [B, Q, d or 2d]
+
+
+def _stride8_map(fused_visual: torch.Tensor, spatial_shapes: list[tuple[int, int]]) -> torch.Tensor:
+    """The first (stride-8) level of the flattened ``F'_v [B, N, d]`` as a map ``[B, d, H_0, W_0]``."""
+    h0, w0 = spatial_shapes[0]
+    return fused_visual[:, : h0 * w0].transpose(1, 2).reshape(fused_visual.shape[0], -1, h0, w0)
 
 
 @torch.no_grad()
@@ -48,10 +80,9 @@ def _frames(model, dataset, clips: int, seed: int):
     """For ``clips`` sampled one-frame items with objects: ``(item, targets, scores [Q], refer [Q], embeddings,
     best)`` where ``best[g]`` is the detect query that localises object ``g`` (IoU > 0.5, highest class
     score), or None, and ``embeddings`` holds ``[Q, d]`` (``[Q, 6]`` for ``"pixels"``) per :data:`PROBE_SOURCES`:
-    ``"pixels"``, the normalised frame pooled in each query's box with its variance as
-    ``heads.refer_box_source = "image"`` pools it; ``"query"``, the last
-    decoder layer's ``Q'_t``; ``"box"``, the fused stride-8 map pooled in each query's box as the refer
-    head's box descriptor pools it (``model.network.heads.pool_boxes``, 3 x 3 samples)."""
+    ``"pixels"``, the normalised frame's mean and variance in each query's box; ``"query"``, the last
+    decoder layer's ``Q'_t``; ``"box"``, the fused stride-8 map pooled in each query's box (:func:`pool_boxes`,
+    3 x 3 samples)."""
     order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))[:clips].tolist()
     for i in order:
         item = dataset[i]
@@ -63,9 +94,8 @@ def _frames(model, dataset, clips: int, seed: int):
         features = model.encode_frame(image)
         visual, spatial_shapes = model.flatten_frame(features)
         fused_visual, fused_audio = model.fuse(visual, audio, mask)
-        out = model.decode(fused_visual, fused_audio, mask, TrackQueries.empty(1, model.d_model), spatial_shapes,
-                           image, model.fine_map(features))
-        box_map = model.stride8_map(fused_visual, spatial_shapes)
+        out = model.decode(fused_visual, fused_audio, mask, TrackQueries.empty(1, model.d_model), spatial_shapes)
+        box_map = _stride8_map(fused_visual, spatial_shapes)
         embeddings = {"query": out.hs[0], "box": pool_boxes(box_map, out.pred_boxes[-1], _BOX_OFFSETS)[0],
                       "pixels": pool_boxes(image, out.pred_boxes[-1], _BOX_OFFSETS, variance=True)[0]}
         scores = out.pred_logits[-1, 0].sigmoid().max(-1).values  # [Q]
@@ -196,8 +226,8 @@ def probe_embeddings(run: str, probe_data: str, data: str, split: str = "test", 
     """What the decoder's query embeddings ``Q'_t`` (the ``Z_t`` of Eq. 13 before normalising) hold: linear
     probes of each localised object's class, colour and motion, fitted on ``probe_data``'s training split and
     scored on ``data``'s ``split``. Both need Echo-Synth's object attribute files. The cosine refer score
-    can only match a spoken attribute that the embedding carries. ``source="box"`` probes instead what the
-    refer head's box descriptor would see (:func:`_frames`)."""
+    can only match a spoken attribute that the embedding carries. ``source="box"`` and ``"pixels"`` probe
+    instead what lies in each object's box (:func:`_frames`)."""
     if source not in PROBE_SOURCES:
         raise ValueError(f"source must be one of {PROBE_SOURCES}, got {source!r}")
     from model.data.datasets import ATTRIBUTE_COLOURS, ATTRIBUTE_MOTIONS

@@ -47,7 +47,7 @@ def mean_encoder_attention(model: EchoTrack, dataset, frames: int, seed: int = 0
             item = dataset[index]
             audio, mask = model.encode_query(*query_inputs(model, item))
             image = item["images"][:1]
-            model(model.encode_frame(image), audio, mask, TrackQueries.empty(1, model.d_model), image)
+            model(model.encode_frame(image), audio, mask, TrackQueries.empty(1, model.d_model))
     finally:
         for h in hooks:
             h.remove()

@@ -6,14 +6,14 @@ optimiser and position included, is unchanged, so ``echotrack train --resume`` g
 appends a ``speech_warmup_done`` row to ``metrics.csv``. With ``--eval-data`` it prints the per-word ROC AUC
 of the content words on that split's utterances before and after (e.g. the test set's unseen voices).
 
-    python research/speech_stage.py --run runs/edge --data data/echosynth-train --steps 3000 \\
+    python research/speech_stage.py --run RUN --data data/echosynth-train --steps 3000 \\
         --eval-data data/echosynth-test
 
 ``--from WEIGHTS`` starts ``RUN`` instead from trained weights (a ``model.pt`` with its word head, e.g. the
 bundled default model): ``RUN/checkpoint.pt`` and ``RUN/config.json`` are written from it, at step 0, and
 ``echotrack train --init-from RUN/checkpoint.pt`` fine-tunes the tracker on the new encoder afterwards::
 
-    python research/speech_stage.py --run runs/speech --from default --data data/echosynth-train-v48x3-720 \\
+    python research/speech_stage.py --run RUN --from default --data data/echosynth-train-v48x3-720 \\
         --steps 1500 --lr 5e-4 --balance-words --eval-data data/echosynth-val-20
 """
 
@@ -29,8 +29,9 @@ from echotrack.config import EchoTrackConfig
 from echotrack.models import resolve_weights
 from model.data.datasets import build_clip_dataset
 from model.network.echotrack import build_echotrack
-from model.training.speech_warmup import POOLS, content_word_auc, warmup_speech_encoder
-from model.training.train import CHECKPOINT, CONFIG, METRICS, SpeechAux, _MetricsLog, _save, weights_file
+from model.training.checkpoint import CHECKPOINT, CONFIG, METRICS, MetricsLog, save, weights_file
+from model.training.speech_aux import SpeechAux
+from model.training.speech_warmup import content_word_auc, warmup_speech_encoder
 
 
 def main() -> None:
@@ -44,9 +45,6 @@ def main() -> None:
     p.add_argument("--lr", type=float, default=None, help="default: the config's train.speech_warmup_lr")
     p.add_argument("--speeds", type=float, nargs=2, default=(0.6, 1.5), metavar=("LO", "HI"))
     p.add_argument("--eval-data", default=None, help="report word AUC on this set's split 'test'")
-    p.add_argument("--pool", choices=POOLS, default=None,
-                   help="the word head's pooling (train.speech_pool); a change is written into RUN/config.json, "
-                        "so the run's later epochs keep it. Default: the run's")
     p.add_argument("--balance-words", action="store_true",
                    help="weigh each word by its rarity (train.speech_word_balance); written into RUN/config.json, "
                         "so the run's later epochs keep it in their auxiliary loss")
@@ -57,9 +55,6 @@ def main() -> None:
     if args.source is not None:
         start_from_weights(args.run, args.source)
     cfg = EchoTrackConfig.from_json(args.run / CONFIG)
-    pool_changed = args.pool is not None and args.pool != cfg.train.speech_pool
-    if pool_changed:
-        cfg = cfg.replace(**{"train.speech_pool": args.pool})
     balance_changed = args.balance_words and not cfg.train.speech_word_balance
     if balance_changed:
         cfg = cfg.replace(**{"train.speech_word_balance": True})
@@ -68,7 +63,7 @@ def main() -> None:
         raise SystemExit(f"{args.run}: the run has no speech word head (train.speech_warmup_steps / speech_aux_weight)")
     model = build_echotrack(cfg)
     model.load_state_dict(state["model"])
-    speech = SpeechAux(cfg.transformer.d_model, state["speech"]["vocab"], cfg.train.speech_pool)
+    speech = SpeechAux(cfg.transformer.d_model, state["speech"]["vocab"])
     speech.load_state_dict(state["speech"])
     train_set = build_clip_dataset(cfg, args.data, "train")
     eval_utts = build_clip_dataset(cfg, args.eval_data, "test").utterances() if args.eval_data else None
@@ -89,16 +84,15 @@ def main() -> None:
         print(f"content-word AUC after: {report['auc_after']:.3f}  {report['auc_words']}")
     state["model"] = model.state_dict()
     state["speech"] = speech.state_dict()
-    _save(args.run / CHECKPOINT, state)
-    if pool_changed or balance_changed:
+    save(args.run / CHECKPOINT, state)
+    if balance_changed:
         cfg.to_json(args.run / CONFIG)
-    _MetricsLog(args.run / METRICS).write({
+    MetricsLog(args.run / METRICS).write({
         "kind": "speech_warmup_done", "epoch": state["epoch"], "step": state["global_step"],
         "lr": args.lr or cfg.train.speech_warmup_lr, "seconds": round(result["seconds"], 1), "loss": result["loss"]})
     stages = args.run / "speech_stages.json"
     history = json.loads(stages.read_text()) if stages.exists() else []
     history.append({"epoch": state["epoch"], "step_in_epoch": state["step_in_epoch"], "steps": args.steps,
-                    "pool": cfg.train.speech_pool,
                     "balance_words": cfg.train.speech_word_balance, **report})
     stages.write_text(json.dumps(history, indent=2) + "\n")
     print(f"speech stage: loss {result['loss']:.4f} in {result['seconds']:.0f} s; checkpoint updated")
@@ -118,7 +112,7 @@ def start_from_weights(run: Path, source: str) -> None:
     run.mkdir(parents=True, exist_ok=True)
     cfg.to_json(run / CONFIG)
     # float16 weights (the bundle) stay so here: the stage loads them into float32 and saves the checkpoint again
-    _save(run / CHECKPOINT, {"model": saved["model"], "speech": saved["speech"], "config": cfg.to_dict(),
+    save(run / CHECKPOINT, {"model": saved["model"], "speech": saved["speech"], "config": cfg.to_dict(),
                              "epoch": int(saved.get("epoch", 0)), "global_step": 0, "step_in_epoch": 0})
     print(f"--from {weights}: {run / CHECKPOINT} written")
 

@@ -255,20 +255,11 @@ class Backbone(nn.Module):
             trainable = train_backbone and (not freeze_stem or name.startswith(("layer2.", "layer3.", "layer4.")))
             parameter.requires_grad_(trainable)
 
-    @property
-    def fine_channels(self) -> int:
-        """Channels of ``layer1``, the stride-4 map that :meth:`stages` returns first."""
-        return self.body.stage_channels[0]
-
-    def stages(self, images: Tensor) -> list[Tensor]:
-        """images: [B, 3, H, W] -> all four stages, strides 4, 8, 16, 32 (``layer1`` first)."""
-        if images.dim() != 4 or images.shape[1] != 3:
-            raise ValueError(f"images must have shape [B, 3, H, W], got {tuple(images.shape)}")
-        return self.body(images)
-
     def forward(self, images: Tensor) -> list[Tensor]:
         """images: [B, 3, H, W] -> [B, C_l, H / s_l, W / s_l] for (C_l, s_l) in zip(num_channels, strides)."""
-        return self.stages(images)[1:]
+        if images.dim() != 4 or images.shape[1] != 3:
+            raise ValueError(f"images must have shape [B, 3, H, W], got {tuple(images.shape)}")
+        return self.body(images)[1:]  # layer1 (stride 4) is not a level of the encoder
 
 
 def _num_groups(channels: int, max_groups: int = 32) -> int:
@@ -330,18 +321,6 @@ def build_backbone(cfg: EchoTrackConfig) -> Backbone:
     return Backbone(resnet, train_backbone=cfg.backbone.train_backbone, freeze_stem=pretrained)
 
 
-def build_fine_projection(cfg: EchoTrackConfig, backbone: Backbone) -> nn.Module | None:
-    """``transformer.fine_level``: a 1x1 conv + GroupNorm of ``layer1`` (stride 4) to ``d_model``; else None."""
-    if not cfg.transformer.fine_level:
-        return None
-    d_model = cfg.transformer.d_model
-    projection = nn.Sequential(nn.Conv2d(backbone.fine_channels, d_model, kernel_size=1),
-                               nn.GroupNorm(_num_groups(d_model), d_model))
-    nn.init.xavier_uniform_(projection[0].weight, gain=1.0)
-    nn.init.zeros_(projection[0].bias)
-    return projection
-
-
 def build_input_projection(cfg: EchoTrackConfig, backbone: Backbone) -> MultiScaleProjection:
     """``input_proj`` from the backbone's channels to ``transformer.num_feature_levels`` levels."""
     return MultiScaleProjection(backbone.num_channels, cfg.transformer.d_model,
@@ -351,5 +330,5 @@ def build_input_projection(cfg: EchoTrackConfig, backbone: Backbone) -> MultiSca
 __all__ = [
     "NORM_LAYERS", "AffineBatchNorm2d", "Backbone", "BasicBlock", "Bottleneck", "FrozenBatchNorm2d",
     "MultiScaleProjection", "ResNet",
-    "build_backbone", "build_fine_projection", "build_input_projection", "group_norm", "load_torchvision_state_dict",
+    "build_backbone", "build_input_projection", "group_norm", "load_torchvision_state_dict",
 ]

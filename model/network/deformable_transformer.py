@@ -58,6 +58,20 @@ class MLP(nn.Module):
         return x
 
 
+def _feed_forward_modules(d_model: int, d_ffn: int, dropout: float
+                          ) -> tuple[nn.Linear, nn.Dropout, nn.Linear, nn.Dropout, nn.LayerNorm]:
+    """The post-norm FFN sub-layer of a Deformable DETR layer, in the order it runs (:func:`_feed_forward`):
+    ``linear1 [d -> d_ffn]``, its dropout, ``linear2 [d_ffn -> d]``, the residual's dropout and the norm."""
+    return (nn.Linear(d_model, d_ffn), nn.Dropout(dropout), nn.Linear(d_ffn, d_model), nn.Dropout(dropout),
+            nn.LayerNorm(d_model))
+
+
+def _feed_forward(x: torch.Tensor, linear1: nn.Linear, dropout: nn.Dropout, linear2: nn.Linear,
+                  residual_dropout: nn.Dropout, norm: nn.LayerNorm) -> torch.Tensor:
+    """``norm(x + residual_dropout(linear2(dropout(relu(linear1(x))))))``: [B, S, d] -> [B, S, d]."""
+    return norm(x + residual_dropout(linear2(dropout(F.relu(linear1(x))))))
+
+
 def _check_spatial_shapes(spatial_shapes: SpatialShapes, num_tokens: int, name: str) -> None:
     total = sum(h * w for h, w in spatial_shapes)
     if total != num_tokens:
@@ -222,19 +236,15 @@ class DeformableEncoderLayer(nn.Module):
         self.self_attn = MSDeformAttn(d_model, n_levels, n_heads, n_points)
         self.dropout1 = nn.Dropout(dropout)
         self.norm1 = nn.LayerNorm(d_model)
-        self.linear1 = nn.Linear(d_model, d_ffn)
-        self.dropout2 = nn.Dropout(dropout)
-        self.linear2 = nn.Linear(d_ffn, d_model)
-        self.dropout3 = nn.Dropout(dropout)
-        self.norm2 = nn.LayerNorm(d_model)
+        self.linear1, self.dropout2, self.linear2, self.dropout3, self.norm2 = _feed_forward_modules(
+            d_model, d_ffn, dropout)
 
     def forward(self, src: torch.Tensor, pos: torch.Tensor, reference_points: torch.Tensor,
                 spatial_shapes: SpatialShapes, padding_mask: torch.Tensor | None = None) -> torch.Tensor:
         """``src``, ``pos`` [B, S, d]; ``reference_points`` [B or 1, S, nL, 2] -> [B, S, d]."""
         attended = self.self_attn(src + pos, reference_points, src, spatial_shapes, padding_mask)
         src = self.norm1(src + self.dropout1(attended))
-        ffn = self.linear2(self.dropout2(F.relu(self.linear1(src))))
-        return self.norm2(src + self.dropout3(ffn))
+        return _feed_forward(src, self.linear1, self.dropout2, self.linear2, self.dropout3, self.norm2)
 
 
 class DeformableEncoder(nn.Module):
@@ -293,37 +303,24 @@ class DeformableDecoderLayer(nn.Module):
 
     The self-attention is where MOTR's frame propagation happens: track queries carried from frame
     ``t-1`` and detect queries attend to each other (paper Sec. 3.1).
-
-    ``fine_level`` (``transformer.fine_level``, not in the paper) adds a single-level deformable attention
-    to a stride-4 map beside the cross-attention; its output enters the residual through a per-channel
-    gate that starts at zero by default (``fine_gate_init``, ``transformer.fine_gate_init``), so a layer loaded from a
-    model without it computes exactly that model's output until training opens the gate::
-
-        tgt <- Norm(tgt + CrossAttn(tgt + pos, memory) + g * FineAttn(tgt + pos, fine))
     """
 
     def __init__(self, d_model: int, d_ffn: int, dropout: float, n_levels: int, n_heads: int,
-                 n_points: int, fine_level: bool = False, fine_gate_init: float = 0.0) -> None:
+                 n_points: int) -> None:
         super().__init__()
         self.cross_attn = MSDeformAttn(d_model, n_levels, n_heads, n_points)
-        self.fine_attn = MSDeformAttn(d_model, 1, n_heads, n_points) if fine_level else None
-        self.fine_gate = nn.Parameter(torch.full((d_model,), float(fine_gate_init))) if fine_level else None
         self.dropout1 = nn.Dropout(dropout)
         self.norm1 = nn.LayerNorm(d_model)
         self.self_attn = nn.MultiheadAttention(d_model, n_heads, dropout=dropout, batch_first=True)
         self.dropout2 = nn.Dropout(dropout)
         self.norm2 = nn.LayerNorm(d_model)
-        self.linear1 = nn.Linear(d_model, d_ffn)
-        self.dropout3 = nn.Dropout(dropout)
-        self.linear2 = nn.Linear(d_ffn, d_model)
-        self.dropout4 = nn.Dropout(dropout)
-        self.norm3 = nn.LayerNorm(d_model)
+        self.linear1, self.dropout3, self.linear2, self.dropout4, self.norm3 = _feed_forward_modules(
+            d_model, d_ffn, dropout)
 
     def forward(self, tgt: torch.Tensor, query_pos: torch.Tensor, reference_points: torch.Tensor,
                 memory: torch.Tensor, spatial_shapes: SpatialShapes,
                 memory_padding_mask: torch.Tensor | None = None,
-                self_attn_mask: torch.Tensor | None = None,
-                fine: tuple[torch.Tensor, tuple[int, int]] | None = None) -> torch.Tensor:
+                self_attn_mask: torch.Tensor | None = None) -> torch.Tensor:
         """One decoder layer.
 
         Args:
@@ -331,7 +328,6 @@ class DeformableDecoderLayer(nn.Module):
             reference_points: [B, Q, nL, 2 or 4] (see ``MSDeformAttn.forward``).
             memory: [B, S, d]; ``memory_padding_mask`` [B, S] bool (True = padded) or None.
             self_attn_mask: [Q, Q] bool, True where query ``i`` may NOT attend to key ``j``; or None.
-            fine: ``(tokens [B, H4 * W4, d], (H4, W4))`` of the stride-4 map; required with ``fine_level``.
 
         Returns:
             [B, Q, d].
@@ -339,16 +335,9 @@ class DeformableDecoderLayer(nn.Module):
         q = k = tgt + query_pos
         attended = self.self_attn(q, k, tgt, attn_mask=self_attn_mask, need_weights=False)[0]
         tgt = self.norm2(tgt + self.dropout2(attended))
-        query = tgt + query_pos
-        attended = self.cross_attn(query, reference_points, memory, spatial_shapes, memory_padding_mask)
-        if self.fine_attn is not None:
-            if fine is None:
-                raise ValueError("this decoder samples a stride-4 map (transformer.fine_level): pass fine=")
-            tokens, shape = fine
-            attended = attended + self.fine_gate * self.fine_attn(query, reference_points[:, :, :1], tokens, [shape])
+        attended = self.cross_attn(tgt + query_pos, reference_points, memory, spatial_shapes, memory_padding_mask)
         tgt = self.norm1(tgt + self.dropout1(attended))
-        ffn = self.linear2(self.dropout3(F.relu(self.linear1(tgt))))
-        return self.norm3(tgt + self.dropout4(ffn))
+        return _feed_forward(tgt, self.linear1, self.dropout3, self.linear2, self.dropout4, self.norm3)
 
 
 class DeformableDecoder(nn.Module):
@@ -373,8 +362,7 @@ class DeformableDecoder(nn.Module):
     def forward(self, tgt: torch.Tensor, reference_points: torch.Tensor, memory: torch.Tensor,
                 spatial_shapes: SpatialShapes, query_pos: torch.Tensor,
                 memory_padding_mask: torch.Tensor | None = None,
-                self_attn_mask: torch.Tensor | None = None,
-                fine: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                self_attn_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Decode ``Q`` queries (``Q`` may vary between calls).
 
         Args:
@@ -385,7 +373,6 @@ class DeformableDecoder(nn.Module):
             spatial_shapes: ``[(H_l, W_l)]`` of the memory.
             query_pos: [B, Q, d] query position embedding.
             self_attn_mask: [Q, Q] bool, True = query ``i`` may not attend to query ``j``; or None.
-            fine: the stride-4 map [B, d, H4, W4] (``transformer.fine_level``), or None.
 
         Returns:
             ``hs`` [L, B, Q, d], the output of every layer, and ``inter_references`` [L, B, Q, 4]: the
@@ -406,9 +393,6 @@ class DeformableDecoder(nn.Module):
             raise ValueError("2-d reference_points are only supported without bbox_embed (no refinement)")
         _check_spatial_shapes(spatial_shapes, memory.shape[1], "memory")
         num_levels = len(spatial_shapes)
-        fine_input = None
-        if fine is not None:  # [B, d, H4, W4] -> [B, H4 * W4, d], once for every layer
-            fine_input = (fine.flatten(2).transpose(1, 2), (int(fine.shape[2]), int(fine.shape[3])))
 
         output = tgt
         hs, references = [], []
@@ -417,7 +401,7 @@ class DeformableDecoder(nn.Module):
             # all levels share the reference (valid ratios are 1): [B, Q, 4] -> [B, Q, nL, 4]
             reference_input = reference_points[:, :, None].expand(-1, -1, num_levels, -1)
             output = layer(output, query_pos, reference_input, memory, spatial_shapes, memory_padding_mask,
-                           self_attn_mask, fine_input)
+                           self_attn_mask)
             hs.append(output)
             if self.bbox_embed is not None:
                 refined = (self.bbox_embed[lid](output) + inverse_sigmoid(reference_points)).sigmoid()
@@ -495,24 +479,21 @@ class DeformableTransformer(nn.Module):
 
     def decode(self, tgt: torch.Tensor, reference_points: torch.Tensor, query_pos: torch.Tensor,
                memory: torch.Tensor, spatial_shapes: SpatialShapes,
-               self_attn_mask: torch.Tensor | None = None, memory_padding_mask: torch.Tensor | None = None,
-               fine: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+               self_attn_mask: torch.Tensor | None = None, memory_padding_mask: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
         """Queries [B, Q, d] with references [B, Q, 4] -> (``hs`` [L, B, Q, d], ``inter_references``
-        [L, B, Q, 4]); see ``DeformableDecoder.forward`` for which references are returned. ``fine``:
-        the stride-4 map [B, d, H4, W4] of a ``transformer.fine_level`` decoder."""
+        [L, B, Q, 4]); see ``DeformableDecoder.forward`` for which references are returned."""
         return self.decoder(tgt, reference_points, memory, spatial_shapes, query_pos, memory_padding_mask,
-                            self_attn_mask, fine)
+                            self_attn_mask)
 
 
-def build_deformable_transformer(cfg: EchoTrackConfig, bbox_embed: nn.ModuleList | None
-                                 ) -> DeformableTransformer:
+def build_deformable_transformer(cfg: EchoTrackConfig, bbox_embed: nn.ModuleList | None) -> DeformableTransformer:
     """The encoder-decoder from ``cfg.transformer``; ``bbox_embed`` (one per decoder layer) refines boxes."""
     t = cfg.transformer
     encoder_layer = DeformableEncoderLayer(t.d_model, t.dim_feedforward, t.dropout, t.num_feature_levels,
                                            t.num_heads, t.enc_points)
     decoder_layer = DeformableDecoderLayer(t.d_model, t.dim_feedforward, t.dropout, t.num_feature_levels,
-                                           t.num_heads, t.dec_points, fine_level=t.fine_level,
-                                           fine_gate_init=t.fine_gate_init)
+                                           t.num_heads, t.dec_points)
     encoder = DeformableEncoder(encoder_layer, t.enc_layers)
-    decoder = DeformableDecoder(decoder_layer, t.dec_layers, bbox_embed)
-    return DeformableTransformer(encoder, decoder, t.num_feature_levels, t.d_model)
+    return DeformableTransformer(encoder, DeformableDecoder(decoder_layer, t.dec_layers, bbox_embed),
+                                 t.num_feature_levels, t.d_model)

@@ -13,10 +13,6 @@ query interaction, decoder, heads); ``forward`` chains the last three.
 Losses live in ``model.training.losses``, the MOTR clip loop in ``model.training.clip``, the track lifecycle in
 ``echotrack.tracking``; none of them is in ``forward``.
 
-With ``transformer.fine_level`` (not in the paper) ``encode_frame`` also returns a stride-4 map (backbone
-``layer1``, its own projection) that only the decoder samples, through a zero-gated second deformable
-attention (``model.network.deformable_transformer.DeformableDecoderLayer``).
-
 Where the code differs from the paper's figure: the figure draws the fusion as a dual stream running
 beside the decoder; as in the reference code, fusion runs once, after the input projection and before
 the first encoder layer, and the decoder sees the audio through the fused memory and the refer head.
@@ -105,15 +101,11 @@ class EchoTrack(nn.Module):
         query_interaction: nn.Module,
         num_queries: int,
         d_model: int,
-        box_descriptor: nn.Module | None = None,
-        box_descriptor_source: str = "fused",
         motion_descriptor: nn.Module | None = None,
-        fine_proj: nn.Module | None = None,
     ) -> None:
         super().__init__()
         self.backbone = backbone
         self.input_proj = input_proj
-        self.fine_proj = fine_proj  # transformer.fine_level: layer1 (stride 4) -> d for the decoder; else None
         self.position_encoding = position_encoding
         self.query_encoder = query_encoder
         self.fusion = fusion
@@ -122,8 +114,6 @@ class EchoTrack(nn.Module):
         self.bbox_embed = bbox_embed
         self.refer_embed = refer_embed
         self.query_interaction = query_interaction
-        self.box_descriptor = box_descriptor  # heads.refer_box_grid > 0; None: the paper's refer head
-        self.box_descriptor_source = box_descriptor_source  # heads.refer_box_source: "fused" or "image"
         self.motion_descriptor = motion_descriptor  # heads.refer_motion; None: the paper's refer head
         self.num_queries = num_queries
         self.d_model = d_model
@@ -145,29 +135,15 @@ class EchoTrack(nn.Module):
 
     # ---- stage 2: the frame, once per frame ------------------------------------------------------
     def encode_frame(self, images: Tensor) -> list[Tensor]:
-        """``images [B, 3, H, W]`` (normalised) -> projected multi-scale maps, each ``[B, d, H_l, W_l]``:
-        the ``transformer.num_feature_levels`` levels of the encoder, then, with ``transformer.fine_level``,
-        the stride-4 map that only the decoder samples (:meth:`fine_map`)."""
-        if self.fine_proj is None:
-            return self.input_proj(self.backbone(images))
-        stride4, *maps = self.backbone.stages(images)
-        return [*self.input_proj(maps), self.fine_proj(stride4)]
+        """``images [B, 3, H, W]`` (normalised) -> the ``transformer.num_feature_levels`` projected multi-scale
+        maps of the encoder, each ``[B, d, H_l, W_l]``."""
+        return self.input_proj(self.backbone(images))
 
     def flatten_frame(self, features: list[Tensor]) -> tuple[Tensor, list[tuple[int, int]]]:
         """Projected maps -> visual tokens ``[B, N, d]`` (the encoder's levels concatenated) and their
         ``(H_l, W_l)``."""
-        levels = features[: self.transformer.num_levels]
-        src, _, spatial_shapes = self.transformer.flatten(levels, levels)
+        src, _, spatial_shapes = self.transformer.flatten(features, features)
         return src, spatial_shapes
-
-    def fine_map(self, features: list[Tensor]) -> Tensor | None:
-        """The stride-4 map ``[B, d, H/4, W/4]`` of ``encode_frame``'s output, or None without ``fine_level``."""
-        if self.fine_proj is None:
-            return None
-        if len(features) != self.transformer.num_levels + 1:
-            raise ValueError(f"expected {self.transformer.num_levels} levels and the stride-4 map from "
-                             f"encode_frame, got {len(features)} maps")
-        return features[-1]
 
     # ---- stage 3: fusion, transformer, heads, once per (frame, query) ----------------------------
     def forward(
@@ -176,15 +152,11 @@ class EchoTrack(nn.Module):
         audio: Tensor,
         audio_padding_mask: Tensor | None,
         tracks: TrackQueries,
-        image: Tensor | None = None,
     ) -> FrameOutput:
-        """One frame. ``features`` from ``encode_frame``; ``audio`` from ``encode_query``; ``image`` the
-        normalised frame ``[B, 3, H, W]`` that ``features`` came from (needed only by a box descriptor of
-        the image, :attr:`needs_image`)."""
+        """One frame. ``features`` from ``encode_frame``; ``audio`` from ``encode_query``."""
         src, spatial_shapes = self.flatten_frame(features)  # [B, N, d]
         fused_visual, fused_audio = self.fuse(src, audio, audio_padding_mask)
-        return self.decode(fused_visual, fused_audio, audio_padding_mask, tracks, spatial_shapes, image,
-                           self.fine_map(features))
+        return self.decode(fused_visual, fused_audio, audio_padding_mask, tracks, spatial_shapes)
 
     def fuse(self, visual: Tensor, audio: Tensor, audio_padding_mask: Tensor | None) -> tuple[Tensor, Tensor]:
         """Audio-visual fusion, Eq. 1-10: ``[B, N, d]``, ``[B, M, d]`` -> ``F'_v [B, N, d]``, ``F'_a [B, M, d]``."""
@@ -204,15 +176,8 @@ class EchoTrack(nn.Module):
         audio_padding_mask: Tensor | None,
         tracks: TrackQueries,
         spatial_shapes: list[tuple[int, int]],
-        image: Tensor | None = None,
-        fine: Tensor | None = None,
     ) -> FrameOutput:
-        """Deformable encoder, QIM on the carried tracks, decoder and heads. ``image``: as in ``forward``;
-        ``fine``: the stride-4 map (:meth:`fine_map`), required with ``transformer.fine_level``."""
-        if (fine is None) != (self.fine_proj is None):
-            raise ValueError("this model's decoder samples a stride-4 map (transformer.fine_level): pass "
-                             "fine=model.fine_map(features)" if fine is None else
-                             "fine= was given, but this model has no stride-4 level (transformer.fine_level)")
+        """Deformable encoder, QIM on the carried tracks, decoder and heads (Eq. 12-13)."""
         batch_size = fused_visual.shape[0]
         pos_flat = self.positions(spatial_shapes, batch_size, fused_visual.device)
         memory = self.transformer.encode(fused_visual, pos_flat, spatial_shapes)  # [B, N, d]
@@ -228,20 +193,14 @@ class EchoTrack(nn.Module):
             tgt = torch.cat([track_tgt, tgt], dim=1)
             reference_boxes = torch.cat([track_ref, reference_boxes], dim=1)  # [B, T + D, 4]
 
-        hs, references = self.transformer.decode(tgt, reference_boxes, query_pos, memory, spatial_shapes,
-                                                 fine=fine)
+        hs, references = self.transformer.decode(tgt, reference_boxes, query_pos, memory, spatial_shapes)
         # hs, references: [L, B, Q, d], [L, B, Q, 4] (references before each layer's refinement)
         logits, boxes, refer = [], [], []
-        box_map = self._box_descriptor_map(fused_visual, spatial_shapes, image)
         for layer, (h, ref) in enumerate(zip(hs, references)):
             logits.append(self.class_embed[layer](h))  # [B, Q, C]
             boxes.append((self.bbox_embed[layer](h) + inverse_sigmoid(ref)).sigmoid())  # [B, Q, 4]
-            if box_map is not None or self.motion_descriptor is not None:
-                h = F.normalize(h, dim=-1)  # Norm(Q'_t), plus descriptors of the query's box (model.heads)
-            if box_map is not None:  # what lies inside the box (BoxDescriptor)
-                h = h + self.box_descriptor(box_map, boxes[-1].detach())
-            if self.motion_descriptor is not None:  # how a track's box moved since the last frame
-                h = h + self.motion_descriptor(boxes[-1].detach(), tracks.boxes_cxcywh)
+            if self.motion_descriptor is not None:  # Norm(Q'_t) plus how a track's box moved since the last frame
+                h = F.normalize(h, dim=-1) + self.motion_descriptor(boxes[-1].detach(), tracks.boxes_cxcywh)
             refer.append(self.refer_embed[layer](h, fused_audio, audio_padding_mask))  # [B, Q]
         return FrameOutput(
             pred_logits=torch.stack(logits),
@@ -253,28 +212,6 @@ class EchoTrack(nn.Module):
             num_track_queries=num_tracks,
         )
 
-    def stride8_map(self, fused_visual: Tensor, spatial_shapes: list[tuple[int, int]]) -> Tensor:
-        """The first (stride-8) level of the flattened ``F'_v [B, N, d]`` as a map ``[B, d, H_0, W_0]``."""
-        h0, w0 = spatial_shapes[0]
-        return fused_visual[:, : h0 * w0].transpose(1, 2).reshape(fused_visual.shape[0], self.d_model, h0, w0)
-
-    @property
-    def needs_image(self) -> bool:
-        """Whether ``forward`` / ``decode`` need the frame itself (``heads.refer_box_source = "image"``)."""
-        return self.box_descriptor is not None and self.box_descriptor_source == "image"
-
-    def _box_descriptor_map(self, fused_visual: Tensor, spatial_shapes: list[tuple[int, int]],
-                            image: Tensor | None) -> Tensor | None:
-        """The map the box descriptor samples, or None without one."""
-        if self.box_descriptor is None:
-            return None
-        if self.box_descriptor_source == "fused":
-            return self.stride8_map(fused_visual, spatial_shapes)
-        if image is None:
-            raise ValueError("this model's refer head samples the frame's pixels (heads.refer_box_source = "
-                             "'image'): pass the normalised frame as image=")
-        return image
-
     def _detect_queries(self, batch_size: int) -> tuple[Tensor, Tensor, Tensor]:
         query_pos, tgt = self.query_embed.weight.split(self.d_model, dim=1)  # [D, d] each
         xy = self.reference_xy(query_pos)  # [D, 2] (logits)
@@ -285,10 +222,10 @@ class EchoTrack(nn.Module):
 
 def build_echotrack(cfg) -> EchoTrack:
     """The model for an ``EchoTrackConfig``. Reads the config; the parts' constructors do not."""
-    from model.network.backbone import build_backbone, build_fine_projection, build_input_projection
+    from model.network.backbone import build_backbone, build_input_projection
     from model.network.deformable_transformer import build_deformable_transformer
     from model.network.fusion import build_fusion
-    from model.network.heads import build_heads
+    from model.network.heads import MotionDescriptor, build_heads
     from model.network.position_encoding import build_position_encoding
     from model.network.query_encoder import build_query_encoder
     from model.network.query_interaction import build_query_interaction
@@ -308,31 +245,14 @@ def build_echotrack(cfg) -> EchoTrack:
         query_interaction=build_query_interaction(cfg),
         num_queries=cfg.transformer.num_queries,
         d_model=cfg.transformer.d_model,
-        box_descriptor=(_box_descriptor(cfg) if cfg.heads.refer_box_grid > 0 else None),
-        box_descriptor_source=cfg.heads.refer_box_source,
-        motion_descriptor=_motion_descriptor(cfg) if cfg.heads.refer_motion else None,
-        fine_proj=build_fine_projection(cfg, backbone),
+        motion_descriptor=MotionDescriptor(cfg.transformer.d_model) if cfg.heads.refer_motion else None,
     )
-
-
-def _motion_descriptor(cfg):
-    from model.network.heads import MotionDescriptor
-
-    return MotionDescriptor(cfg.transformer.d_model, lateral=cfg.heads.refer_motion_lateral)
-
-
-def _box_descriptor(cfg):
-    from model.network.heads import BoxDescriptor
-
-    if cfg.heads.refer_box_source == "image":
-        return BoxDescriptor(cfg.transformer.d_model, cfg.heads.refer_box_grid, channels=3, spread=True)
-    return BoxDescriptor(cfg.transformer.d_model, cfg.heads.refer_box_grid)
 
 
 def parameter_counts(model: EchoTrack) -> dict[str, int]:
     """Parameters per component (``echotrack info``): backbone, audio encoder, fusion, transformer, heads."""
     groups = {
-        "backbone": [model.backbone, model.input_proj, *([model.fine_proj] if model.fine_proj is not None else [])],
+        "backbone": [model.backbone, model.input_proj],
         "audio_encoder": [model.query_encoder],
         "fusion": [model.fusion],
         "transformer": [model.transformer, model.query_interaction],

@@ -208,13 +208,8 @@ class BidirectionalCrossAttention(nn.Module):
         self.a2v_attention = nn.MultiheadAttention(d_model, num_heads, batch_first=True)
         self.v2a_attention = nn.MultiheadAttention(d_model, num_heads, batch_first=True)
 
-    def forward(
-        self,
-        visual: Tensor,
-        audio: Tensor,
-        visual_padding_mask: Tensor | None,
-        audio_padding_mask: Tensor | None,
-    ) -> tuple[Tensor, Tensor]:
+    def forward(self, visual: Tensor, audio: Tensor, visual_padding_mask: Tensor | None,
+                audio_padding_mask: Tensor | None) -> tuple[Tensor, Tensor]:
         """``[B, N, d]``, ``[B, M, d]`` -> ``F_a2v [B, N, d]``, ``F_v2a [B, M, d]``."""
         f_v = self.visual_proj(visual)
         f_a = self.audio_proj(audio)
@@ -279,13 +274,8 @@ class BiFCFM(nn.Module):
             return filt.frequency_mean_reference(f, padding_mask)
         return filt(f, padding_mask)
 
-    def forward(
-        self,
-        visual: Tensor,
-        audio: Tensor,
-        visual_padding_mask: Tensor | None = None,
-        audio_padding_mask: Tensor | None = None,
-    ) -> tuple[Tensor, Tensor]:
+    def forward(self, visual: Tensor, audio: Tensor, visual_padding_mask: Tensor | None = None,
+                audio_padding_mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """``visual [B, N, d]``, ``audio [B, M, d]``, masks ``[B, N]`` / ``[B, M]`` (True = padded) or None.
 
         Returns ``fused_visual [B, N, d]``, ``fused_audio [B, M, d]``.
@@ -303,32 +293,15 @@ class BiFCFM(nn.Module):
         return g_visual + self.visual_norm(visual), g_audio + self.audio_norm(audio)  # Eq. 10
 
 
-class BiXAttFusion(nn.Module):
+class BiXAttFusion(BiFCFM):
     """Bi-XAtt baseline (Eq. 1 + Eq. 10 residual, no frequency branch, no gating).
 
-    ``fused_visual = F_a2v + LayerNorm(visual)``, ``fused_audio = F_v2a + LayerNorm(audio)``.
-
-    Same submodules (and state-dict keys) as a ``BiFCFM`` with every switch off.
+    ``fused_visual = F_a2v + LayerNorm(visual)``, ``fused_audio = F_v2a + LayerNorm(audio)``: a ``BiFCFM`` with
+    every switch off (the same submodules and state-dict keys).
     """
 
     def __init__(self, d_model: int, num_heads: int) -> None:
-        super().__init__()
-        self.cross_attention = BidirectionalCrossAttention(d_model, num_heads)
-        self.visual_norm = nn.LayerNorm(d_model)
-        self.audio_norm = nn.LayerNorm(d_model)
-
-    def forward(
-        self,
-        visual: Tensor,
-        audio: Tensor,
-        visual_padding_mask: Tensor | None = None,
-        audio_padding_mask: Tensor | None = None,
-    ) -> tuple[Tensor, Tensor]:
-        """``[B, N, d]``, ``[B, M, d]`` -> ``fused_visual [B, N, d]``, ``fused_audio [B, M, d]``."""
-        _check_mask("visual_padding_mask", visual_padding_mask, visual)
-        _check_mask("audio_padding_mask", audio_padding_mask, audio)
-        f_a2v, f_v2a = self.cross_attention(visual, audio, visual_padding_mask, audio_padding_mask)
-        return f_a2v + self.visual_norm(visual), f_v2a + self.audio_norm(audio)
+        super().__init__(d_model, num_heads, use_frequency=False, use_g_a2v=False, use_g_v2a=False)
 
 
 class CrossAttentionFusion(nn.Module):
@@ -343,13 +316,8 @@ class CrossAttentionFusion(nn.Module):
         self.attention = nn.MultiheadAttention(d_model, num_heads, batch_first=True)
         self.norm = nn.LayerNorm(d_model)
 
-    def forward(
-        self,
-        visual: Tensor,
-        audio: Tensor,
-        visual_padding_mask: Tensor | None = None,
-        audio_padding_mask: Tensor | None = None,
-    ) -> tuple[Tensor, Tensor]:
+    def forward(self, visual: Tensor, audio: Tensor, visual_padding_mask: Tensor | None = None,
+                audio_padding_mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """``[B, N, d]``, ``[B, M, d]`` -> ``fused_visual [B, N, d]``, ``audio [B, M, d]`` (unchanged)."""
         _check_mask("audio_padding_mask", audio_padding_mask, audio)
         attended, _ = self.attention(
@@ -361,13 +329,8 @@ class CrossAttentionFusion(nn.Module):
 class IdentityFusion(nn.Module):
     """No fusion (``fusion.kind = "none"``): returns both inputs unchanged."""
 
-    def forward(
-        self,
-        visual: Tensor,
-        audio: Tensor,
-        visual_padding_mask: Tensor | None = None,
-        audio_padding_mask: Tensor | None = None,
-    ) -> tuple[Tensor, Tensor]:
+    def forward(self, visual: Tensor, audio: Tensor, visual_padding_mask: Tensor | None = None,
+                audio_padding_mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """``[B, N, d]``, ``[B, M, d]`` -> the same tensors."""
         return visual, audio
 

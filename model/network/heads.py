@@ -6,14 +6,9 @@
   (``model.training.losses.actl_loss``).
 - ``LinearReferHead`` -- the baseline refer head of TransRMOT: a linear layer on the query embedding
   (the query has seen the audio only through the fused encoder memory).
-- ``BoxDescriptor`` -- not in the paper, off unless ``heads.refer_box_grid > 0``: what lies inside each
-  query's box (a k x k grid of samples of the fused stride-8 map ``F'_v``, or with ``heads.refer_box_source
-  = "image"`` of the normalised input frame's pixels with their variance, averaged, through an MLP whose
-  last layer starts at zero), added to the unit-norm ``Q'_t``: ``Z_t = Norm(Norm(Q'_t) + D_t)`` in Eq. 13,
-  which is the paper's ``Z_t`` while ``D_t = 0``. (Added to ``Q'_t`` itself, whose norm is ~12 in the edge
-  model, the descriptor stayed at 2 % of it after 3,000 clips and the losses matched a run without it.)
-  The query embedding alone holds little of an object's colour, the map under its box more
-  (``research/diagnose.py --probe-data ... --probe-source query --probe-source box``).
+- ``MotionDescriptor`` -- not in the paper, off unless ``heads.refer_motion``: how each track query's box
+  moved since the previous frame, through an MLP whose last layer starts at zero, added to the unit-norm
+  ``Q'_t``: ``Z_t = Norm(Norm(Q'_t) + D_t)`` in Eq. 13, which is the paper's ``Z_t`` while ``D_t = 0``.
 
 One refer head per decoder layer, so the auxiliary losses train every layer (as the class and box
 heads). The decoder sees audio only through the refer head and the fused memory (ARCHITECTURE.md).
@@ -66,36 +61,6 @@ class LinearReferHead(nn.Module):
         return self.linear(queries).squeeze(-1)
 
 
-class BoxDescriptor(nn.Module):
-    """``forward(feature_map [B, c, H, W], boxes_cxcywh [B, Q, 4]) -> [B, Q, d]``.
-
-    Samples ``grid x grid`` points spread over the central ``extent`` of each (normalised) box, bilinearly
-    as the deformable attention does, averages them and maps the mean through a 2-layer MLP. The MLP's last
-    layer is zero at initialisation, so a model fine-tuned with the descriptor starts as the one without.
-
-    ``channels`` is the map's ``c``: ``d_model`` for the fused stride-8 map (``heads.refer_box_source =
-    "fused"``), 3 for the normalised input image (``"image"``). ``spread=True`` also gives the MLP each
-    channel's variance over the samples (for the image: an object's colour is its mean, a striped or
-    occluded box has a large variance).
-    """
-
-    def __init__(self, d_model: int, grid: int, extent: float = 0.6, channels: int | None = None,
-                 spread: bool = False) -> None:
-        super().__init__()
-        if grid < 1:
-            raise ValueError(f"grid must be >= 1, got {grid}")
-        self.grid = grid
-        self.spread = spread
-        self.register_buffer("offsets", box_offsets(grid, extent), persistent=False)
-        channels = d_model if channels is None else channels
-        self.mlp = MLP(channels * (2 if spread else 1), d_model, d_model, 2)
-        nn.init.zeros_(self.mlp.layers[-1].weight)
-        nn.init.zeros_(self.mlp.layers[-1].bias)
-
-    def forward(self, feature_map: Tensor, boxes_cxcywh: Tensor) -> Tensor:
-        return self.mlp(pool_boxes(feature_map, boxes_cxcywh, self.offsets, variance=self.spread))
-
-
 class MotionDescriptor(nn.Module):
     """``forward(boxes_cxcywh [B, Q, 4], previous_cxcywh [B, T, 4]) -> [B, Q, d]``: how each of the first ``T``
     queries' (the track queries') box moved since the previous frame, through a 2-layer MLP.
@@ -104,27 +69,16 @@ class MotionDescriptor(nn.Module):
     its box ``'`` in the previous frame (the reference box it started from), times ``scale`` so that a few
     pixels count, plus a 1 marking a track; the ``Q - T`` detect queries have no past and get zeros. The
     last layer is zero at initialisation, so a model fine-tuned with it starts as the one without.
-
-    With ``lateral`` (``heads.refer_motion_lateral``), a sixth input is the sideways shift that approaching
-    or receding does not explain. Seen from a forward camera, an object at a fixed road offset drifts away
-    from the image centre as it grows: ``cx - 1/2 = (cx' - 1/2) w / w'`` (``u = c + f X / Z`` and
-    ``w = f W / Z``, the vanishing point in the centre column). An oncoming car in the next lane drifts
-    sideways in the image as fast as a turning one, and only its position tells the two apart. The
-    residual is ``(dcx - (cx' - 1/2) (w / w' - 1)) / w'``, times ``scale``: zero for an object that keeps
-    its road offset.
-    It enters the first layer through its own zero-initialised weights (``lateral_weight``), so the
-    descriptor of a model trained without it loads unchanged and starts as it was.
     """
 
     FEATURES = 5
 
-    def __init__(self, d_model: int, scale: float = 10.0, lateral: bool = False) -> None:
+    def __init__(self, d_model: int, scale: float = 10.0) -> None:
         super().__init__()
         self.scale = scale
         self.mlp = MLP(self.FEATURES, d_model, d_model, 2)
         nn.init.zeros_(self.mlp.layers[-1].weight)
         nn.init.zeros_(self.mlp.layers[-1].bias)
-        self.lateral_weight = nn.Parameter(torch.zeros(d_model)) if lateral else None
 
     def forward(self, boxes_cxcywh: Tensor, previous_cxcywh: Tensor) -> Tensor:
         num_tracks = previous_cxcywh.shape[1]
@@ -135,38 +89,7 @@ class MotionDescriptor(nn.Module):
         track = torch.ones_like(shift[..., :1])
         motion = torch.cat([shift * self.scale, size * self.scale, track], dim=-1)  # [B, T, 5]
         detect = boxes_cxcywh.new_zeros(boxes_cxcywh.shape[0], boxes_cxcywh.shape[1] - num_tracks, self.FEATURES)
-        x = torch.cat([motion, detect], dim=1)  # [B, Q, 5]
-        if self.lateral_weight is None:
-            return self.mlp(x)
-        growth = now[..., 2:3].clamp(min=1e-4) / before[..., 2:3] - 1
-        expected = (before[..., :1] - 0.5) * growth  # the drift of an object that keeps its road offset
-        residual = (now[..., :1] - before[..., :1] - expected) / before[..., 2:3] * self.scale  # [B, T, 1]
-        residual = torch.cat([residual, detect[..., :1]], dim=1)  # [B, Q, 1]
-        first, second = self.mlp.layers
-        return second(F.relu(first(x) + residual * self.lateral_weight))
-
-
-def box_offsets(grid: int, extent: float = 0.6) -> Tensor:
-    """Where :func:`pool_boxes` samples along each box side, as fractions of it around the centre: ``[grid]``."""
-    return ((torch.arange(grid) + 0.5) / grid - 0.5) * extent
-
-
-def pool_boxes(feature_map: Tensor, boxes_cxcywh: Tensor, offsets: Tensor, variance: bool = False) -> Tensor:
-    """The mean of ``k x k`` bilinear samples (``k = len(offsets)``) of ``feature_map [B, d, H, W]`` in each
-    normalised box of ``boxes_cxcywh [B, Q, 4]``: ``[B, Q, d]`` (:class:`BoxDescriptor` before its MLP);
-    with ``variance``, the samples' (biased) variance per channel follows: ``[B, Q, 2d]``."""
-    batch_size, num_queries = boxes_cxcywh.shape[:2]
-    cx, cy, w, h = boxes_cxcywh.unbind(-1)  # [B, Q] each
-    xs = cx.unsqueeze(-1) + w.unsqueeze(-1) * offsets  # [B, Q, k]
-    ys = cy.unsqueeze(-1) + h.unsqueeze(-1) * offsets
-    k = offsets.shape[0]
-    grid = torch.stack([xs.unsqueeze(-2).expand(-1, -1, k, -1), ys.unsqueeze(-1).expand(-1, -1, -1, k)], dim=-1)
-    grid = grid.reshape(batch_size, num_queries, k * k, 2) * 2 - 1  # grid_sample's (-1, 1) coordinates
-    sampled = F.grid_sample(feature_map, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-    pooled = sampled.mean(-1)  # [B, d, Q, k*k] -> [B, d, Q]
-    if variance:
-        pooled = torch.cat([pooled, (sampled - pooled.unsqueeze(-1)).pow(2).mean(-1)], dim=1)  # [B, 2d, Q]
-    return pooled.transpose(1, 2)  # [B, Q, d or 2d]
+        return self.mlp(torch.cat([motion, detect], dim=1))  # [B, Q, 5] -> [B, Q, d]
 
 
 def make_class_embed(d_model: int, num_classes: int, prior_prob: float) -> nn.Linear:

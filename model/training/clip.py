@@ -32,7 +32,6 @@ def clip_loss(
     track_fp_prob: float = 0.0,
     generator: torch.Generator | None = None,
     query_loss: Callable[[Tensor, Tensor], Tensor] | None = None,
-    attribute_loss: Callable[[Tensor, Tensor, int], Tensor] | None = None,
 ) -> dict[str, Tensor]:
     """Loss of one clip.
 
@@ -43,9 +42,6 @@ def clip_loss(
         query_loss: optional auxiliary loss on the encoded query, ``(features, padding_mask) -> scalar``
             (already weighted; the speech bag-of-words term of ``model.training.speech_warmup``), returned as
             ``"loss_words"`` and added to ``"loss"``.
-        attribute_loss: optional auxiliary loss on the matched queries of each frame, ``(embeddings [K, d]
-            of the last decoder layer, their ground-truth indices [K], frame t) -> scalar`` (already
-            weighted; ``model.training.train.AttributeAux``), averaged over frames as ``"loss_attr"`` and added.
     Returns:
         the criterion's loss dict averaged over frames; ``"loss"`` is the weighted total to minimise.
     """
@@ -54,17 +50,15 @@ def clip_loss(
     audio, audio_mask = model.encode_query(*query_inputs)
     tracks = TrackQueries.empty(1, model.d_model, images.device)
     track_obj_ids = torch.zeros(0, dtype=torch.long, device=images.device)
-    frame_losses, attribute_terms = [], []
+    frame_losses = []
     for t in range(images.shape[0]):
         features = model.encode_frame(images[t : t + 1])
-        out = model(features, audio, audio_mask, tracks, images[t : t + 1])
+        out = model(features, audio, audio_mask, tracks)
         losses, assignment = criterion.frame_loss(
             out.pred_logits[:, 0], out.pred_boxes[:, 0], out.refer_logits[:, 0],
             out.num_track_queries, track_obj_ids, targets[t],
         )
         frame_losses.append(losses)
-        if attribute_loss is not None:
-            attribute_terms.append(attribute_loss(out.hs[0, assignment.query_idx], assignment.gt_idx, t))
         if t + 1 == images.shape[0]:
             break
         keep_idx, keep_ids = assignment.query_idx, assignment.track_obj_ids
@@ -82,9 +76,6 @@ def clip_loss(
     if query_loss is not None:
         losses["loss_words"] = query_loss(audio, audio_mask)
         losses["loss"] = losses["loss"] + losses["loss_words"]
-    if attribute_terms:
-        losses["loss_attr"] = torch.stack(attribute_terms).mean()
-        losses["loss"] = losses["loss"] + losses["loss_attr"]
     return losses
 
 

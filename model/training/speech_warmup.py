@@ -16,14 +16,9 @@ positive term is weighted by its rarity, ``pos_weight_w = clip(#negatives_w / #p
 (:func:`word_pos_weight`), so a word present in one transcript in eleven (a colour on Echo-Synth) weighs as much,
 summed over the transcripts, where it is present as where it is absent.
 
-With ``train.speech_pool = "max"`` the head scores every token and keeps the
-best one per word, ``p_w = sigmoid(max_t (W a_t + b)_w)`` (multiple-instance pooling, as in keyword
-spotting): a word must then be heard in *some* token, which is what the cross-attention of the fusion
-reads, instead of shifting the average of all of them. Measured on the edge model it heard unseen voices
-no better than the mean (DEVELOPERS.md), so the mean stays the default. Only transcripts are used (every
-audio layout ships its ``sentence``), no attribute labels; the head is discarded afterwards.
-``echotrack train`` logs the loss and, at the end, the share of utterances whose word set is recovered
-exactly.
+Only transcripts are used (every audio layout ships its ``sentence``), no attribute labels; the head is
+discarded afterwards. ``echotrack train`` logs the loss and, at the end, the share of utterances whose word
+set is recovered exactly.
 """
 
 from __future__ import annotations
@@ -36,8 +31,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from tqdm import tqdm
 
-from echotrack.config import SPEECH_POOLS as POOLS
 from model.network.fusion import masked_mean
 from model.network.query_encoder import AudioEncoder, waveform_batch
 
@@ -84,26 +79,15 @@ def words_loss(head: BagOfWordsHead, audio: Tensor, padding_mask: Tensor | None,
 
 
 class BagOfWordsHead(nn.Module):
-    """Word logits of an utterance: ``forward(audio [B, M, d], padding_mask [B, M] (True = padded)) -> [B, V]``.
+    """Word logits of an utterance, ``W · Avg(A) + b`` (module docstring):
+    ``forward(audio [B, M, d], padding_mask [B, M] (True = padded)) -> [B, V]``."""
 
-    ``pool="mean"``: ``W · Avg(A) + b``; ``pool="max"``: ``max_t (W a_t + b)`` over the valid tokens (module
-    docstring). Both have the same parameters, so a head's state loads under either.
-    """
-
-    def __init__(self, d_model: int, vocab_size: int, pool: str = "mean") -> None:
+    def __init__(self, d_model: int, vocab_size: int) -> None:
         super().__init__()
-        if pool not in POOLS:
-            raise ValueError(f"speech head pool must be one of {POOLS}, got {pool!r}")
-        self.pool = pool
         self.linear = nn.Linear(d_model, vocab_size)
 
     def forward(self, audio: Tensor, padding_mask: Tensor | None) -> Tensor:
-        if self.pool == "mean":
-            return self.linear(masked_mean(audio, padding_mask).squeeze(1))
-        logits = self.linear(audio)  # [B, M, V]
-        if padding_mask is not None:
-            logits = logits.masked_fill(padding_mask.unsqueeze(-1), torch.finfo(logits.dtype).min)
-        return logits.amax(dim=1)
+        return self.linear(masked_mean(audio, padding_mask).squeeze(1))
 
 
 def warmup_speech_encoder(
@@ -119,7 +103,6 @@ def warmup_speech_encoder(
     log: Callable[[int, float, float], None] | None = None,
     log_every: int = 20,
     speed_range: tuple[float, float] | None = None,
-    pool: str = "mean",
     score_utterances: int = 512,
     balance_words: bool = False,
 ) -> dict[str, float]:
@@ -130,7 +113,6 @@ def warmup_speech_encoder(
         head, vocab: the head to train and its vocabulary (``echotrack train`` keeps training both as
             an auxiliary loss); None builds them from the transcripts.
         log: called as ``log(step, loss, lr)`` every ``log_every`` steps.
-        pool: pooling of the head built when ``head`` is None (:class:`BagOfWordsHead`).
         speed_range: ``(lo, hi)``: every utterance of a batch is speed-perturbed by a factor drawn uniformly
             from it (:func:`speed_perturb`); None feeds the utterances as they are.
         balance_words: weight each word's positive term by its rarity over ``utterances``
@@ -139,11 +121,9 @@ def warmup_speech_encoder(
     Returns:
         ``{"loss": mean loss of the last 10% of steps, "exact_word_sets": share of utterances whose
         predicted word set (p > 0.5) equals the transcript's (on ``score_utterances`` of them drawn at
-        random, all when there are fewer: encoding a 16,000-utterance training set once more took 8 min),
+        random, all when there are fewer: encoding a large training set once more is slow),
         "vocabulary": V, "seconds": wall time}``.
     """
-    from tqdm import tqdm
-
     if not utterances:
         raise ValueError("speech warm-up: no utterances in the training split")
     if steps <= 0:
@@ -153,17 +133,33 @@ def warmup_speech_encoder(
     if not vocab:
         raise ValueError("speech warm-up: the transcripts contain no words")
     targets = word_targets(sentences, vocab)  # [N, V]
-    pos_weight = word_pos_weight(targets) if balance_words else None
-    head = head if head is not None else BagOfWordsHead(encoder.d_model, len(vocab), pool)
+    head = head if head is not None else BagOfWordsHead(encoder.d_model, len(vocab))
     if head.linear.out_features != len(vocab):
         raise ValueError(f"speech warm-up: head has {head.linear.out_features} outputs for {len(vocab)} words")
+    generator = torch.Generator().manual_seed(seed)
+    was_training = encoder.training
+    started = time.perf_counter()
+    recent = _train_words(encoder, head, utterances, targets, steps, lr, batch_size, generator, speed_range,
+                          word_pos_weight(targets) if balance_words else None, progress, log, log_every)
+    encoder.eval()
+    scored = (range(len(utterances)) if len(utterances) <= score_utterances
+              else torch.randperm(len(utterances), generator=generator)[:score_utterances].tolist())
+    exact = _exact_word_sets(encoder, head, [utterances[n][0] for n in scored], targets[list(scored)])
+    encoder.train(was_training)
+    return {"loss": float(np.mean(recent)), "exact_word_sets": exact / len(scored),
+            "vocabulary": float(len(vocab)), "seconds": time.perf_counter() - started}
+
+
+def _train_words(encoder: AudioEncoder, head: BagOfWordsHead, utterances: Sequence[tuple[np.ndarray, str]],
+                 targets: Tensor, steps: int, lr: float, batch_size: int, generator: torch.Generator,
+                 speed_range: tuple[float, float] | None, pos_weight: Tensor | None, progress: bool,
+                 log: Callable[[int, float, float], None] | None, log_every: int) -> list[float]:
+    """The warm-up's AdamW steps (one-cycle schedule, gradients clipped to norm 1) on batches drawn with
+    ``generator``; the losses of the last 10 % of the steps."""
     params = [p for p in encoder.parameters() if p.requires_grad] + list(head.parameters())
     optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=lr, total_steps=steps, pct_start=0.1)
-    generator = torch.Generator().manual_seed(seed)
-    was_training = encoder.training
     encoder.train()
-    started = time.perf_counter()
     recent: list[float] = []
     bar = tqdm(range(steps), desc="speech warm-up", disable=not progress, dynamic_ncols=True)
     for step in bar:
@@ -172,8 +168,7 @@ def warmup_speech_encoder(
         if speed_range is not None:
             factors = torch.empty(len(chosen)).uniform_(*speed_range, generator=generator).tolist()
             chosen = [speed_perturb(w, f) for w, f in zip(chosen, factors, strict=True)]
-        waves, mask = waveform_batch(chosen)
-        audio, audio_mask = encoder(waves, mask)
+        audio, audio_mask = encoder(*waveform_batch(chosen))
         loss = words_loss(head, audio, audio_mask, targets[batch], pos_weight)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -187,18 +182,18 @@ def warmup_speech_encoder(
         if log is not None and (step + 1) % log_every == 0:
             log(step + 1, value, optimizer.param_groups[0]["lr"])
     bar.close()
-    encoder.eval()
+    return recent
+
+
+@torch.no_grad()
+def _exact_word_sets(encoder: AudioEncoder, head: BagOfWordsHead, waveforms: Sequence[np.ndarray],
+                     targets: Tensor) -> int:
+    """How many of ``waveforms`` get exactly their word set ``targets [N, V]`` predicted (p > 0.5)."""
     exact = 0
-    scored = (range(len(utterances)) if len(utterances) <= score_utterances
-              else torch.randperm(len(utterances), generator=generator)[:score_utterances].tolist())
-    with torch.no_grad():
-        for n in scored:
-            audio, audio_mask = encoder(*waveform_batch([utterances[n][0]]))
-            predicted = head(audio, audio_mask)[0] > 0  # p > 0.5
-            exact += bool(torch.equal(predicted, targets[n] > 0.5))
-    encoder.train(was_training)
-    return {"loss": float(np.mean(recent)), "exact_word_sets": exact / len(scored),
-            "vocabulary": float(len(vocab)), "seconds": time.perf_counter() - started}
+    for wave, target in zip(waveforms, targets, strict=True):
+        predicted = head(*encoder(*waveform_batch([wave])))[0] > 0  # p > 0.5
+        exact += bool(torch.equal(predicted, target > 0.5))
+    return exact
 
 
 def speed_perturb(waveform: np.ndarray, factor: float) -> np.ndarray:

@@ -2,7 +2,8 @@ import json
 
 import pytest
 
-from echotrack.config import PRESETS, EchoTrackConfig, load_config
+from echotrack.config import PRESETS, RETIRED_FIELDS, EchoTrackConfig, load_config
+from echotrack.models import DEFAULT_DIR
 
 
 @pytest.mark.parametrize("name", PRESETS)
@@ -41,9 +42,7 @@ def test_paper_preset_matches_the_paper():
         ({"transformer.num_feature_levels": 5}, "transformer.num_feature_levels"),
         ({"query_encoder.kind": "wav2vec"}, "query_encoder.kind"),
         ({"loss.l1_weight": -1}, "loss.l1_weight"),
-        ({"train.attribute_aux_weight": -0.5}, "train.attribute_aux_weight"),
-        ({"train.trainable": []}, "train.trainable"),
-        ({"train.trainable": ["refer_embed", ""]}, "train.trainable"),
+        ({"heads.refer_motion": 1}, "heads.refer_motion"),
     ],
 )
 def test_bad_combinations_name_the_field(override, field):
@@ -80,3 +79,39 @@ def test_unknown_fields_and_files_are_clear_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="missing.json"):
         load_config(tmp_path / "missing.json")
     assert json.loads(load_config("edge").to_json())["name"] == "edge"
+
+
+def test_the_default_preset_is_the_bundled_models_config():
+    bundled = EchoTrackConfig.from_json(DEFAULT_DIR / "config.json")
+    assert load_config("default") == bundled and bundled.name == "default"
+    manifest = json.loads((DEFAULT_DIR / "manifest.json").read_text())
+    assert EchoTrackConfig.from_dict(manifest["config"]) == bundled
+    assert not set(RETIRED_FIELDS) & {f"{s}.{k}" for s, v in manifest["config"].items() if isinstance(v, dict)
+                                      for k in v}  # the bundle's JSON no longer spells the retired fields
+
+
+def _with(cfg: EchoTrackConfig, dotted: str, value) -> dict:
+    data = cfg.to_dict()
+    section, name = dotted.split(".")
+    data[section][name] = value
+    return data
+
+
+@pytest.mark.parametrize("dotted", sorted(RETIRED_FIELDS))
+def test_a_retired_field_at_its_old_value_is_dropped_and_any_other_refused(dotted):
+    """Old checkpoints (the bundled model.pt among them) embed configs that still hold the retired fields."""
+    cfg = load_config("tiny")
+    assert EchoTrackConfig.from_dict(_with(cfg, dotted, RETIRED_FIELDS[dotted])) == cfg
+    new = {"transformer.fine_level": True, "transformer.fine_gate_init": 0.5, "heads.refer_box_grid": 3,
+           "heads.refer_box_source": "image", "heads.refer_motion_lateral": True, "train.attribute_aux_weight": 0.5,
+           "train.audio_speed_perturb": [0.9, 1.1], "train.speech_pool": "max", "train.fine_level_lr_multiplier": 2.0,
+           "train.trainable": ["refer_embed"]}[dotted]
+    with pytest.raises(ValueError, match=rf"config field '{dotted}' was removed .*needs an older EchoTrack"):
+        EchoTrackConfig.from_dict(_with(cfg, dotted, new))
+    with pytest.raises(ValueError, match="unknown field"):  # not a field any more: --set cannot name it
+        cfg.replace(**{dotted: RETIRED_FIELDS[dotted]})
+
+
+def test_a_retired_flag_is_not_confused_with_a_number():
+    with pytest.raises(ValueError, match="'transformer.fine_level' was removed"):
+        EchoTrackConfig.from_dict(_with(load_config("tiny"), "transformer.fine_level", 0))

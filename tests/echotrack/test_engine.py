@@ -27,8 +27,7 @@ from echotrack.preprocess import read_image
 from model.data.datasets import detect_layout, list_sequences
 from model.data.synth import generate
 from model.evaluation.inference import TorchTracker
-from model.evaluation.metrics import run_eval
-from model.network.echotrack import TrackQueries, build_echotrack
+from model.evaluation.run import run_eval
 
 NUM_FRAMES = 4
 
@@ -88,78 +87,15 @@ def test_engine_tracks_equal_the_pytorch_tracker(setup):
     _assert_same_tracks(torch_tracker, stream, setup.frames, keys)
 
 
-def test_a_refer_head_on_the_pixels_tracks_like_the_pytorch_tracker(setup, tiny_pixel_export, export_under_config,
-                                                                   tmp_path):
-    """``heads.refer_box_source = "image"`` (``tiny_pixel_export``, tests/conftest.py): the engine feeds the
-    preprocessed frame to the decoder graph as well, and its tracks equal PyTorch's; an engine that found no
-    ``image`` input would refuse the graph."""
-    model = tiny_pixel_export.model
-    cfg = tiny_pixel_export.cfg.replace(**setup.thresholds)
-    export_under_config(tiny_pixel_export, cfg, tmp_path)
-    engine = Engine(tmp_path / "onnx", threads=2)
-    assert [i.name for i in engine.sessions["decoder"].get_inputs()][-1] == "image"
-    torch_tracker = TorchTracker(model, cfg)
-    stream = engine.new_stream()
-    torch_tracker.add_query("a", setup.waves[0])
-    stream.add_query("a", engine.encode_query(setup.waves[0]))
-    _assert_same_tracks(torch_tracker, stream, setup.frames, ["a"])
-    manifest = json.loads((tmp_path / "onnx" / "manifest.json").read_text())
-    plain = tmp_path / "plain"  # the graphs of a model without the input, under this config: refused
-    shutil.copytree(tmp_path / "onnx", plain)
-    shutil.copy(setup.dir / manifest["graphs"]["decoder"]["file"], plain / manifest["graphs"]["decoder"]["file"])
-    with pytest.raises(EngineError, match="image"):
-        Engine(plain, threads=1, verify=False)  # (the copied decoder's hash differs from the manifest's)
-
-
-def test_a_stride_4_decoder_level_exports_and_tracks_like_the_pytorch_tracker(setup, tmp_path, export_reusing):
-    """``transformer.fine_level``: the backbone graph's second output is the stride-4 ``fine_map`` and the
-    decoder graph takes it after the track inputs, both within 1e-4 of PyTorch; the engine feeds it to every
-    query's decoder and its tracks equal PyTorch's; a backbone graph without it is refused."""
-    cfg = setup.cfg.replace(**{"transformer.fine_level": True})
-    torch.manual_seed(4)
-    model = build_echotrack(cfg).eval()
-    model.load_state_dict(setup.model.state_dict(), strict=False)
-    with torch.no_grad():  # a level that has been learned (its gates start at zero)
-        for layer in model.transformer.decoder.layers:
-            torch.nn.init.normal_(layer.fine_gate, std=0.5)
-    export_reusing(model, cfg, tmp_path, setup, reuse={"audio_encoder", "fusion"})  # (tests/conftest.py)
-    engine = Engine(tmp_path / "onnx", threads=2)
-    assert [o.name for o in engine.sessions["backbone"].get_outputs()] == ["visual_tokens", "fine_map"]
-    assert [i.name for i in engine.sessions["decoder"].get_inputs()][-1] == "fine_map"
-    image = engine.preprocess(setup.frames[0])
-    visual, feeds = engine.run_backbone(image)
-    query = engine.encode_query(setup.waves[0])
-    with torch.inference_mode():
-        features = model.encode_frame(torch.from_numpy(image))
-        want_visual, shapes = model.flatten_frame(features)
-        fine = model.fine_map(features)
-        audio, mask = torch.from_numpy(query.features), torch.from_numpy(query.padding_mask)
-        fused_visual, fused_audio = model.fuse(want_visual, audio, mask)
-        tracks = TrackQueries(*(torch.randn(1, 3, cfg.transformer.d_model) for _ in range(3)),
-                              0.2 + 0.6 * torch.rand(1, 3, 4))
-        out = model.decode(fused_visual, fused_audio, mask, tracks, shapes, None, fine)
-    assert np.abs(visual - want_visual.numpy()).max() <= 1e-4 and np.abs(feeds["fine_map"] - fine.numpy()).max() <= 1e-4
-    decoder_feeds = {"fused_visual": fused_visual.numpy(), "fused_audio": fused_audio.numpy(),
-                     "audio_padding_mask": query.padding_mask, "track_hs": tracks.hs.numpy(),
-                     "track_query_pos": tracks.query_pos.numpy(), "track_tgt": tracks.tgt.numpy(),
-                     "track_boxes_cxcywh": tracks.boxes_cxcywh.numpy()}
-    got = engine.run("decoder", {**decoder_feeds, **feeds})
-    want = [out.pred_logits[-1], out.pred_boxes[-1], out.refer_logits[-1], out.hs, out.query_pos, out.tgt]
-    assert all(np.abs(g - w.numpy()).max() <= 1e-4 for g, w in zip(got, want, strict=True))
-    blind = engine.run("decoder", {**decoder_feeds, "fine_map": np.zeros_like(feeds["fine_map"])})
-    assert np.abs(blind[3] - got[3]).max() > 1e-3  # the graph reads the map
-    torch_tracker = TorchTracker(model, cfg)
-    stream = engine.new_stream()
-    for key, wave in zip(["a", "b"], setup.waves):
-        torch_tracker.add_query(key, wave)
-        stream.add_query(key, engine.encode_query(wave))
-    _assert_same_tracks(torch_tracker, stream, setup.frames, ["a", "b"])
-    manifest = json.loads((tmp_path / "onnx" / "manifest.json").read_text())
-    plain = tmp_path / "plain"  # the backbone graph of a model without the level, under this config: refused
-    shutil.copytree(tmp_path / "onnx", plain)
-    shutil.copy(setup.dir / manifest["graphs"]["backbone"]["file"], plain / manifest["graphs"]["backbone"]["file"])
-    with pytest.raises(EngineError, match="fine_map"):
-        Engine(plain, threads=1, verify=False)
+def test_a_graph_whose_names_differ_from_the_contract_is_refused(setup, tmp_path):
+    """The engine checks every graph's input and output names against ``echotrack.model_format.GRAPH_IO``:
+    a fusion graph that is in fact the backbone is refused, naming what it has and what was expected."""
+    manifest = json.loads((setup.dir / "manifest.json").read_text())
+    swapped = tmp_path / "swapped"
+    shutil.copytree(setup.dir, swapped)
+    shutil.copy(setup.dir / manifest["graphs"]["backbone"]["file"], swapped / manifest["graphs"]["fusion"]["file"])
+    with pytest.raises(EngineError, match=r"has inputs \['image'\] .*expected \['visual_tokens', 'audio_features'"):
+        Engine(swapped, threads=1, verify=False)  # (the copied graph's hash differs from the manifest's)
 
 
 @pytest.fixture(scope="module")

@@ -63,8 +63,8 @@ def _run(exported, name: str, **feeds) -> list[np.ndarray]:
 def _assert_close(onnx_outputs, torch_outputs, exact_outputs=None) -> None:
     """Each ONNX Runtime output within ``TOL`` of PyTorch's. With ``exact_outputs`` (the same model in float64),
     within twice PyTorch's own fp32 error where that is larger: on a real frame the tiny backbone's GroupNorms
-    amplify fp32 rounding (session 29's AVX-512 machine: PyTorch fp32 2.0e-4 from float64, ONNX Runtime 3.7e-4,
-    1.9e-4 apart), which no exporter can remove."""
+    amplify fp32 rounding (on some machines PyTorch's fp32 and ONNX Runtime's each differ from float64 by more
+    than ``TOL``), which no exporter can remove."""
     exact_outputs = [None] * len(torch_outputs) if exact_outputs is None else exact_outputs
     for got, want, exact in zip(onnx_outputs, torch_outputs, exact_outputs, strict=True):
         want = want.detach().numpy()
@@ -140,10 +140,10 @@ def _decoder_feeds(fused_visual, fused_audio, mask, tracks: TrackQueries) -> dic
                zip(("hs", "query_pos", "tgt", "boxes_cxcywh"), tracks._fields())}}
 
 
-def _torch_decoder(model, spatial_shapes, fused_visual, fused_audio, mask, tracks, image=None):
+def _torch_decoder(model, spatial_shapes, fused_visual, fused_audio, mask, tracks):
     with torch.inference_mode():
         out = model.decode(torch.from_numpy(fused_visual), torch.from_numpy(fused_audio), torch.from_numpy(mask),
-                           tracks, spatial_shapes, None if image is None else torch.from_numpy(image))
+                           tracks, spatial_shapes)
     return out, [out.pred_logits[-1], out.pred_boxes[-1], out.refer_logits[-1], out.hs, out.query_pos, out.tgt]
 
 
@@ -180,60 +180,14 @@ def test_decoder_matches_pytorch_on_two_real_frames_with_carried_tracks(exported
     assert len(tracks) == 3
 
 
-@pytest.mark.parametrize("source", ["fused", "image"])
-def test_decoder_with_the_box_descriptor_matches_pytorch(exported, tmp_path, source, request):
-    """``heads.refer_box_grid``: the refer head's box samples (grid_sample on the fused stride-8 map, or on
-    the frame itself with ``refer_box_source = "image"``, at each query's box, a dynamic number of boxes)
-    export with the decoder; the image descriptor's graph takes the frame as its last input (the session's
-    ``tiny_pixel_export``, tests/conftest.py, which the engine's tests run too)."""
-    if source == "image":
-        pixel = request.getfixturevalue("tiny_pixel_export")
-        model, path = pixel.model, pixel.dir / pixel.manifest["graphs"]["decoder"]["file"]
-    else:
-        torch.manual_seed(1)
-        cfg = exported.cfg.replace(**{"heads.refer_box_grid": 2, "heads.refer_box_source": source})
-        model = build_echotrack(cfg).eval()
-        with torch.no_grad():  # a descriptor that has learned something (its last layer starts at zero)
-            torch.nn.init.normal_(model.box_descriptor.mlp.layers[-1].weight, std=0.5)
-        spec = next(s for s in onnx_export.graph_specs(model, cfg) if s.name == "decoder")
-        path = onnx_export.export_graph(spec, tmp_path / spec.file)
-    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    assert [i.name for i in session.get_inputs()][-1] == ("image" if source == "image" else "track_boxes_cxcywh")
-    audio, mask = (t.numpy() for t in _torch_audio(model, exported.wave))
-    image = exported.images[0]
-    visual, spatial_shapes = _torch_visual(model, image)
-    with torch.inference_mode():
-        fused_visual, fused_audio = (t.numpy() for t in model.fuse(visual, torch.from_numpy(audio),
-                                                                   torch.from_numpy(mask)))
-    pixels = {"image": image} if source == "image" else {}
-    for num_tracks in (0, 4):
-        generator = torch.Generator().manual_seed(num_tracks)
-        tracks = TrackQueries(*(torch.randn(1, num_tracks, 32, generator=generator) for _ in range(3)),
-                              torch.rand(1, num_tracks, 4, generator=generator))
-        got = session.run(None, {**_decoder_feeds(fused_visual, fused_audio, mask, tracks), **pixels})
-        out, want = _torch_decoder(model, spatial_shapes, fused_visual, fused_audio, mask, tracks, pixels.get("image"))
-        _assert_close(got, want)
-    if source == "image":  # the graph reads the pixels: another frame, other refer logits
-        other = {**_decoder_feeds(fused_visual, fused_audio, mask, tracks), "image": exported.images[1]}
-        assert np.abs(session.run(None, other)[2] - got[2]).max() > 1e-4
-    without = build_echotrack(exported.cfg).eval()
-    without.load_state_dict(model.state_dict(), strict=False)
-    _, plain = _torch_decoder(without, spatial_shapes, fused_visual, fused_audio, mask, tracks)
-    assert np.abs(got[2] - plain[2].numpy()).max() > 1e-3  # the descriptor changes the refer logits
-
-
-@pytest.mark.parametrize("lateral", [False, True])
-def test_decoder_with_the_motion_descriptor_matches_pytorch(exported, tmp_path, lateral):
+def test_decoder_with_the_motion_descriptor_matches_pytorch(exported, tmp_path):
     """``heads.refer_motion``: each track box's movement since the last frame (the track boxes are a decoder
-    input already) exports with the decoder, for 0 and several tracks; with ``refer_motion_lateral``
-    too (the sideways shift that perspective does not explain)."""
+    input already) exports with the decoder, for 0 and several tracks."""
     torch.manual_seed(2)
-    cfg = exported.cfg.replace(**{"heads.refer_motion": True, "heads.refer_motion_lateral": lateral})
+    cfg = exported.cfg.replace(**{"heads.refer_motion": True})
     model = build_echotrack(cfg).eval()
     with torch.no_grad():  # a descriptor that has learned something (its last layer starts at zero)
         torch.nn.init.normal_(model.motion_descriptor.mlp.layers[-1].weight, std=0.5)
-        if lateral:
-            torch.nn.init.normal_(model.motion_descriptor.lateral_weight)
     spec = next(s for s in onnx_export.graph_specs(model, cfg) if s.name == "decoder")
     session = ort.InferenceSession(str(onnx_export.export_graph(spec, tmp_path / spec.file)),
                                    providers=["CPUExecutionProvider"])
@@ -284,6 +238,20 @@ def test_graphs_pass_the_full_checker_and_the_manifest_describes_them(exported):
     assert io["decoder"]["track_boxes_cxcywh"] == ([1, "T", 4], "float32")
     assert io["decoder"]["refer_logits"] == ([1, "T + 8"], "float32")
     assert list(io["decoder"])[-6:] == ["pred_logits", "pred_boxes_cxcywh", "refer_logits", "hs", "query_pos", "tgt"]
+
+
+def test_every_exported_graph_has_the_contracts_names_in_order(exported, tiny_text_export):
+    """``echotrack.model_format.GRAPH_IO`` is what the exporter names and what the engine checks; the bundled
+    model's graphs carry the same names."""
+    from echotrack.model_format import GRAPH_IO
+
+    for export_dir in (exported.dir, tiny_text_export.dir, DEFAULT_DIR):
+        manifest = json.loads((export_dir / "manifest.json").read_text())
+        for name, graph in manifest["graphs"].items():
+            proto = onnx.load(str(export_dir / graph["file"]), load_external_data=False).graph
+            initializers = {i.name for i in proto.initializer}
+            assert [i.name for i in proto.input if i.name not in initializers] == list(GRAPH_IO[name].inputs)
+            assert [o.name for o in proto.output] == list(GRAPH_IO[name].outputs)
 
 
 def test_int8_export_quantizes_matmuls_and_loads_in_the_engine(exported, tmp_path, monkeypatch):

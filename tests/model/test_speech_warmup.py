@@ -6,6 +6,7 @@ import torch
 
 from echotrack.config import load_config
 from model.network.echotrack import build_echotrack
+from model.training import speech_aux
 from model.training import train as train_mod
 from model.training.speech_warmup import (
     BagOfWordsHead,
@@ -67,42 +68,14 @@ def test_warmup_learns_which_words_each_utterance_holds():
     assert any(not torch.equal(before[k], v) for k, v in encoder.state_dict().items() if "hubert" in k)
 
 
-def test_max_pooled_head_scores_the_best_valid_token_and_ignores_padding():
-    head = BagOfWordsHead(2, 2, pool="max")
+def test_head_scores_the_mean_of_the_valid_tokens():
+    head = BagOfWordsHead(2, 2)
     with torch.no_grad():
         head.linear.weight.copy_(torch.eye(2))
         head.linear.bias.zero_()
     audio = torch.tensor([[[1.0, 0.0], [0.0, 5.0], [9.0, 9.0]]])  # the third token is padding
-    mask = torch.tensor([[False, False, True]])
-    assert head(audio, mask).tolist() == [[1.0, 5.0]]
-    assert head(audio, None).tolist() == [[9.0, 9.0]]
-    mean = BagOfWordsHead(2, 2, pool="mean")
-    mean.load_state_dict(head.state_dict())  # same parameters under either pooling
-    assert mean(audio, mask).tolist() == [[0.5, 2.5]]
-    with pytest.raises(ValueError, match="pool"):
-        BagOfWordsHead(2, 2, pool="sum")
-
-
-def test_max_pooled_warmup_learns_a_word_said_in_one_part_of_the_utterance():
-    torch.manual_seed(0)
-    encoder = build_echotrack(load_config("tiny")).query_encoder
-    t = np.arange(4000) / 16000
-    tone, noise = np.sin(2 * np.pi * 300 * t).astype(np.float32), 0.1 * np.ones(4000, np.float32)
-    # "red" is a short tone at the start or the end of a longer utterance; "blue" is its absence
-    utterances = [(np.concatenate([tone, noise, noise, noise]), "red car"),
-                  (np.concatenate([noise, noise, noise, tone]), "red car"),
-                  (np.concatenate([noise, noise, noise, noise]), "blue car")]
-    result = warmup_speech_encoder(encoder, utterances, steps=150, lr=3e-3, batch_size=3, progress=False,
-                                   pool="max")
-    assert result["exact_word_sets"] == 1.0
-
-
-def test_speech_pool_is_validated():
-    cfg = load_config("tiny")
-    assert cfg.train.speech_pool == "mean"
-    assert cfg.replace(**{"train.speech_pool": "max"}).train.speech_pool == "max"
-    with pytest.raises(ValueError, match="speech_pool"):
-        cfg.replace(**{"train.speech_pool": "sum"})
+    assert head(audio, torch.tensor([[False, False, True]])).tolist() == [[0.5, 2.5]]
+    assert head(audio, None).tolist() == [[pytest.approx(10 / 3), pytest.approx(14 / 3)]]
 
 
 def test_warmup_rejects_bad_inputs():
@@ -145,14 +118,14 @@ def test_speech_init_reuses_another_runs_encoder_instead_of_warming_up(synth_dat
                                                progress=False))
     source_state = torch.load(source / "checkpoint.pt", weights_only=False)
     loaded = {}
-    real_load = train_mod._load_speech_init
+    real_load = train_mod.load_speech_init
 
     def spy(model, speech, path):
         real_load(model, speech, path)
         loaded.update({k: v.clone() for k, v in model.query_encoder.state_dict().items()})
 
-    monkeypatch.setattr(train_mod, "_load_speech_init", spy)
-    monkeypatch.setattr(train_mod, "_speech_warmup", lambda *a, **k: pytest.fail("warm-up should be skipped"))
+    monkeypatch.setattr(train_mod, "load_speech_init", spy)
+    monkeypatch.setattr(train_mod, "run_speech_warmup", lambda *a, **k: pytest.fail("warm-up should be skipped"))
     cfg = _speech_cfg().replace(**{"fusion.kind": "xattn", "fusion.use_frequency": False,
                                    "fusion.use_g_a2v": False, "fusion.use_g_v2a": False})
     run = train(cfg, TrainOptions(data_dir=synth_data, out_dir=tmp_path / "abl", clips_per_epoch=1, progress=False,
@@ -218,11 +191,11 @@ def test_warmup_scores_the_word_sets_on_a_sample_of_a_large_set():
 
 
 def test_a_word_head_of_another_vocabulary_is_refused_with_both_sizes():
-    source = train_mod.SpeechAux(16, ["blue", "cars", "red"])
-    other = train_mod.SpeechAux(16, ["blue", "red"])
+    source = speech_aux.SpeechAux(16, ["blue", "cars", "red"])
+    other = speech_aux.SpeechAux(16, ["blue", "red"])
     with pytest.raises(ValueError, match="vocabulary of 3 words that differs from the training split's 2"):
         other.load_state_dict(source.state_dict())
-    same = train_mod.SpeechAux(16, ["blue", "cars", "red"])
+    same = speech_aux.SpeechAux(16, ["blue", "cars", "red"])
     same.load_state_dict(source.state_dict())
     assert torch.equal(same.head.linear.weight, source.head.linear.weight)
 

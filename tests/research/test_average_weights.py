@@ -35,31 +35,31 @@ def test_the_soup_is_the_mean_of_the_runs_and_loads_as_a_run(tmp_path, capsys):
 
 
 def test_a_zero_initialised_switch_is_averaged_with_zeros_only_when_asked(tmp_path, capsys):
-    cfg = load_config("tiny").replace(**{"heads.refer_motion": True})
-    lateral = cfg.replace(**{"heads.refer_motion_lateral": True})
-    a = _save_run(tmp_path / "lateral", lateral, 0)
-    key = next(k for k in a if k.endswith("lateral_weight"))
+    cfg = load_config("tiny")
+    moving = cfg.replace(**{"heads.refer_motion": True})
+    a = _save_run(tmp_path / "moving", moving, 0)
+    key = "motion_descriptor.mlp.layers.1.weight"  # the descriptor's last layer, zero-initialised
     with torch.no_grad():
         a[key].fill_(0.5)
-    torch.save({"model": a, "config": lateral.to_dict(), "epoch": 1}, tmp_path / "lateral" / "model.pt")
+    torch.save({"model": a, "config": moving.to_dict(), "epoch": 1}, tmp_path / "moving" / "model.pt")
     b = _save_run(tmp_path / "plain", cfg, 1)
     assert key not in b
 
     with pytest.raises(SystemExit, match="--missing-as-zero"):
-        average_weights.main(["--runs", str(tmp_path / "lateral"), str(tmp_path / "plain"), "--out",
+        average_weights.main(["--runs", str(tmp_path / "moving"), str(tmp_path / "plain"), "--out",
                               str(tmp_path / "s1")])
     with pytest.raises(SystemExit, match="lacks"):  # the run with the extra tensor must come first
-        average_weights.main(["--runs", str(tmp_path / "plain"), str(tmp_path / "lateral"), "--out",
+        average_weights.main(["--runs", str(tmp_path / "plain"), str(tmp_path / "moving"), "--out",
                               str(tmp_path / "s2"), "--missing-as-zero"])
     capsys.readouterr()
-    out = average_weights.main(["--runs", str(tmp_path / "lateral"), str(tmp_path / "plain"), "--out",
+    out = average_weights.main(["--runs", str(tmp_path / "moving"), str(tmp_path / "plain"), "--out",
                                 str(tmp_path / "s3"), "--missing-as-zero"])
     notes = capsys.readouterr().out.splitlines()
     assert [n for n in notes if n.startswith("note:")] == [  # the architecture's difference is named
-        f"note: {tmp_path / 'plain'} differs from {tmp_path / 'lateral'} in heads.refer_motion_lateral "
+        f"note: {tmp_path / 'plain'} differs from {tmp_path / 'moving'} in heads.refer_motion "
         "(there False, here True)"]
     model, soup_cfg = load_trained(out)
-    assert soup_cfg.heads.refer_motion_lateral
+    assert soup_cfg.heads.refer_motion
     torch.testing.assert_close(model.state_dict()[key], torch.full_like(a[key], 0.25))
 
 

@@ -78,3 +78,27 @@ def test_pairs_differing_in_one_attribute_only():
     assert wins == {"class": [], "colour": [1.0], "position": [], "motion": []}  # 0.6 > 0.2; 2 and 3 excluded
     wins = diagnose_mod._single_difference_pairs(targets, refer, best=[0, 1, None, None])
     assert wins["colour"] == [0.0]  # 0.2 < 0.9
+
+
+def test_pool_boxes_averages_the_samples_inside_each_box_and_their_variance():
+    fmap = torch.zeros(1, 2, 20, 40)
+    fmap[0, 0, 0:10, 0:20] = 1.0  # channel 0 lights the top-left quadrant
+    fmap[0, 1] = torch.linspace(0, 1, 40)  # channel 1 ramps left to right
+    boxes = torch.tensor([[[0.25, 0.25, 0.2, 0.2], [0.75, 0.75, 0.2, 0.2], [0.25, 0.25, 0.5, 0.5]]])
+    pooled = diagnose_mod.pool_boxes(fmap, boxes, diagnose_mod.box_offsets(3))  # [B, Q, 2]
+    assert pooled[0, 0, 0] == pytest.approx(1.0) and pooled[0, 1, 0] == pytest.approx(0.0)
+    assert pooled[0, 2, 0] == pytest.approx(1.0)  # samples stay in the central 60 % of the box
+    assert pooled[0, 0, 1] < 0.3 < 0.7 < pooled[0, 1, 1]  # the left box sees the low end of the ramp
+
+    generator = torch.Generator().manual_seed(0)
+    fmap = torch.randn(2, 3, 16, 24, generator=generator)
+    boxes = torch.tensor([[0.3, 0.4, 0.3, 0.5], [0.7, 0.6, 0.2, 0.2]]).expand(2, 2, 4)
+    offsets = diagnose_mod.box_offsets(3)
+    pooled = diagnose_mod.pool_boxes(fmap, boxes, offsets, variance=True)  # [B, Q, 2 * 3]
+    assert pooled.shape == (2, 2, 6)
+    torch.testing.assert_close(pooled[..., :3], diagnose_mod.pool_boxes(fmap, boxes, offsets))
+    for q in range(2):  # the 9 samples one by one, each a 1 x 1 "box" at its point
+        cx, cy, w, h = boxes[0, q].tolist()
+        points = torch.tensor([[[cx + w * ox, cy + h * oy, 1e-6, 1e-6] for oy in offsets for ox in offsets]])
+        samples = diagnose_mod.pool_boxes(fmap, points.expand(2, 9, 4), torch.zeros(1))  # [B, 9, 3]
+        torch.testing.assert_close(pooled[:, q, 3:], samples.var(1, unbiased=False), atol=1e-5, rtol=1e-4)

@@ -14,13 +14,13 @@ from echotrack.config import EchoTrackConfig, load_config
 from model.training.train import TrainOptions, train
 
 
-def test_stage_updates_the_encoder_and_head_only_and_records_a_pool_change(synth_data, tmp_path, monkeypatch):
+def test_stage_updates_the_encoder_and_head_only_and_records_a_balance_change(synth_data, tmp_path, monkeypatch):
     cfg = load_config("tiny").replace(**{"train.epochs": 1, "train.speech_warmup_steps": 2,
                                          "train.speech_warmup_batch": 2, "train.speech_aux_weight": 0.5})
     run = train(cfg, TrainOptions(data_dir=synth_data, out_dir=tmp_path / "run", clips_per_epoch=1, progress=False))
     before = torch.load(run / "checkpoint.pt", weights_only=False)
     monkeypatch.setattr(sys, "argv", ["speech_stage.py", "--run", str(run), "--data", str(synth_data), "--steps", "3",
-                                      "--pool", "max", "--eval-data", str(synth_data), "--balance-words"])
+                                      "--eval-data", str(synth_data), "--balance-words"])
     speech_stage.main()
     # --weights: score a trained model's word head only
     monkeypatch.setattr(sys, "argv", ["compare_speech_frontends.py", "--weights", str(run / "checkpoint.pt"),
@@ -33,9 +33,9 @@ def test_stage_updates_the_encoder_and_head_only_and_records_a_pool_change(synth
     assert not torch.equal(before["speech"]["head"]["linear.weight"], after["speech"]["head"]["linear.weight"])
     assert after["global_step"] == before["global_step"] and after["epoch"] == before["epoch"]
     written = json.loads((run / "config.json").read_text())["train"]
-    assert written["speech_pool"] == "max" and written["speech_word_balance"] is True
+    assert written["speech_word_balance"] is True
     stages = json.loads((run / "speech_stages.json").read_text())
-    assert len(stages) == 1 and stages[0]["pool"] == "max" and stages[0]["steps"] == 3 and stages[0]["balance_words"]
+    assert len(stages) == 1 and stages[0]["steps"] == 3 and stages[0]["balance_words"]
     assert 0.0 <= stages[0]["auc_after"] <= 1.0
     assert list(csv.DictReader((run / "metrics.csv").open()))[-1]["kind"] == "speech_warmup_done"
 
@@ -61,14 +61,14 @@ def test_compare_speech_frontends_trains_each_front_end_and_reports_word_aucs(sy
     tracker = train(cfg.replace(**{"query_encoder.frontend": "conv", "train.speech_warmup_steps": 1}),
                     TrainOptions(data_dir=synth_data, out_dir=tmp_path / "tracker", clips_per_epoch=1, progress=False))
     grafted = {}
-    real_load = train_mod._load_speech_init
+    real_load = train_mod.load_speech_init
 
     def spy(model, speech, path):  # the weights right after loading, before the training step changes them
         real_load(model, speech, path)
         grafted.update({k: v.clone() for k, v in model.state_dict().items()})
         grafted["speech"] = speech.head.linear.weight.detach().clone()
 
-    monkeypatch.setattr(train_mod, "_load_speech_init", spy)
+    monkeypatch.setattr(train_mod, "load_speech_init", spy)
     train(cfg, TrainOptions(data_dir=synth_data, out_dir=tmp_path / "grafted", clips_per_epoch=1, progress=False,
                             init_from=tracker, speech_init=tmp_path / "encoders" / "logmel.pt"))
     source = torch.load(tracker / "checkpoint.pt", weights_only=False)["model"]
