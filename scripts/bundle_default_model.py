@@ -170,14 +170,15 @@ def _write_weights(args: argparse.Namespace) -> dict:
     state = torch.load((args.weights or args.run) / "model.pt", map_location="cpu", weights_only=False)
     half = {k: (v.half() if v.is_floating_point() else v) for k, v in state["model"].items()}
     args.out.mkdir(parents=True, exist_ok=True)
-    bundle = {"model": half, "config": state["config"], "epoch": state["epoch"]}
+    config = {**state["config"], "name": "default"}  # what `--config default` (echotrack/presets/default.json) names
+    bundle = {"model": half, "config": config, "epoch": state["epoch"]}
     checkpoint = args.run / "checkpoint.pt"
     if checkpoint.exists():  # the speech word head travels along, so `train --init-from` can continue from here
         speech = torch.load(checkpoint, map_location="cpu", weights_only=False).get("speech")
         if speech:
             bundle["speech"] = speech
     torch.save(bundle, args.out / "model.pt")
-    (args.out / "config.json").write_text(json.dumps(state["config"], indent=2) + "\n")
+    (args.out / "config.json").write_text(json.dumps(config, indent=2) + "\n")
     return state
 
 
@@ -260,12 +261,12 @@ def _card(args: argparse.Namespace, state: dict, report: dict, previous: dict, s
     reproduce = "\n".join(c for c in (previous["reproduce"], args.data_command, args.test_command, args.val_command,
                                        args.speech_encoder_command, args.train_command, args.tune_command,
                                        args.eval_command) if c)
-    return f"""# Default model: EchoTrack `edge`, trained on Echo-Synth
+    return f"""# Default model: EchoTrack `edge` design, trained on Echo-Synth
 
 Written by `scripts/bundle_default_model.py` from the run's `metrics.csv` and `echotrack eval`'s
 `metrics.json`; nothing here is typed by hand.
 
-- config: `edge` (`config.json` beside this card); {params / 1e6:.2f} M values in the state dict,
+- config: `default` (`config.json` beside this card, `--config default`); {params / 1e6:.2f} M values in the state dict,
   stored as float16 and loaded into float32
 - trained for {num_epochs} epochs in {num_runs} run(s), {hours:.2f} h of wall time on a
   2-core CPU (shared with other work while it ran){_warmup_line(runs, warmups)}{stage_line}

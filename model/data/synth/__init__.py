@@ -22,8 +22,7 @@ Layout written under ``out_dir`` (``write``; ARCHITECTURE.md, "Dataset layout"):
     audio-expression/<video>/<name>.wav   16 kHz mono PCM-16
     KITTI/attributes/image_02/<video>.json   {"colour": {"<obj_id>": colour}, "motion": {"<obj_id>": [motion
                                       of every frame 0..F-1]}, "position": (the same)}: each object's
-                                      attributes, for the attribute auxiliary loss
-                                      (``train.attribute_aux_weight``) and diagnostics; not in Echo-KITTI
+                                      attributes, for diagnostics (research/diagnose.py); not in Echo-KITTI
     seqmap-train.txt, seqmap-test.txt     "name" then "<video>+<name>" rows
     split.json                            train/test videos, size, classes, colours, generator arguments
                                           (voices per engine, speeds, SNRs, seed; ``fresh_from`` for a draw of
