@@ -3,9 +3,13 @@
 # and the demo clip), a non-root user, a health check.
 #
 #   docker build -t echotrack .
-#   docker run -p 8000:8000 echotrack              # the service on port 8000
-#   docker run -e ECHOTRACK_API_KEY=... -p 8000:8000 echotrack
+#   docker run -e ECHOTRACK_API_KEY=... -p 8000:8000 echotrack    # the service on port 8000, behind the key
+#   docker run -e ECHOTRACK_ALLOW_NO_KEY=1 -p 127.0.0.1:8000:8000 echotrack   # no key: on the host's loopback
 #   docker run -v $PWD/out:/out echotrack demo --out /out
+#
+# The service refuses to start on the image's 0.0.0.0 bind without an API key (ECHOTRACK_API_KEY, or
+# ECHOTRACK_API_KEY_FILE for a mounted secret) unless ECHOTRACK_ALLOW_NO_KEY=1 opts out. Browser pages
+# from other origins are refused unless listed in ECHOTRACK_ALLOWED_ORIGINS.
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -29,7 +33,8 @@ RUN useradd --create-home --uid 10001 echotrack
 USER echotrack
 WORKDIR /home/echotrack
 
-# Inside the container the service listens on every interface; outside it is what -p publishes.
+# Inside the container the service listens on every interface; outside it is what -p publishes. That
+# bind needs an API key or ECHOTRACK_ALLOW_NO_KEY=1 (see the top of this file).
 ENV ECHOTRACK_HOST=0.0.0.0 \
     ECHOTRACK_PORT=8000
 EXPOSE 8000

@@ -14,15 +14,17 @@
 
 Frames are encoded bytes (JPEG / PNG, sent as they are) or RGB uint8 arrays (encoded here as JPEG). Server
 errors come back as :class:`ServiceError` (HTTP) or as ``{"type": "error"}`` messages (stream; it goes on); a
-server that cannot be reached at all raises :class:`UnreachableError`. The messages are those of
-``echotrack.wire`` (docs/protocol.md); ``echotrack.wire.parse_server_message`` turns a received dict into
-its model.
+server that cannot be reached at all raises :class:`UnreachableError`, a stream whose connection is lost
+:class:`StreamLost` (``stream.reconnect()``, or ``client.stream(..., reconnect=N)``, reopens it with backoff and
+re-sends its queries). The messages are those of ``echotrack.wire`` (docs/protocol.md).
 """
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import json
+import time
 from collections.abc import AsyncIterator, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +33,7 @@ from urllib.parse import urlencode
 
 import httpx
 import numpy as np
+from websockets.exceptions import ConnectionClosed, ConnectionClosedError
 
 from echotrack import wire
 
@@ -104,10 +107,43 @@ def _check(response: httpx.Response) -> httpx.Response:
     raise ServiceError(response.status_code, code, message, float(retry) if retry else None)
 
 
-def _ws_url(base_url: str, query_ids: Iterable[str], api_key: str | None) -> str:
-    params = [("query_id", q) for q in query_ids] + ([("api_key", api_key)] if api_key else [])
+def _ws_url(base_url: str, query_ids: Iterable[str]) -> str:
+    """The stream's URL with its ``query_id`` parameters (the API key goes in a header, never in the URL)."""
+    params = [("query_id", q) for q in query_ids]
     url = base_url.rstrip("/").replace("https://", "wss://", 1).replace("http://", "ws://", 1) + "/v1/stream"
     return url + ("?" + urlencode(params) if params else "")
+
+
+class StreamLost(ConnectionError):
+    """The stream's connection ended before the server's ``end``: its worker died, the network dropped, or the
+    server closed it (``code`` and ``reason`` of the close frame; 1006 when there was none). Frames sent and
+    not answered are lost, and the stream's tracks with them. ``reconnected``: the stream (``reconnect=N``)
+    is open again, with its queries, and takes frames as before (track IDs start again at 1)."""
+
+    def __init__(self, code: int, reason: str, reconnected: bool = False) -> None:
+        super().__init__(f"stream lost (close code {code}{': ' + reason if reason else ''})"
+                         + ("; reconnected" if reconnected else ""))
+        self.code, self.reason, self.reconnected = code, reason, reconnected
+
+
+def _lost(exc) -> StreamLost:
+    """websockets' ``ConnectionClosed`` as a :class:`StreamLost`."""
+    frame = exc.rcvd
+    return StreamLost(frame.code if frame is not None else 1006, frame.reason if frame is not None else "")
+
+
+RETRY_STATUSES = (503,)  # a refused handshake worth retrying: no slot free, model not loaded yet
+MAX_BACKOFF_S = 8.0
+
+
+def _retry_wait(exc: BaseException, attempt: int, attempts: int, backoff_s: float) -> float:
+    """Seconds to wait before the next attempt to reopen a stream, or re-raise ``exc`` (the last attempt, or
+    a refusal that waiting does not cure: a wrong key, a bad query)."""
+    if attempt + 1 >= attempts or (isinstance(exc, ServiceError) and exc.status not in RETRY_STATUSES):
+        raise exc
+    wait = min(MAX_BACKOFF_S, backoff_s * 2 ** attempt)
+    retry_after = getattr(exc, "retry_after_s", None)
+    return max(wait, retry_after) if retry_after else wait
 
 
 def _refused(exc) -> ServiceError:
@@ -142,7 +178,7 @@ def _added(message: dict) -> str:
 
 # ---- sync ----------------------------------------------------------------------------------------
 class EchoTrackClient:
-    """Blocking client. ``api_key`` goes in the ``X-API-Key`` header (and ``?api_key=`` on the stream)."""
+    """Blocking client. ``api_key`` goes in the ``X-API-Key`` header, on the stream too."""
 
     def __init__(self, base_url: str = "http://127.0.0.1:8000", api_key: str | None = None,
                  timeout_s: float = 60.0) -> None:
@@ -205,47 +241,91 @@ class EchoTrackClient:
         return r.text if format == "mot" else r.json()
 
     def stream(self, query_ids: Iterable[str] = (), audio: str | Path | bytes | None = None,
-               open_timeout_s: float = 10.0, text: str | None = None) -> Stream:
+               open_timeout_s: float = 10.0, text: str | None = None, reconnect: int = 0,
+               backoff_s: float = 0.5) -> Stream:
         """Open ``WS /v1/stream`` with these queries (and the spoken query ``audio``, or the written query
         ``text`` for a text-mode model, sent in-band); returns once the server's ``ready`` (and
-        ``query_added`` for ``audio`` / ``text``) arrived."""
-        from websockets.exceptions import InvalidStatus
-        from websockets.sync.client import connect
-
-        query_message = _query_message(audio, text)
-        headers = {"X-API-Key": self.api_key} if self.api_key else None
+        ``query_added`` for ``audio`` / ``text``) arrived. With ``reconnect=N`` a lost connection is
+        reopened (:meth:`Stream.reconnect`, up to N attempts) before :class:`StreamLost` is raised."""
+        query_ids = list(query_ids)
+        ws = self._open_ws(query_ids, open_timeout_s)
         try:
-            ws = connect(_ws_url(self.base_url, query_ids, None), additional_headers=headers,
-                         open_timeout=open_timeout_s, max_size=None).__enter__()  # Stream closes it
-        except InvalidStatus as exc:
-            raise _refused(exc) from None
-        except CONNECT_ERRORS as exc:
-            raise UnreachableError(self.base_url, _reason(exc)) from None
-        try:
-            return Stream(ws, query_message)
+            return Stream(ws, _query_message(audio, text), lambda: self._open_ws(query_ids, open_timeout_s),
+                          reconnect, backoff_s)
         except BaseException:  # e.g. the in-band query was refused: do not leave the stream open
             ws.close()
             raise
 
+    def _open_ws(self, query_ids: list[str], open_timeout_s: float):
+        from websockets.exceptions import InvalidStatus
+        from websockets.sync.client import connect
+
+        headers = {"X-API-Key": self.api_key} if self.api_key else None
+        try:
+            return connect(_ws_url(self.base_url, query_ids), additional_headers=headers, open_timeout=open_timeout_s,
+                           max_size=None).__enter__()  # Stream closes it
+        except InvalidStatus as exc:
+            raise _refused(exc) from None
+        except CONNECT_ERRORS as exc:
+            raise UnreachableError(self.base_url, _reason(exc)) from None
+
 
 class Stream:
-    """A live stream (sync). ``receive`` returns the next server message as a dict."""
+    """A live stream (sync). ``receive`` returns the next server message as a dict. A lost connection raises
+    :class:`StreamLost`; :meth:`reconnect` (or ``reconnect=N``) opens it again with the same queries."""
 
-    def __init__(self, ws, query_message: str | None = None) -> None:
-        self._ws = ws
+    def __init__(self, ws, query_message: str | None = None, opener=None, reconnect: int = 0,
+                 backoff_s: float = 0.5) -> None:
+        self._ws, self._query_message, self._opener = ws, query_message, opener
+        self.reconnect_attempts, self.backoff_s, self.reconnects = reconnect, backoff_s, 0
+        self._setup()
+
+    def _setup(self) -> None:
         self.setup: list[dict] = []  # messages up to and including "ready" (query_added, errors)
         self.query_ids: list[str] = []
-        while True:
-            message = self.receive()
-            self.setup.append(message)
-            if message["type"] == "ready":
-                self.query_ids = list(message["query_ids"])
-                break
-        if query_message is not None:
-            self._ws.send(query_message)
-            message = self.receive()
-            self.setup.append(message)
-            self.query_ids.append(_added(message))
+        try:
+            while True:
+                message = json.loads(self._ws.recv())
+                self.setup.append(message)
+                if message["type"] == "ready":
+                    self.query_ids = list(message["query_ids"])
+                    break
+            if self._query_message is not None:
+                self._ws.send(self._query_message)
+                message = json.loads(self._ws.recv())
+                self.setup.append(message)
+                self.query_ids.append(_added(message))
+        except ConnectionClosed as exc:
+            raise _lost(exc) from None
+
+    def _guard(self, action):
+        """Run ``action`` on the connection; a lost connection raises :class:`StreamLost`, after reopening
+        the stream when ``reconnect`` is set."""
+        try:
+            return action()
+        except ConnectionClosedError as exc:
+            lost = _lost(exc)
+        if self.reconnect_attempts and self._opener is not None:
+            self.reconnect()
+            lost.reconnected = True
+        raise lost
+
+    def reconnect(self, attempts: int | None = None) -> None:
+        """Open the stream again and re-send its queries (the URL's ids and the in-band query), retrying
+        with exponential backoff (``backoff_s``, doubling, at most 8 s; at least a 503's Retry-After)
+        while the server cannot be reached or refuses with 503. Raises the last error after ``attempts``."""
+        attempts = attempts or max(1, self.reconnect_attempts)
+        for attempt in range(attempts):
+            self._ws.close()
+            try:
+                self._ws = self._opener()
+                self._setup()
+                self.reconnects += 1
+                return
+            except (ServiceError, UnreachableError, StreamLost) as exc:
+                if attempt + 1 == attempts:
+                    self._ws.close()
+                time.sleep(_retry_wait(exc, attempt, attempts, self.backoff_s))
 
     def __enter__(self) -> Stream:
         return self
@@ -254,23 +334,24 @@ class Stream:
         self.close()
 
     def send_frame(self, frame: bytes | np.ndarray) -> None:
-        self._ws.send(encode_frame(frame))
+        data = encode_frame(frame)
+        self._guard(lambda: self._ws.send(data))
 
     def send_control(self, message: dict) -> None:
-        self._ws.send(json.dumps(message))
+        self._guard(lambda: self._ws.send(json.dumps(message)))
 
     def add_query(self, query_id: str) -> None:
-        self._ws.send(wire.to_json(wire.AddQuery(query_id=query_id)))
+        self._guard(lambda: self._ws.send(wire.to_json(wire.AddQuery(query_id=query_id))))
 
     def remove_query(self, query_id: str) -> None:
-        self._ws.send(wire.to_json(wire.RemoveQuery(query_id=query_id)))
+        self._guard(lambda: self._ws.send(wire.to_json(wire.RemoveQuery(query_id=query_id))))
 
     def receive(self, timeout_s: float | None = None) -> dict:
-        return json.loads(self._ws.recv(timeout=timeout_s))
+        return json.loads(self._guard(lambda: self._ws.recv(timeout=timeout_s)))
 
     def end(self, timeout_s: float | None = 60.0) -> Iterator[dict]:
         """Send ``end``; yields the remaining messages, the last being ``{"type": "end", ...}``."""
-        self._ws.send(wire.to_json(wire.End()))
+        self._guard(lambda: self._ws.send(wire.to_json(wire.End())))
         while True:
             message = self.receive(timeout_s)
             yield message
@@ -324,45 +405,69 @@ class AsyncEchoTrackClient:
 
     async def stream(self, query_ids: Iterable[str] = (), audio: str | Path | bytes | None = None,
                      open_timeout_s: float = 10.0, text: str | None = None) -> AsyncStream:
+        query_ids = list(query_ids)
+        stream = AsyncStream(lambda: self._open_ws(query_ids, open_timeout_s), _query_message(audio, text))
+        await stream.reconnect(1)
+        return stream
+
+    async def _open_ws(self, query_ids: list[str], open_timeout_s: float):
         from websockets.asyncio.client import connect
         from websockets.exceptions import InvalidStatus
 
-        query_message = _query_message(audio, text)
         headers = {"X-API-Key": self.api_key} if self.api_key else None
         try:
-            ws = await connect(_ws_url(self.base_url, query_ids, None), additional_headers=headers,
-                               open_timeout=open_timeout_s, max_size=None)
+            return await connect(_ws_url(self.base_url, query_ids), additional_headers=headers,
+                                 open_timeout=open_timeout_s, max_size=None)
         except InvalidStatus as exc:
             raise _refused(exc) from None
         except CONNECT_ERRORS as exc:
             raise UnreachableError(self.base_url, _reason(exc)) from None
-        stream = AsyncStream(ws)
-        try:
-            await stream._setup(query_message)
-        except BaseException:
-            await ws.close()
-            raise
-        return stream
 
 
 class AsyncStream:
-    def __init__(self, ws) -> None:
-        self._ws = ws
+    """A live stream (async): as :class:`Stream`, a lost connection raises :class:`StreamLost`, and
+    ``await reconnect(attempts)`` opens it again with its queries (no automatic reconnection)."""
+
+    def __init__(self, opener, query_message: str | None = None, backoff_s: float = 0.5) -> None:
+        self._opener, self._query_message, self.backoff_s = opener, query_message, backoff_s
+        self._ws = None
+        self.reconnects = -1  # the first opening is not a reconnection
+
+    async def reconnect(self, attempts: int = 5) -> None:
+        """As :meth:`Stream.reconnect`."""
+        for attempt in range(attempts):
+            if self._ws is not None:
+                await self._ws.close()
+            try:
+                self._ws = await self._opener()
+                await self._setup()
+                self.reconnects += 1
+                return
+            except (ServiceError, UnreachableError, StreamLost) as exc:
+                if self._ws is not None and attempt + 1 == attempts:  # e.g. the in-band query was refused
+                    await self._ws.close()
+                await asyncio.sleep(_retry_wait(exc, attempt, attempts, self.backoff_s))
+
+    async def _setup(self) -> None:
         self.setup: list[dict] = []
         self.query_ids: list[str] = []
-
-    async def _setup(self, query_message: str | None) -> None:
         while True:
             message = await self.receive()
             self.setup.append(message)
             if message["type"] == "ready":
                 self.query_ids = list(message["query_ids"])
                 break
-        if query_message is not None:
-            await self._ws.send(query_message)
+        if self._query_message is not None:
+            await self._send(self._query_message)
             message = await self.receive()
             self.setup.append(message)
             self.query_ids.append(_added(message))
+
+    async def _send(self, data: str | bytes) -> None:
+        try:
+            await self._ws.send(data)
+        except ConnectionClosedError as exc:
+            raise _lost(exc) from None
 
     async def __aenter__(self) -> AsyncStream:
         return self
@@ -371,16 +476,19 @@ class AsyncStream:
         await self.close()
 
     async def send_frame(self, frame: bytes | np.ndarray) -> None:
-        await self._ws.send(encode_frame(frame))
+        await self._send(encode_frame(frame))
 
     async def send_control(self, message: dict) -> None:
-        await self._ws.send(json.dumps(message))
+        await self._send(json.dumps(message))
 
     async def receive(self) -> dict:
-        return json.loads(await self._ws.recv())
+        try:
+            return json.loads(await self._ws.recv())
+        except ConnectionClosedError as exc:
+            raise _lost(exc) from None
 
     async def end(self) -> AsyncIterator[dict]:
-        await self._ws.send(wire.to_json(wire.End()))
+        await self._send(wire.to_json(wire.End()))
         while True:
             message = await self.receive()
             yield message

@@ -28,7 +28,7 @@ import numpy as np
 import soundfile as sf
 
 __all__ = ["AudioError", "AudioEmptyError", "AudioDecodeError", "AudioDurationError", "load_audio", "resample",
-           "duration_s", "check_duration"]
+           "duration_s", "check_duration", "MAX_SAMPLE_RATE_HZ"]
 
 # Filter design: resampy's "kaiser_best" (64 zero crossings either side, Kaiser beta 14.77, cut-off at
 # 0.9476 of the lower Nyquist frequency). Resampling 44.1 kHz to 16 kHz, the pass band is flat to 0.1 %
@@ -61,7 +61,8 @@ class AudioDecodeError(AudioError):
 
 
 class AudioDurationError(AudioError):
-    """The decoded audio is shorter or longer than the bounds checked (:func:`check_duration`)."""
+    """The audio is shorter or longer than the bounds checked (:func:`check_duration`, or ``load_audio``'s
+    ``max_duration_s``)."""
 
     code = "audio_duration"
 
@@ -70,33 +71,69 @@ class AudioFileNotFoundError(AudioError, FileNotFoundError):
     """The audio path does not exist (an ``AudioError`` and a ``FileNotFoundError``)."""
 
 
-def load_audio(source: str | Path | bytes | bytearray | BinaryIO, target_rate: int = 16000) -> np.ndarray:
+def load_audio(source: str | Path | bytes | bytearray | BinaryIO, target_rate: int = 16000, *,
+               max_duration_s: float | None = None) -> np.ndarray:
     """Decode ``source`` and return a float32 mono waveform ``[S]`` at ``target_rate`` in ``[-1, 1]``.
 
     ``source`` is a path, the encoded bytes, or a binary file object. Multi-channel audio is mixed
     down by the mean over channels; the result is resampled with :func:`resample` and clipped to
     ``[-1, 1]`` (float files and the resampler's ringing may overshoot slightly).
 
-    Raises :class:`AudioError` for an empty input, data soundfile cannot decode, zero decoded samples
-    or non-finite samples, and :class:`AudioFileNotFoundError` (also a ``FileNotFoundError``) for a
+    The audio is decoded in blocks. With ``max_duration_s`` a file longer than that is refused by the
+    duration its header declares, before decoding, and otherwise as soon as the decoded blocks pass it, so
+    a small file that decodes to hours of samples never takes more memory than ``max_duration_s`` of them.
+
+    Raises :class:`AudioError` for an empty input, data soundfile cannot decode, a sample rate above
+    ``MAX_SAMPLE_RATE_HZ``, zero decoded samples or non-finite samples, :class:`AudioDurationError` past
+    ``max_duration_s``, and :class:`AudioFileNotFoundError` (also a ``FileNotFoundError``) for a
     missing path. Every message names the input.
     """
     if not isinstance(target_rate, int) or isinstance(target_rate, bool) or target_rate <= 0:
         raise ValueError(f"target_rate must be a positive integer, got {target_rate!r}")
     name, data = _read_bytes(source)
     try:
-        wave, rate = sf.read(io.BytesIO(data), dtype="float32", always_2d=True)
+        mono, rate = _decode_mono(data, name, max_duration_s)  # [S] float64
+    except AudioError:
+        raise
     except (sf.SoundFileError, RuntimeError, TypeError, ValueError, EOFError) as exc:
         reason = getattr(exc, "error_string", None) or str(exc)  # libsndfile's own words, if any
         raise AudioDecodeError(f"could not decode audio from {name}: {reason}") from None
-    # wave: [S, C]
-    if wave.shape[0] == 0 or wave.shape[1] == 0:
-        raise AudioError(f"audio from {name} has zero samples")
-    if not np.isfinite(wave).all():
-        raise AudioError(f"audio from {name} contains non-finite samples (NaN or inf)")
-    mono = wave.mean(axis=1, dtype=np.float64)  # [S]
     mono = resample(mono, int(rate), target_rate)
     return np.clip(mono, -1.0, 1.0).astype(np.float32)
+
+
+MAX_SAMPLE_RATE_HZ = 192000  # higher rates are refused: they would let max_duration_s hold more samples
+_BLOCK_VALUES = 1 << 18  # samples of all channels together decoded per block
+_UNKNOWN_FRAMES = 1 << 62  # libsndfile's frame count of a header that does not say (SF_COUNT_MAX)
+
+
+def _decode_mono(data: bytes, name: str, max_duration_s: float | None) -> tuple[np.ndarray, int]:
+    """``(mono float64 [S], rate)`` of encoded audio, decoded block by block (see :func:`load_audio`)."""
+    with sf.SoundFile(io.BytesIO(data)) as f:
+        rate, channels, declared = int(f.samplerate), int(f.channels), int(f.frames)
+        if channels == 0:
+            raise AudioError(f"audio from {name} has zero samples")
+        if not 0 < rate <= MAX_SAMPLE_RATE_HZ:
+            raise AudioError(f"audio from {name} has a sample rate of {rate} Hz; at most {MAX_SAMPLE_RATE_HZ} Hz "
+                             "is supported")
+        limit = None if max_duration_s is None else int(math.floor(max_duration_s * rate))
+        if limit is not None and _UNKNOWN_FRAMES > declared > limit:
+            raise AudioDurationError(f"audio is {declared / rate:.3f} s long by its header, longer than the maximum "
+                                     f"of {max_duration_s} s")
+        blocks, total = [], 0
+        while True:
+            block = f.read(max(1, _BLOCK_VALUES // channels), dtype="float32", always_2d=True)  # [n, C]
+            if block.shape[0] == 0:
+                break
+            if not np.isfinite(block).all():
+                raise AudioError(f"audio from {name} contains non-finite samples (NaN or inf)")
+            total += block.shape[0]
+            if limit is not None and total > limit:
+                raise AudioDurationError(f"audio from {name} decodes to more than the maximum of {max_duration_s} s")
+            blocks.append(block.mean(axis=1, dtype=np.float64))  # [n]
+    if total == 0:
+        raise AudioError(f"audio from {name} has zero samples")
+    return np.concatenate(blocks), rate
 
 
 def _read_bytes(source: str | Path | bytes | bytearray | BinaryIO) -> tuple[str, bytes]:

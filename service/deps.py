@@ -4,10 +4,12 @@ tracks is the wire format's (``echotrack.wire.tracks_in_pixels``)."""
 
 from __future__ import annotations
 
+import hashlib
 import hmac
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import Request
+from fastapi import Request, Security
+from fastapi.security import APIKeyHeader
 from starlette.requests import HTTPConnection
 
 from echotrack.audio import check_duration, load_audio
@@ -53,21 +55,63 @@ def get_store(conn: HTTPConnection) -> QueryStore:
     return conn.app.state.store
 
 
+def caller_of(settings: Settings, supplied: str | None) -> str | None:
+    """Who a supplied API key says the caller is: ``""`` when no key is configured (one anonymous caller),
+    a digest of the matching key when one is (each key is a caller of its own: ``service.store`` scopes
+    query ids to it), None for a missing or wrong key. Every configured key is compared, in constant time."""
+    keys = settings.api_keys()
+    if not keys:
+        return ""
+    if not supplied:
+        return None
+    match = None
+    for key in keys:
+        if hmac.compare_digest(supplied.encode(), key.encode()):
+            match = key
+    return None if match is None else hashlib.sha256(match.encode()).hexdigest()[:32]
+
+
 def api_key_ok(settings: Settings, supplied: str | None) -> bool:
-    """Constant-time comparison with the configured key; True when no key is configured."""
-    if settings.api_key is None:
-        return True
-    if supplied is None:
-        return False
-    return hmac.compare_digest(supplied.encode(), settings.api_key.get_secret_value().encode())
+    """The supplied key is one of the configured keys; True when no key is configured."""
+    return caller_of(settings, supplied) is not None
 
 
-def require_api_key(request: Request) -> None:
-    """Dependency of every endpoint but /healthz: header ``X-API-Key`` (or ``?api_key=``)."""
-    settings = get_settings(request)
-    supplied = request.headers.get("x-api-key") or request.query_params.get("api_key")
-    if not api_key_ok(settings, supplied):
+API_KEY_HEADER = APIKeyHeader(name="X-API-Key", auto_error=False, scheme_name="APIKey",
+                              description="the service's API key, when one is set (ECHOTRACK_API_KEY)")
+
+
+def get_caller(request: Request, supplied: Annotated[str | None, Security(API_KEY_HEADER)] = None) -> str:
+    """The caller of an HTTP request (:func:`caller_of` of header ``X-API-Key``; never the URL, which would be
+    logged); 401 for a missing or wrong key."""
+    owner = caller_of(get_settings(request), supplied)
+    if owner is None:
         raise ServiceError(401, "unauthorized", "missing or wrong API key (send header X-API-Key)")
+    return owner
+
+
+def require_api_key(request: Request, supplied: Annotated[str | None, Security(API_KEY_HEADER)] = None) -> None:
+    """Dependency of every endpoint but /healthz (and the page): :func:`get_caller`'s check."""
+    get_caller(request, supplied)
+
+
+STREAM_SUBPROTOCOL = "echotrack"  # what a browser offers on /v1/stream (it cannot set headers)
+KEY_SUBPROTOCOL = "key."  # the API key as a subprotocol entry: ``key.<key>``, never echoed back
+
+
+def stream_api_key(websocket: HTTPConnection) -> str | None:
+    """The API key of a WebSocket handshake: header ``X-API-Key``, or a ``key.<key>`` entry of
+    ``Sec-WebSocket-Protocol`` (the page's ``new WebSocket(url, ["echotrack", "key." + key])``)."""
+    supplied = websocket.headers.get("x-api-key")
+    if supplied:
+        return supplied
+    offered = websocket.scope.get("subprotocols", ())
+    return next((p[len(KEY_SUBPROTOCOL):] for p in offered if p.startswith(KEY_SUBPROTOCOL)), None)
+
+
+def stream_subprotocol(websocket: HTTPConnection) -> str | None:
+    """``"echotrack"`` when the client offered it: the subprotocol to accept with (a browser that offered
+    subprotocols fails a handshake whose answer selects none); else None."""
+    return STREAM_SUBPROTOCOL if STREAM_SUBPROTOCOL in websocket.scope.get("subprotocols", ()) else None
 
 
 def text_bytes(sentence: str) -> bytes:
@@ -97,7 +141,7 @@ def make_encoder(engine: Any, settings: Settings):
             except UnicodeDecodeError as exc:
                 raise TextError(f"the text query is not valid UTF-8: {exc}") from None
             return engine.encode_text(check_sentence(sentence))
-        waveform_16k = load_audio(data, SAMPLE_RATE_HZ)  # [S]
+        waveform_16k = load_audio(data, SAMPLE_RATE_HZ, max_duration_s=settings.max_audio_s)  # [S], decoded in blocks
         check_duration(waveform_16k, SAMPLE_RATE_HZ, settings.min_audio_s, settings.max_audio_s)
         return engine.encode_query(waveform_16k)
 

@@ -1,15 +1,18 @@
 """Limits that protect the service: stream slots (503 + Retry-After beyond them), request body size
-(413 before a byte more than the limit is read), and frame dimensions read from the JPEG / PNG header
-before decoding (a small file that decodes to gigabytes is refused unread)."""
+(413 before a byte more than the limit is read), and frames: JPEG, PNG or WebP only, their dimensions
+read from the header before decoding (a small file that decodes to gigabytes is refused unread)."""
 
 from __future__ import annotations
 
-import struct
+import ctypes
+import os
 import threading
 
 from starlette.exceptions import HTTPException
 from starlette.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from echotrack.preprocess import ImageError, check_image_header
 
 
 class ServiceError(HTTPException):
@@ -46,43 +49,21 @@ class StreamSlots:
             self.active = max(self.active - 1, 0)
 
 
-def image_size(data: bytes) -> tuple[int, int] | None:
-    """``(width, height)`` from a PNG or JPEG header without decoding; None if not found."""
-    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24 and data[12:16] == b"IHDR":
-        width, height = struct.unpack(">II", data[16:24])
-        return width, height
-    if data[:2] == b"\xff\xd8":
-        i = 2
-        while i + 9 < len(data):
-            if data[i] != 0xFF:
-                return None
-            marker = data[i + 1]
-            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # no length field
-                i += 2
-                continue
-            length = struct.unpack(">H", data[i + 2 : i + 4])[0]
-            # SOF0..SOF15 except DHT (C4), JPG (C8), DAC (CC) carry the frame size.
-            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-                height, width = struct.unpack(">HH", data[i + 5 : i + 9])
-                return width, height
-            i += 2 + length
-    return None
+FRAME_ERROR_STATUS = {"frame_too_many_pixels": 413}  # other frame problems: 422
 
 
-def check_frame_bytes(data: bytes, max_bytes: int, max_pixels: int) -> None:
-    """Raise :class:`ServiceError` for an empty, oversized or too-many-pixel frame (header check)."""
+def check_frame_bytes(data: bytes, max_bytes: int, max_pixels: int) -> tuple[int, int]:
+    """``(width, height)`` of an encoded frame from its header; :class:`ServiceError` for an empty or oversized
+    frame, a format other than JPEG / PNG / WebP, an unreadable header or too many pixels
+    (:func:`echotrack.preprocess.check_image_header`), before anything is decoded."""
     if len(data) == 0:
-        raise ServiceError(422, "frame_empty", "frame is empty (0 bytes); send an encoded JPEG or PNG image")
+        raise ServiceError(422, "frame_empty", "frame is empty (0 bytes); send an encoded JPEG, PNG or WebP image")
     if len(data) > max_bytes:
         raise ServiceError(413, "frame_too_large", f"frame of {len(data)} bytes exceeds the limit of {max_bytes} bytes")
-    size = image_size(data)
-    if size is not None:
-        width, height = size
-        if width == 0 or height == 0:
-            raise ServiceError(422, "frame_zero_size", f"frame header declares a zero-size image ({width}x{height})")
-        if width * height > max_pixels:
-            raise ServiceError(413, "frame_too_many_pixels",
-                               f"frame of {width}x{height} pixels exceeds the limit of {max_pixels} pixels")
+    try:
+        return check_image_header(data, max_pixels)
+    except ImageError as exc:
+        raise ServiceError(FRAME_ERROR_STATUS.get(exc.code, 422), exc.code, str(exc)) from None
 
 
 class BodySizeLimit:
@@ -125,3 +106,42 @@ class BodySizeLimit:
             if started or exc is not too_large:
                 raise
             await too_large.response()(scope, receive, send)
+
+
+ABORT_KEY = "echotrack.abort"  # a WebSocket scope's way to drop its TCP connection (TransportAbort)
+
+
+class TransportAbort:
+    """ASGI middleware: puts ``scope["echotrack.abort"]`` on WebSocket connections, a callable that drops the
+    TCP connection under one (its unsent bytes too). A peer that stops reading blocks every send, the
+    closing handshake included, so a stream that gives up on it needs a way out that sends nothing.
+    Where the server's ``send`` is not a protocol object with a ``transport`` (uvicorn's are), nothing is
+    added and the stream closes as usual."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "websocket":
+            transport = getattr(getattr(send, "__self__", None), "transport", None)
+            if callable(getattr(transport, "abort", None)):
+                scope[ABORT_KEY] = transport.abort
+        await self.app(scope, receive, send)
+
+
+MALLOC_ARENAS = 2  # glibc malloc arenas of a serving process (MALLOC_ARENA_MAX)
+M_ARENA_MAX = -8  # mallopt's parameter number for it (malloc.h)
+
+
+def bound_allocator() -> None:
+    """Keep glibc's allocator to ``MALLOC_ARENAS`` arenas (``MALLOC_ARENA_MAX``: exported, so that worker
+    processes start with it, and set in this process with ``mallopt``). By default every thread that
+    allocates gets an arena of its own, and the request buffers freed in one (a decoded upload, a long
+    message) are kept there for that thread, so a worker's resident memory grows with its worker threads
+    instead of with what its requests hold. Nothing happens where the C library is not glibc; a value the
+    user set is kept."""
+    os.environ.setdefault("MALLOC_ARENA_MAX", str(MALLOC_ARENAS))
+    try:
+        ctypes.CDLL("libc.so.6").mallopt(M_ARENA_MAX, int(os.environ["MALLOC_ARENA_MAX"]))
+    except (OSError, AttributeError, ValueError):
+        pass

@@ -1,8 +1,9 @@
 """Prometheus metrics of one worker, in the text exposition format (version 0.0.4), hand-written to
 keep the base install small. Counters, gauges and histograms with labels; thread-safe.
 
-With several workers each process has its own registry: scrape every replica (one worker each), or
-sum over workers in the query. Names follow Prometheus conventions (``_total``, ``_seconds``).
+Every label value comes from a bounded set (methods, route templates, the service's own codes), so no
+request can add a series. With several workers each process has its own registry: scrape every replica
+(one worker each), or sum over workers in the query. Names follow Prometheus conventions (``_total``, ``_seconds``).
 """
 
 from __future__ import annotations
@@ -13,6 +14,13 @@ from collections.abc import Sequence
 
 # Frame latencies on a CPU: 1 ms to 10 s.
 LATENCY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+HTTP_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
+
+
+def method_label(method: str) -> str:
+    """An HTTP method as a label value from a fixed set: a standard method as it is, anything else
+    ``"other"`` (a client's invented method must not add a series)."""
+    return method if method in HTTP_METHODS else "other"
 
 
 def _labels(names: Sequence[str], values: tuple[str, ...], extra: str = "") -> str:
@@ -136,8 +144,8 @@ class ServiceMetrics:
         self.frame_latency = Histogram("echotrack_frame_latency_seconds",
                                        "stream frame arrival to result sent (queueing included)")
         self.active_streams = Gauge("echotrack_active_sessions", "open WebSocket streams and /v1/track jobs")
-        self.streams = Counter("echotrack_streams_total", "streams opened, and refused for lack of a slot",
-                               ("outcome",))
+        self.streams = Counter("echotrack_streams_total", "streams opened, refused for lack of a slot, and "
+                               "dropped for not reading (send_timeout)", ("outcome",))
         self.queries = Counter("echotrack_queries_total", "query encodings and cache hits", ("outcome",))
         self.stream_errors = Counter("echotrack_stream_errors_total", "error messages sent on streams", ("code",))
 

@@ -21,9 +21,10 @@ class ErrorResponse(BaseModel):
 
 
 class QueryCreated(BaseModel):
-    query_id: str = Field(description="content hash: sha256 of the kind ('audio' or 'text'), a NUL byte and the "
-                                      "uploaded audio file's bytes or the sentence's UTF-8; valid in every worker "
-                                      "sharing the store")
+    query_id: str = Field(description="keyed hash (HMAC-SHA256 with the server's secret) of the caller's API key, "
+                                      "the kind ('audio' or 'text') and the uploaded audio file's bytes or the "
+                                      "sentence's UTF-8: the same upload by the same caller gets the same id; valid "
+                                      "in every worker sharing the store, for that caller only")
     duration_s: float | None = Field(description="seconds of a spoken query; null for a written one")
 
 

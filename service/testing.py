@@ -1,6 +1,8 @@
 """Test helpers of the service: a deterministic stand-in for :class:`echotrack.engine.Engine` (same
 contract; for tests and for measuring the service's own overhead with ``scripts/load_test.py --fake``;
-not a model), and :func:`serve_in_thread`, a real uvicorn server on loopback in a background thread.
+not a model), :func:`serve_in_thread`, a real uvicorn server on loopback in a background thread, and
+:class:`RawWebSocket`, a client that can misbehave (never read, send what it likes), and decompression
+bombs (small files that decode to gigabytes: :func:`silent_flac`, :func:`jpeg_with_junk`, ...).
 
 A spoken query "refers to" one colour: channel ``(round(10 * duration_s) - 10) % 3`` (0 red, 1 green,
 2 blue: 1.0 s red, 1.1 s green, 1.2 s blue); a written one (a fake engine in text mode,
@@ -14,15 +16,22 @@ beyond it, as a real model's boxes can).
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import io
 import itertools
+import os
 import socket
+import struct
 import threading
 import time
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
+from urllib.parse import urlsplit
 
+import av
 import cv2
 import numpy as np
 import soundfile as sf
@@ -30,6 +39,8 @@ import soundfile as sf
 from echotrack import text
 from echotrack.config import EchoTrackConfig, load_config
 from echotrack.tracking import ReferredTrack
+from service.app import create_app
+from service.settings import Settings
 
 RED, GREEN, BLUE = (255, 0, 0), (0, 255, 0), (0, 0, 255)
 COLOUR_WORDS = ("red", "green", "blue")  # channel 0, 1, 2
@@ -177,7 +188,7 @@ def serve_in_thread(app, host: str = "127.0.0.1", port: int | None = None, timeo
     import uvicorn
 
     port = port or free_port(host)
-    config = uvicorn.Config(app, host=host, port=port, log_level="warning", **uvicorn_kwargs)
+    config = uvicorn.Config(app, host=host, port=port, **{"log_level": "warning", **uvicorn_kwargs})
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
@@ -212,3 +223,137 @@ def frame_bytes(boxes: dict[tuple[int, int, int], tuple[int, int, int, int]] | N
     if not ok:
         raise ValueError(f"could not encode a frame as {ext}")
     return buf.tobytes()
+
+
+class RawWebSocket:
+    """A bare WebSocket client on a plain socket, for tests of hostile clients: it sends masked frames and
+    reads only when asked (nothing reads in the background), so it can leave the server's replies unread.
+    ``rcvbuf`` shrinks the socket's receive buffer, so that the server's send buffer fills sooner."""
+
+    def __init__(self, base_url: str, path: str = "/v1/stream", headers: dict[str, str] | None = None,
+                 rcvbuf: int | None = 4096, timeout_s: float = 10.0) -> None:
+        address = urlsplit(base_url)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        if rcvbuf:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+        self.sock.settimeout(timeout_s)
+        self.sock.connect((address.hostname, address.port))
+        lines = [f"GET {path} HTTP/1.1", f"Host: {address.netloc}", "Upgrade: websocket", "Connection: Upgrade",
+                 f"Sec-WebSocket-Key: {base64.b64encode(os.urandom(16)).decode()}", "Sec-WebSocket-Version: 13",
+                 *(f"{k}: {v}" for k, v in (headers or {}).items())]
+        self.sock.sendall(("\r\n".join(lines) + "\r\n\r\n").encode())
+        response = b""
+        while b"\r\n\r\n" not in response:
+            chunk = self.sock.recv(4096)
+            if not chunk:
+                break
+            response += chunk
+        head, _, self.buffer = response.partition(b"\r\n\r\n")
+        self.status = int(head.split(b" ", 2)[1]) if head.startswith(b"HTTP/") else 0
+
+    @staticmethod
+    def frame(payload: bytes, opcode: int = 0x1) -> bytes:
+        """One final, masked client frame (0x1 text, 0x2 binary, 0x8 close)."""
+        n = len(payload)
+        length = bytes([0x80 | n]) if n < 126 else (bytes([0x80 | 126]) + struct.pack(">H", n) if n < 65536
+                                                    else bytes([0x80 | 127]) + struct.pack(">Q", n))
+        mask = os.urandom(4)
+        masked = (np.frombuffer(payload, np.uint8) ^ np.resize(np.frombuffer(mask, np.uint8), n)).tobytes()
+        return bytes([0x80 | opcode]) + length + mask + masked
+
+    def send_text(self, text: str) -> None:
+        self.sock.sendall(self.frame(text.encode()))
+
+    def flood(self, text: str, max_bytes: int = 64 << 20, block_timeout_s: float = 1.0) -> int:
+        """Send ``text`` over and over, never reading, until the server stops taking them (a send blocks for
+        ``block_timeout_s``, or the server dropped the connection) or ``max_bytes`` went out; returns the
+        bytes sent."""
+        batch = self.frame(text.encode()) * 64
+        self.sock.settimeout(block_timeout_s)
+        sent = 0
+        try:
+            while sent < max_bytes:
+                self.sock.sendall(batch)
+                sent += len(batch)
+        except (TimeoutError, ConnectionResetError, BrokenPipeError):
+            pass
+        return sent
+
+    def closed_by_server(self, timeout_s: float = 10.0) -> bool:
+        """Read (and drop) what the server sent until it closes the connection (True) or ``timeout_s`` passes."""
+        self.sock.settimeout(timeout_s)
+        try:
+            while self.sock.recv(1 << 16):
+                pass
+        except (ConnectionResetError, BrokenPipeError):
+            return True
+        except TimeoutError:
+            return False
+        return True
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def fake_app():
+    """The service on a :class:`FakeEngine`, its settings from ``ECHOTRACK_*`` as ``service.app:app``'s are
+    (``ECHOTRACK_FAKE_QUERY_KIND=text`` for a text-mode model): ``uvicorn --factory service.testing:fake_app``,
+    as scripts/soak.py and scripts/schemathesis_check.sh serve it."""
+    return create_app(Settings(), engine=FakeEngine(query_kind=os.environ.get("ECHOTRACK_FAKE_QUERY_KIND")))
+
+
+# ---- decompression bombs (tests/service/test_hardening_bombs.py, scripts/soak.py) ----------------------
+def silent_flac(seconds: int, rate: int = 16000) -> bytes:
+    """Silence as FLAC: an hour is under 200 kB, and 230 MB of float32 samples decoded."""
+    buf = io.BytesIO()
+    with sf.SoundFile(buf, "w", rate, 1, format="FLAC") as f:
+        block = np.zeros(rate * 60, np.int16)
+        for _ in range(seconds // 60):
+            f.write(block)
+    return buf.getvalue()
+
+
+def jpeg_with_junk(width: int, height: int) -> bytes:
+    """A real width x height JPEG (black) with a junk byte between two segments: libjpeg skips it with a
+    warning and decodes the whole frame; a header check that stops at the junk never sees the size."""
+    ok, buf = cv2.imencode(".jpg", np.zeros((height, width, 3), np.uint8), [cv2.IMWRITE_JPEG_QUALITY, 50])
+    if not ok:
+        raise ValueError(f"could not encode a {width}x{height} JPEG")
+    data = buf.tobytes()
+    app0_end = 4 + struct.unpack(">H", data[4:6])[0]
+    return data[:app0_end] + b"\x42" + data[app0_end:]
+
+
+def deflate_tiff(width: int, height: int) -> bytes:
+    """A width x height RGB TIFF, one deflate strip of zeros (about 400 kB for 12000 x 12000)."""
+    packer, row = zlib.compressobj(9), bytes(width * 3)
+    strip = b"".join(packer.compress(row) for _ in range(height)) + packer.flush()
+    tags = [(256, 4, 1, width), (257, 4, 1, height), (258, 3, 1, 8), (259, 3, 1, 8), (262, 3, 1, 2),
+            (273, 4, 1, 0), (277, 3, 1, 3), (278, 4, 1, height), (279, 4, 1, len(strip))]
+    ifd_offset = 8 + len(strip)
+    header = b"II*\x00" + struct.pack("<I", ifd_offset)
+    entries = b"".join(struct.pack("<HHII", tag, kind, count, 8 if tag == 273 else value)
+                       for tag, kind, count, value in tags)
+    return header + strip + struct.pack("<H", len(tags)) + entries + struct.pack("<I", 0)
+
+
+def webp_header(width: int, height: int) -> bytes:
+    """A lossless WebP declaring width x height (VP8L header), its pixel data cut short."""
+    bits = (width - 1) | ((height - 1) << 14)
+    payload = b"\x2f" + struct.pack("<I", bits) + b"\x00" * 2000
+    chunk = b"VP8L" + struct.pack("<I", len(payload)) + payload
+    return b"RIFF" + struct.pack("<I", 4 + len(chunk)) + b"WEBP" + chunk
+
+
+def h264_video(path: Path, width: int, height: int, frames: int) -> bytes:
+    """An H.264 MP4 of black frames."""
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("libx264", rate=10, options={"preset": "ultrafast"})
+        stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
+        yuv = np.zeros((height * 3 // 2, width), np.uint8)
+        yuv[height:] = 128
+        frame = av.VideoFrame.from_ndarray(yuv, format="yuv420p")
+        for _ in range(frames):
+            container.mux(stream.encode(frame))
+        container.mux(stream.encode())
+    return path.read_bytes()

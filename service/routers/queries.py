@@ -1,5 +1,6 @@
-"""Queries: ``POST /v1/queries`` encodes once and returns a content-hash id that every worker sharing
-the query store resolves; ``DELETE /v1/queries/{query_id}`` forgets it everywhere.
+"""Queries: ``POST /v1/queries`` encodes once and returns an id (a keyed hash of the caller and the query:
+``service.store``) that every worker sharing the query store resolves for that caller; ``DELETE
+/v1/queries/{query_id}`` forgets it everywhere, and only for the caller it was made for.
 
 A query is spoken (multipart file ``audio``) or, for a model trained in text mode, written (form field
 ``text``); exactly one of the two. The other kind gets a 422 ``wrong_query_kind`` naming the model's."""
@@ -12,6 +13,7 @@ import anyio
 from fastapi import APIRouter, Depends, File, Form, Request, Response, UploadFile
 
 from service.deps import (
+    get_caller,
     get_engine,
     get_metrics,
     get_store,
@@ -27,7 +29,9 @@ from service.store import QueryStore
 
 router = APIRouter(tags=["queries"], dependencies=[Depends(require_api_key)])
 
-ERRORS = {code: {"model": ErrorResponse} for code in (401, 413, 415, 422, 503)}
+ERRORS = {code: {"model": ErrorResponse} for code in (400, 401, 413, 415, 422, 503)}  # 400: a malformed form
+CREATED_LINKS = {"links": {  # what a client (and a schema-driven tester) does with the id next
+    "DeleteQuery": {"operationId": "delete_query", "parameters": {"query_id": "$response.body#/query_id"}}}}
 AUDIO_DESCRIPTION = "the spoken query (wav / flac / ogg / mp3, any rate), for a model trained on speech"
 TEXT_DESCRIPTION = "the written query (a sentence), for a model trained in text mode; instead of audio"
 
@@ -53,20 +57,20 @@ def is_upload(value: object) -> bool:
 
 
 async def create_query(store: QueryStore, data: bytes, metrics: ServiceMetrics, field: str = "audio",
-                       kind: str = "audio") -> QueryCreated:
-    """Encode (in a worker thread) and store a query of ``kind``; 4xx naming the problem for a bad one."""
-    hits = store.hits
+                       kind: str = "audio", owner: str = "") -> QueryCreated:
+    """Encode (in a worker thread) and store a query of ``kind`` for ``owner``; 4xx naming the problem for a
+    bad one."""
     try:
-        query_id, encoded = await anyio.to_thread.run_sync(store.put, data, kind)
+        query_id, encoded, hit = await anyio.to_thread.run_sync(store.put, data, kind, owner)
     except ValueError as exc:  # AudioError, TextError, QueryKindError, EngineError
         raise query_service_error(exc, field) from None
-    metrics.queries.inc(outcome="hit" if store.hits > hits else "encoded")
+    metrics.queries.inc(outcome="hit" if hit else "encoded")
     duration_s = None if encoded.duration_s is None else round(float(encoded.duration_s), 4)
     return QueryCreated(query_id=query_id, duration_s=duration_s)
 
 
 async def create_query_from_form(store: QueryStore, metrics: ServiceMetrics, engine: Any, audio: UploadFile | None,
-                                 text: str | None, alternative: str = "") -> QueryCreated:
+                                 text: str | None, alternative: str = "", owner: str = "") -> QueryCreated:
     """The query of a form with a file ``audio`` or a field ``text`` (exactly one; 422 otherwise, whose
     message for a missing query names the model's kind and ``alternative``, e.g. " or field 'query_id'")."""
     if is_upload(audio) and text is not None:
@@ -77,16 +81,17 @@ async def create_query_from_form(store: QueryStore, metrics: ServiceMetrics, eng
             data = text_bytes(text)
         except ValueError as exc:
             raise query_service_error(exc, "text") from None
-        return await create_query(store, data, metrics, field="text", kind="text")
+        return await create_query(store, data, metrics, field="text", kind="text", owner=owner)
     if is_upload(audio):
-        return await create_query(store, await audio.read(), metrics)
+        return await create_query(store, await audio.read(), metrics, owner=owner)
     if model_query_kind(engine) == "text":
         raise ServiceError(422, "text_missing", f"form field 'text' (the written query){alternative} is required: "
                                                 "this model was trained in text mode")
     raise ServiceError(422, "audio_missing", f"multipart field 'audio' (a file){alternative} is required")
 
 
-@router.post("/v1/queries", status_code=201, response_model=QueryCreated, responses=ERRORS,
+@router.post("/v1/queries", status_code=201, response_model=QueryCreated, responses={**ERRORS, 201: CREATED_LINKS},
+             operation_id="create_query",
              summary="create a query: a spoken one (file 'audio') or, for a text-mode model, a written one "
                      "(field 'text'); encoded once")
 async def post_query(
@@ -94,15 +99,18 @@ async def post_query(
     store: Annotated[QueryStore, Depends(get_store)],
     metrics: Annotated[ServiceMetrics, Depends(get_metrics)],
     engine: Annotated[Any, Depends(get_engine)],
+    owner: Annotated[str, Depends(get_caller)],
     audio: Annotated[UploadFile | None, File(description=AUDIO_DESCRIPTION)] = None,
     text: Annotated[str | None, Form(description=TEXT_DESCRIPTION)] = None,
 ) -> QueryCreated:
-    return await create_query_from_form(store, metrics, engine, audio, await form_text(request, text))
+    return await create_query_from_form(store, metrics, engine, audio, await form_text(request, text), owner=owner)
 
 
 @router.delete("/v1/queries/{query_id}", status_code=204, responses={404: {"model": ErrorResponse}},
-               summary="forget a query in this worker and in the shared store")
-def delete_query(query_id: str, store: Annotated[QueryStore, Depends(get_store)]) -> Response:
-    if not store.delete(query_id):
+               operation_id="delete_query",
+               summary="forget a query in this worker and in the shared store (only the caller that made it)")
+def delete_query(query_id: str, store: Annotated[QueryStore, Depends(get_store)],
+                 owner: Annotated[str, Depends(get_caller)]) -> Response:
+    if not store.delete(query_id, owner):
         raise ServiceError(404, "unknown_query", f"unknown query_id {query_id!r}")
     return Response(status_code=204)

@@ -1,7 +1,8 @@
 """``POST /v1/track``: a whole video and a query in (spoken, or written for a text-mode model, or the id of
 either), per-frame referred tracks out (JSON, or
-MOT text ``frame,id,x,y,w,h,1,1,1`` with 1-based frames). The upload is spooled to a temporary file
-and decoded frame by frame with OpenCV: the video is never held in memory whole."""
+MOT text ``frame,id,x,y,w,h,1,1,1`` with 1-based frames). The upload is spooled to a temporary file,
+checked against the limits from its header and decoded frame by frame (``service.video``): the video is never
+held in memory whole."""
 
 from __future__ import annotations
 
@@ -12,12 +13,11 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import anyio
-import cv2
 from fastapi import APIRouter, Depends, File, Form, Query, Request, UploadFile
 from fastapi.responses import PlainTextResponse
 
 from echotrack.wire import tracks_in_pixels
-from service.deps import get_engine, get_metrics, get_settings, get_store, require_api_key
+from service.deps import get_caller, get_engine, get_metrics, get_settings, get_store, require_api_key
 from service.limits import ServiceError
 from service.routers.queries import (
     AUDIO_DESCRIPTION,
@@ -29,40 +29,33 @@ from service.routers.queries import (
 )
 from service.schemas import VideoTracks
 from service.store import UnknownQueryError
+from service.video import Video
 
 router = APIRouter(tags=["track"], dependencies=[Depends(require_api_key)])
 
 
-def track_video_file(path: Path, engine: Any, query_id: str, query: Any, max_frames: int,
+def track_video_file(path: Path, engine: Any, query_id: str, query: Any, settings: Any,
                      metrics=None) -> dict[str, Any]:
-    """Run one stream session over every frame of the video at ``path`` (blocking; call in a thread)."""
-    capture = cv2.VideoCapture(str(path))
-    try:
-        if not capture.isOpened():
-            raise ServiceError(415, "video_decode", "video: could not open the upload as a video (try MP4 / AVI)")
-        fps = float(capture.get(cv2.CAP_PROP_FPS) or 0.0)
+    """Run one stream session over every frame of the video at ``path`` (blocking; call in a thread). The
+    video is checked against ``settings``' limits from its header first (:class:`service.video.Video`)."""
+    with Video(path, settings.max_frame_pixels, settings.max_video_frames, settings.max_video_s) as video:
         session = engine.new_stream()
         session.add_query(query_id, query)
         frames: list[dict[str, Any]] = []
         width = height = 0
-        while True:
-            ok, bgr = capture.read()
-            if not ok:
-                break
-            if len(frames) >= max_frames:
-                raise ServiceError(413, "video_too_long", f"video: more than the limit of {max_frames} frames")
-            height, width = bgr.shape[:2]
-            result = session.step(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+        for rgb in video:
+            if len(frames) >= settings.max_video_frames:
+                raise ServiceError(413, "video_too_long",
+                                   f"video: more than the limit of {settings.max_video_frames} frames")
+            height, width = rgb.shape[:2]
+            result = session.step(rgb)
             if metrics is not None:
                 metrics.frames.inc(outcome="processed")
                 for stage, ms in result.timings_ms.items():
                     metrics.stage_latency.observe(ms / 1000, stage=stage)
             frames.append({"frame": len(frames), "tracks": tracks_in_pixels(result.results.get(query_id, []),
                                                                               (width, height))})
-    finally:
-        capture.release()
-    if not frames:
-        raise ServiceError(415, "video_decode", "video: no frame could be decoded from the upload")
+        fps = video.fps
     return {"width": width, "height": height, "fps": fps, "num_frames": len(frames), "frames": frames}
 
 
@@ -83,7 +76,8 @@ def to_mot(frames: list[dict[str, Any]]) -> str:
 async def post_track(
     request: Request,
     engine: Annotated[Any, Depends(get_engine)],
-    video: Annotated[UploadFile | None, File(description="the video (any container OpenCV reads: MP4, AVI)")] = None,
+    owner: Annotated[str, Depends(get_caller)],
+    video: Annotated[UploadFile | None, File(description="the video (MP4, AVI, MKV: what FFmpeg reads)")] = None,
     audio: Annotated[UploadFile | None, File(description=AUDIO_DESCRIPTION + "; or give text or query_id")] = None,
     text: Annotated[str | None, Form(description=TEXT_DESCRIPTION + "; or give query_id")] = None,
     query_id: Annotated[str | None, Form(description="an id from POST /v1/queries, instead of audio or text")] = None,
@@ -94,12 +88,12 @@ async def post_track(
     if is_upload(audio) or text is not None:
         if query_id:
             raise ServiceError(422, "query_ambiguous", "give the query as 'audio', 'text' or 'query_id', not several")
-        created = await create_query_from_form(store, metrics, engine, audio, text)
+        created = await create_query_from_form(store, metrics, engine, audio, text, owner=owner)
         query_id = created.query_id
-        query = await anyio.to_thread.run_sync(store.get, query_id)
+        query = await anyio.to_thread.run_sync(store.get, query_id, owner)
     elif query_id:
         try:
-            query = await anyio.to_thread.run_sync(store.get, query_id)
+            query = await anyio.to_thread.run_sync(store.get, query_id, owner)
         except UnknownQueryError as exc:
             raise ServiceError(404, "unknown_query", str(exc)) from None
     else:  # raises the model's "<audio|text>_missing"
@@ -120,7 +114,7 @@ async def post_track(
             start = time.perf_counter()
             try:
                 out_json = await anyio.to_thread.run_sync(
-                    track_video_file, path, engine, query_id, query, settings.max_video_frames, metrics)
+                    track_video_file, path, engine, query_id, query, settings, metrics)
             except ValueError as exc:  # engine errors on a frame
                 raise ServiceError(422, "video_invalid", f"video: {exc}") from None
             out_json["elapsed_s"] = round(time.perf_counter() - start, 3)

@@ -156,3 +156,29 @@ def test_check_duration_names_bounds():
         check_duration(wave, 16000, min_s=1.0)
     with pytest.raises(AudioError, match="maximum of 0.25 s"):
         check_duration(wave, 16000, max_s=0.25)
+
+
+def test_max_duration_refuses_by_the_header_or_while_decoding():
+    from echotrack.audio import AudioDurationError
+
+    buf = io.BytesIO()
+    sf.write(buf, _sine(440.0, 16000, 3.0), 16000, format="FLAC")
+    with pytest.raises(AudioDurationError, match="by its header"):
+        load_audio(buf.getvalue(), max_duration_s=2.0)
+    assert load_audio(buf.getvalue(), max_duration_s=3.0).shape == (48000,)
+    buf = io.BytesIO()
+    sf.write(buf, _sine(440.0, 16000, 30.0), 16000, format="FLAC")
+    hidden = bytearray(buf.getvalue())  # STREAMINFO's total sample count zeroed: "unknown"
+    hidden[21] &= 0xF0
+    hidden[22:26] = bytes(4)
+    with pytest.raises(AudioDurationError, match="decodes to more than"):
+        load_audio(bytes(hidden), max_duration_s=2.0)
+
+
+def test_sample_rates_above_the_maximum_are_refused():
+    from echotrack.audio import MAX_SAMPLE_RATE_HZ
+
+    buf = io.BytesIO()
+    sf.write(buf, np.zeros(1000, np.float32), 384000, format="WAV")
+    with pytest.raises(AudioError, match=f"at most {MAX_SAMPLE_RATE_HZ} Hz"):
+        load_audio(buf.getvalue())

@@ -83,7 +83,7 @@ def test_demo_command_reports_its_outputs(tmp_path, capsys, monkeypatch):
 @pytest.mark.slow
 def test_demo_and_client_write_the_same_tracks_on_the_bundled_clip(tmp_path):
     """The bundled model, once in-process (the demo) and once behind the service (the client, sending the
-    PNG files' own bytes): the same query id, track IDs and boxes on every frame."""
+    PNG files' own bytes): the same track IDs and boxes on every frame."""
     from echotrack.engine import Engine
     from echotrack.models import DEFAULT_DIR
 
@@ -98,8 +98,11 @@ def test_demo_and_client_write_the_same_tracks_on_the_bundled_clip(tmp_path):
     client_json = json.loads((tmp_path / "client.json").read_text())
     assert demo_json.keys() == client_json.keys()
     assert [q.keys() for q in demo_json["queries"]] == [q.keys() for q in client_json["queries"]]
-    assert [q["query_id"] for q in demo_json["queries"]] == [q["query_id"] for q in client_json["queries"]]
+    # a server scopes query ids to its callers (a keyed hash), so the two files name the one query differently
+    assert len(demo_json["queries"]) == len(client_json["queries"]) == 1
+    demo_id, client_id = demo_json["queries"][0]["query_id"], client_json["queries"][0]["query_id"]
     assert len(demo_json["frames"]) == len(clip.frame_paths)
-    assert demo_json["frames"] == client_json["frames"]
+    renamed = json.loads(json.dumps(client_json["frames"]).replace(client_id, demo_id))
+    assert demo_json["frames"] == renamed
     assert sum(len(ts) for f in demo_json["frames"] for ts in f["results"].values()) > 0  # tracks were found
 

@@ -46,3 +46,51 @@ def test_other_dtypes_take_the_formula():
 def test_bad_shapes_are_image_errors(shape):
     with pytest.raises(ImageError, match=r"\[h, w, 3\]"):
         preprocess_rgb(np.zeros(shape, np.uint8), (8, 8), *IMAGENET)
+
+
+# ---- encoded frames: JPEG, PNG, WebP only, sizes from their headers -------------------------------------
+def _encoded(ext: str, params: list[int] | None = None, shape=(37, 53, 3)) -> bytes:
+    import cv2
+
+    rgb = np.random.default_rng(1).integers(0, 255, shape, dtype=np.uint8)
+    ok, buf = cv2.imencode(ext, rgb, params or [])
+    assert ok
+    return buf.tobytes()
+
+
+@pytest.mark.parametrize("ext, params, fmt", [
+    (".jpg", [], "jpeg"), (".jpg", [2, 1], "jpeg"),  # 2: IMWRITE_JPEG_PROGRESSIVE
+    (".png", [], "png"), (".webp", [64, 80], "webp"), (".webp", [64, 101], "webp"),  # 64: IMWRITE_WEBP_QUALITY
+])
+def test_the_header_gives_the_size_and_the_frame_decodes(ext, params, fmt):
+    from echotrack.preprocess import decode_image, image_header
+
+    data = _encoded(ext, params)
+    assert image_header(data) == (fmt, 53, 37)
+    assert decode_image(data).shape == (37, 53, 3)
+
+
+def test_a_junk_byte_does_not_hide_a_jpegs_size():
+    """libjpeg skips bytes between segments; so does the header check, which then sees the real size."""
+    from echotrack.preprocess import ImageSizeError, decode_image, image_header
+
+    data = _encoded(".jpg")
+    app0_end = 4 + int.from_bytes(data[4:6], "big")
+    junk = data[:app0_end] + b"\x42\x42" + data[app0_end:]
+    assert image_header(junk) == ("jpeg", 53, 37)
+    with pytest.raises(ImageSizeError, match="53x37"):
+        decode_image(junk, max_pixels=1000)
+
+
+def test_other_formats_and_headerless_bytes_are_refused_before_decoding():
+    from echotrack.preprocess import ImageError, ImageFormatError, ImageZeroSizeError, decode_image
+
+    for ext in (".tiff", ".bmp"):
+        with pytest.raises(ImageFormatError, match="JPEG, PNG or WebP"):
+            decode_image(_encoded(ext))
+    with pytest.raises(ImageError, match="no JPEG frame size"):
+        decode_image(b"\xff\xd8\xff\xe0 no frame header here" * 4)
+    png = bytearray(_encoded(".png"))
+    png[16:24] = bytes(8)  # IHDR width and height 0
+    with pytest.raises(ImageZeroSizeError):
+        decode_image(bytes(png))

@@ -26,12 +26,13 @@ def test_health_ready_model(client):
     assert info["tracker"]["det_threshold"] == pytest.approx(0.7)
 
 
-def test_query_id_is_content_hash_and_delete(client):
+def test_query_id_is_a_keyed_content_hash_and_delete(client):
     audio = wav_bytes(1.0, rate=44100)
     r = client.post("/v1/queries", files={"audio": ("q.wav", audio, "audio/wav")})
     assert r.status_code == 201
-    assert r.json() == {"query_id": hashlib.sha256(b"audio\0" + audio).hexdigest(),
+    assert r.json() == {"query_id": client.app.state.store.query_id("audio", audio),
                         "duration_s": pytest.approx(1.0, abs=1e-3)}
+    assert r.json()["query_id"] != hashlib.sha256(b"audio\0" + audio).hexdigest()  # needs the server's secret
     again = client.post("/v1/queries", files={"audio": ("other-name.wav", audio, "audio/wav")})
     assert again.json()["query_id"] == r.json()["query_id"]
     assert client.delete(f"/v1/queries/{r.json()['query_id']}").status_code == 204
@@ -39,7 +40,7 @@ def test_query_id_is_content_hash_and_delete(client):
 
 
 def test_text_queries_on_a_text_model(text_client, tmp_path):
-    """POST a written query (form field, urlencoded or multipart): a content-hash id with a kind prefix,
+    """POST a written query (form field, urlencoded or multipart): a keyed content hash with a kind prefix,
     no duration; a stream with it tracks what the sentence names; /v1/model says the query kind."""
     info = text_client.get("/v1/model").json()
     assert info["query_kind"] == "text" and info["max_text_tokens"] == 32
@@ -47,8 +48,9 @@ def test_text_queries_on_a_text_model(text_client, tmp_path):
     r = text_client.post("/v1/queries", data={"text": sentence})
     assert r.status_code == 201, r.text
     qid = r.json()["query_id"]
-    assert r.json() == {"query_id": hashlib.sha256(b"text\0" + sentence.encode()).hexdigest(), "duration_s": None}
-    assert qid != hashlib.sha256(b"audio\0" + sentence.encode()).hexdigest()  # the same bytes as audio differ
+    store = text_client.app.state.store
+    assert r.json() == {"query_id": store.query_id("text", sentence.encode()), "duration_s": None}
+    assert qid != store.query_id("audio", sentence.encode())  # the same bytes as audio differ
     multipart = text_client.post("/v1/queries", files={"text": (None, sentence)})  # a multipart form field
     assert multipart.status_code == 201 and multipart.json()["query_id"] == qid
     with text_client.websocket_connect(f"/v1/stream?query_id={qid}") as ws:
@@ -154,7 +156,11 @@ def test_api_key(make_client):
     with pytest.raises(WebSocketDenialResponse) as denied, client.websocket_connect("/v1/stream"):
         pass
     assert denied.value.status_code == 401
-    with client.websocket_connect("/v1/stream?api_key=s3cret") as ws:
+    with pytest.raises(WebSocketDenialResponse) as denied, client.websocket_connect("/v1/stream?api_key=s3cret"):
+        pass  # never in the URL: it would be in every access log
+    assert denied.value.status_code == 401
+    assert client.get("/v1/model?api_key=s3cret").status_code == 401
+    with client.websocket_connect("/v1/stream", headers={"X-API-Key": "s3cret"}) as ws:
         assert ws.receive_json()["type"] == "ready"
 
 
