@@ -89,9 +89,9 @@ def load_engine(model_dir: str | Path | None = None, threads: int = 2) -> Engine
 @dataclass
 class ClipTracking:
     """A clip's query encoded by ``engine``; iterating tracks the frames one by one (:class:`TrackedFrame`)
-    and records them, so that :meth:`tracks_file` is the clip's ``tracks.json`` afterwards. The query's key
-    is the id the service gives the same query (:func:`echotrack.wire.query_id_of`), so the file has the keys
-    ``echotrack-client`` writes for the clip's frames and query."""
+    and records them, so that :meth:`tracks_file` is the clip's ``tracks.json`` afterwards, in the schema
+    ``echotrack-client`` writes. The query's key is its content id (:func:`echotrack.wire.query_id_of`); a
+    server names the same query by a caller-scoped id instead."""
 
     clip: DemoClip
     engine: Any

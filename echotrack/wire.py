@@ -24,8 +24,9 @@ BOX_DECIMALS, SCORE_DECIMALS = 2, 4
 
 
 def query_id_of(kind: str, data: bytes) -> str:
-    """The ``query_id`` of a query: hex sha256 of its kind (``"audio"`` or ``"text"``), a NUL byte and its
-    bytes (the audio file as uploaded, or the sentence's UTF-8). The same query always gets the same id."""
+    """The plain content id of a query, as ``echotrack demo`` names it: hex sha256 of its kind (``"audio"`` or
+    ``"text"``), a NUL byte and its bytes (the audio file as uploaded, or the sentence's UTF-8). A server names
+    queries by a keyed hash of the caller and the same bytes instead (service/store.py)."""
     if kind not in QUERY_KINDS:
         raise ValueError(f"query kind must be one of {list(QUERY_KINDS)}, got {kind!r}")
     return hashlib.sha256(kind.encode() + b"\0" + data).hexdigest()
@@ -257,7 +258,7 @@ class QueryRecord(BaseModel):
     """One query of a tracks file."""
 
     model_config = ConfigDict(extra="forbid")
-    query_id: str = Field(description="as the service names it (query_id_of): the key of each frame's results")
+    query_id: str = Field(description="the query's id (the service's; the demo's: query_id_of), the key of results")
     kind: Literal["audio", "text"] | None = Field(description="spoken or written; null when only the id was given")
     sentence: str | None = Field(description="the sentence, where known (a written query, the demo clip's)")
     audio: str | None = Field(description="the spoken query's file, as given")
