@@ -61,6 +61,9 @@ def test_a_client_that_never_reads_loses_its_slot_at_the_send_deadline():
         assert hostile.closed_by_server()  # dropped, not left open
         hostile.close()
         assert app.state.metrics.streams.value(outcome="send_timeout") == 1
+        released = time.monotonic() + 10  # the good stream's slot is freed once the server saw its close
+        while app.state.slots.active and time.monotonic() < released:
+            time.sleep(0.05)
         assert app.state.slots.active == 0
 
 
